@@ -1,0 +1,54 @@
+"""The `facepetsc` command: sub-commands gathered from the modules that own them."""
+import argparse
+import importlib
+import sys
+
+# each module has register(subparsers) adding parsers with set_defaults(func=...)
+COMMAND_MODULES = [
+    "facepetsc.bench",        # bench plate
+    "preprocess.commands",    # preprocess, phantom
+    "facepetsc.inspect",      # inspect
+    "solvers.commands",       # simulate
+    "facepetsc.outputs",      # render, export
+]
+
+
+class UsageError(Exception):
+    """Bad input from the user: printed as one line, exit status 2."""
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(prog="facepetsc", description=__doc__)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser()
+    # PETSc options (-ksp_type …) pass through to PETSc untouched
+    args, rest = parser.parse_known_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    unknown = [a for a in rest if a.startswith("--")]
+    if unknown:
+        parser.error(f"unrecognised arguments: {' '.join(unknown)}")
+    args.petsc_args = rest
+    try:
+        return args.func(args) or 0
+    except UsageError as exc:
+        print(f"facepetsc {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

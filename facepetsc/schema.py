@@ -1,0 +1,158 @@
+"""The HDF5 contract between preprocess and solvers (see docs/schema.md).
+
+Both halves use these helpers: names and version live here, nowhere else.
+"""
+import contextlib
+import datetime
+import hashlib
+import json
+import os
+import sys
+
+import numpy as np
+
+MODEL_FORMAT = "facepetsc-model"
+RESULT_FORMAT = "facepetsc-result"
+FORMAT_VERSION = 1
+
+# dataset name -> (units, description); the writer refuses unknown names so the
+# schema document and the code cannot drift apart silently.
+MODEL_DATASETS = {
+    "mesh/uv": ("mm", "parameter coordinates (u = R*theta, v = z) of the skin vertices"),
+    "mesh/triangles": ("1", "vertex indices, counter-clockwise in (u, v)"),
+    "skin/vertices": ("mm", "skin points x_s in CT coordinates (x, y, z)"),
+    "skin/normals": ("1", "outward unit vertex normals"),
+    "skin/area_weight": ("mm^2", "k_i: sum of the areas of the triangles around vertex i"),
+    "skull/vertices": ("mm", "attachment points x_b along the inward normal"),
+    "skull/hit": ("1", "1 where the inward normal met bone, 0 for a miss"),
+    "springs/skin_vertex": ("1", "skin end i of each spring"),
+    "springs/skull_vertex": ("1", "skull end j of each spring (index into skull/vertices)"),
+    "springs/kind": ("1", "0 main spring, 1 strut spring"),
+    "springs/stiffness": ("relative", "series stiffness c_k of each spring; 0 for a miss"),
+    "springs/rest_length": ("mm", "spring length in the extracted geometry"),
+    "range/theta": ("rad", "ray angles of the range maps"),
+    "range/z": ("mm", "z of the range-map rows"),
+    "range/skin": ("mm", "skin range r(theta, z) after spike filtering"),
+    "range/skull": ("mm", "outer skull range r(theta, z), NaN where none"),
+    "tissue/names": ("1", "tissue class names"),
+    "tissue/stiffness": ("relative", "spring stiffness per tissue class"),
+    "tissue/thresholds": ("HU", "upper intensity bound of each class but the last"),
+}
+MODEL_REQUIRED = ["mesh/uv", "mesh/triangles", "skin/vertices", "skull/vertices",
+                  "springs/skin_vertex", "springs/skull_vertex", "springs/stiffness",
+                  "skin/area_weight"]
+
+
+class SchemaError(ValueError):
+    """A file does not follow docs/schema.md."""
+
+
+def software_versions():
+    """Versions of the libraries that shaped a file, as a dict."""
+    versions = {"python": sys.version.split()[0], "numpy": np.__version__}
+    try:
+        from importlib.metadata import version
+        versions["facepetsc"] = version("facepetsc")
+    except Exception:
+        versions["facepetsc"] = "unknown"
+    for name in ("h5py", "cv2", "petsc4py", "mpi4py", "pydicom"):
+        mod = sys.modules.get(name)
+        if mod is not None:
+            versions[name] = getattr(mod, "__version__", "unknown")
+    return versions
+
+
+def sha256_file(path, chunk=1 << 20):
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(chunk), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_root_attrs(h5, fmt, parameters, **extra):
+    """Common root attributes: format, version, time, software, parameters."""
+    h5.attrs["format"] = fmt
+    h5.attrs["format_version"] = FORMAT_VERSION
+    h5.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    h5.attrs["software"] = json.dumps(software_versions())
+    h5.attrs["parameters"] = json.dumps(parameters, default=_json_default, sort_keys=True)
+    for key, value in extra.items():
+        h5.attrs[key] = value
+
+
+def _json_default(obj):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return str(obj)
+
+
+def write_dataset(h5, name, data, units=None, description=None, table=MODEL_DATASETS, **attrs):
+    """Create dataset `name` with its units and description attributes."""
+    if name in table:
+        units = units if units is not None else table[name][0]
+        description = description if description is not None else table[name][1]
+    if units is None or description is None:
+        raise SchemaError(f"dataset {name!r} is not in the schema and has no units/description")
+    data = np.asarray(data)
+    if data.dtype.kind == "U":
+        import h5py
+        dset = h5.create_dataset(name, data=data.astype(object), dtype=h5py.string_dtype())
+    else:
+        dset = h5.create_dataset(name, data=data)
+    dset.attrs["units"] = units
+    dset.attrs["description"] = description
+    for key, value in attrs.items():
+        dset.attrs[key] = value
+    return dset
+
+
+@contextlib.contextmanager
+def atomic_path(path):
+    """Yield a temporary path next to `path`; rename onto it only on success."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp{os.getpid()}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def check_format(h5, fmt, path="file"):
+    """Raise SchemaError unless `h5` is a `fmt` file of a version we read."""
+    got = h5.attrs.get("format")
+    if isinstance(got, bytes):
+        got = got.decode()
+    if got != fmt:
+        raise SchemaError(f"{path}: not a {fmt} file (format attribute is {got!r})")
+    version = int(h5.attrs.get("format_version", -1))
+    if version != FORMAT_VERSION:
+        raise SchemaError(f"{path}: format_version {version}, this facepetsc reads {FORMAT_VERSION}")
+
+
+def read_model(path):
+    """Read a model.h5 into a dict of arrays (+ 'attrs', 'range_attrs'), validated."""
+    import h5py
+    with h5py.File(path, "r") as h5:
+        check_format(h5, MODEL_FORMAT, path)
+        missing = [name for name in MODEL_REQUIRED if name not in h5]
+        if missing:
+            raise SchemaError(f"{path}: missing datasets {missing}")
+        model = {name: h5[name][()] for name in MODEL_DATASETS if name in h5}
+        model["attrs"] = dict(h5.attrs)
+        model["range_attrs"] = dict(h5["range"].attrs) if "range" in h5 else {}
+        model["mesh_attrs"] = dict(h5["mesh"].attrs)
+    nv = model["mesh/uv"].shape[0]
+    tri = model["mesh/triangles"]
+    if tri.ndim != 2 or tri.shape[1] != 3 or tri.min() < 0 or tri.max() >= nv:
+        raise SchemaError(f"{path}: mesh/triangles must be (nt, 3) indices into {nv} vertices")
+    for name in ("skin/vertices", "skull/vertices"):
+        if model[name].shape != (nv, 3):
+            raise SchemaError(f"{path}: {name} has shape {model[name].shape}, expected ({nv}, 3)")
+    return model

@@ -1,0 +1,43 @@
+"""Pytest set-up for 1 and N MPI ranks.
+
+Under mpirun every rank runs the same tests in the same order. A failure on
+any rank is made a failure on every rank (so no rank goes on alone into a
+collective and hangs), and each rank gets its own temporary directory.
+"""
+import os
+
+import pytest
+
+try:
+    from mpi4py import MPI
+    COMM = MPI.COMM_WORLD
+except Exception:  # pragma: no cover - mpi4py is part of the stack
+    COMM = None
+
+RANK = COMM.rank if COMM is not None else 0
+SIZE = COMM.size if COMM is not None else 1
+
+
+def pytest_configure(config):
+    if SIZE > 1 and not config.option.basetemp:
+        config.option.basetemp = f"/tmp/facepetsc-pytest-{os.getuid()}-np{SIZE}-rank{RANK}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    if SIZE == 1 or call.when not in ("setup", "call"):
+        return
+    failed_here = report.failed
+    failed_ranks = COMM.allgather(RANK if failed_here else -1)
+    failed_ranks = [r for r in failed_ranks if r >= 0]
+    if failed_ranks and not failed_here:
+        report.outcome = "failed"
+        report.longrepr = f"failed on rank(s) {failed_ranks} (this is rank {RANK})"
+
+
+@pytest.fixture
+def comm():
+    """The world communicator (all ranks of this pytest run)."""
+    return COMM
