@@ -3,6 +3,8 @@ import argparse
 import importlib
 import sys
 
+from .errors import FacepetscError
+
 # each module has register(subparsers) adding parsers with set_defaults(func=...)
 COMMAND_MODULES = [
     "facepetsc.bench",        # bench plate
@@ -13,8 +15,8 @@ COMMAND_MODULES = [
 ]
 
 
-class UsageError(Exception):
-    """Bad input from the user: printed as one line, exit status 2."""
+class UsageError(FacepetscError):
+    """Bad command-line usage."""
 
 
 def build_parser():
@@ -45,7 +47,7 @@ def main(argv=None):
     args.petsc_args = rest
     try:
         return args.func(args) or 0
-    except UsageError as exc:
+    except FacepetscError as exc:
         print(f"facepetsc {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -1,8 +1,10 @@
 """Triangle-mesh helpers shared by preprocess and solvers (arrays in, arrays out)."""
 import numpy as np
 
+from .errors import InputError
 
-class MeshError(ValueError):
+
+class MeshError(InputError):
     """The triangulation is unusable (degenerate, inverted, out of range)."""
 
 

@@ -11,6 +11,8 @@ import sys
 
 import numpy as np
 
+from .errors import InputError
+
 MODEL_FORMAT = "facepetsc-model"
 RESULT_FORMAT = "facepetsc-result"
 FORMAT_VERSION = 1
@@ -43,7 +45,7 @@ MODEL_REQUIRED = ["mesh/uv", "mesh/triangles", "skin/vertices", "skull/vertices"
                   "skin/area_weight"]
 
 
-class SchemaError(ValueError):
+class SchemaError(InputError):
     """A file does not follow docs/schema.md."""
 
 
