@@ -18,7 +18,9 @@ def edges(triangles):
     tri = np.asarray(triangles, dtype=np.int64)
     pairs = np.stack([tri[:, [1, 2]], tri[:, [2, 0]], tri[:, [0, 1]]], axis=1).reshape(-1, 2)
     pairs.sort(axis=1)
-    unique, inverse = np.unique(pairs, axis=0, return_inverse=True)
+    n = int(tri.max()) + 1 if tri.size else 1
+    keys, inverse = np.unique(pairs[:, 0] * n + pairs[:, 1], return_inverse=True)
+    unique = np.stack([keys // n, keys % n], axis=1)
     return unique, inverse.reshape(-1, 3)
 
 
@@ -109,3 +111,27 @@ def vertex_neighbours(triangles, nv):
     indptr = np.zeros(nv + 1, dtype=np.int64)
     np.add.at(indptr, a + 1, 1)
     return np.cumsum(indptr), b
+
+
+def unit_square_symmetric():
+    """scikit-fem's MeshTri.init_symmetric(): the unit square cut by both diagonals."""
+    points = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0], [0.5, 0.5]])
+    triangles = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+    return points, triangles
+
+
+def refine_red(points, triangles, times=1):
+    """Split every triangle into four through its edge midpoints, `times` times
+    (the same family as scikit-fem's MeshTri.refined)."""
+    points = np.asarray(points, dtype=float)
+    triangles = np.asarray(triangles, dtype=np.int64)
+    for _ in range(times):
+        edge_vertices, tri_edges = edges(triangles)
+        mid = len(points) + tri_edges  # midpoint of the edge opposite local vertex m
+        points = np.concatenate([points, points[edge_vertices].mean(axis=1)])
+        a, b, c = triangles.T
+        ma, mb, mc = mid.T
+        triangles = np.concatenate([
+            np.stack([a, mc, mb], 1), np.stack([mc, b, ma], 1),
+            np.stack([mb, ma, c], 1), np.stack([ma, mb, mc], 1)])
+    return points, triangles

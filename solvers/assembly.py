@@ -1,0 +1,338 @@
+"""MPI-partitioned assembly of the C1 system into a PETSc Mat, and its solve.
+
+Layout. METIS partitions the triangles that carry at least one free DOF (the
+others are never assembled). A free DOF belongs to the lowest partition among
+its triangles; DOFs are numbered partition by partition, so each rank owns a
+contiguous range. Each rank computes the element matrices of its own triangles
+plus the one-triangle halo of other partitions that touch its DOFs: it then
+holds whole rows, builds them as CSR (exact preallocation, no off-process
+stash) and hands them to PETSc. Re-assembly after a change of some triangles'
+coefficients recomputes only those element matrices and rewrites the values
+in place: the nonzero pattern never changes.
+
+Every solver choice comes from the PETSc options database (-ksp_type,
+-pc_type, -pc_factor_mat_solver_type, -options_file ...); the default is a
+direct Cholesky factorisation with MUMPS.
+"""
+import time
+
+import numpy as np
+from petsc4py import PETSc
+
+from facepetsc import fem
+from facepetsc import mesh as meshlib
+from facepetsc.errors import InputError, NumericalError
+
+from .partition import partition_triangles
+
+KSP_REASONS = {getattr(PETSc.KSP.ConvergedReason, k): k for k in dir(PETSc.KSP.ConvergedReason)
+               if not k.startswith("_") and isinstance(getattr(PETSc.KSP.ConvergedReason, k), int)}
+
+
+def mpi_comm(comm):
+    """(PETSc communicator, mpi4py communicator) from either kind or None."""
+    if comm is None:
+        comm = PETSc.COMM_WORLD
+    if isinstance(comm, PETSc.Comm):
+        return comm, comm.tompi4py()
+    from mpi4py import MPI
+    return PETSc.Comm(comm) if not isinstance(comm, MPI.Comm) else PETSc.Comm(comm), comm
+
+
+def collective(mpicomm, func, *args, **kwargs):
+    """Run func on every rank; if it raises anywhere, raise on every rank.
+
+    Keeps ranks from going alone into the next collective call (a deadlock)."""
+    error = None
+    try:
+        result = func(*args, **kwargs)
+    except Exception as exc:  # re-raised below, on all ranks
+        error, result = exc, None
+    messages = mpicomm.allgather(None if error is None else f"{type(error).__name__}: {error}")
+    if error is not None:
+        raise error
+    failed = [(r, m) for r, m in enumerate(messages) if m is not None]
+    if failed:
+        rank, message = failed[0]
+        raise NumericalError(f"rank {rank} failed: {message}")
+    return result
+
+
+def default_options():
+    """Robust direct Cholesky unless the options database says otherwise."""
+    opts = PETSc.Options()
+    if not opts.hasName("ksp_type"):
+        opts.setValue("ksp_type", "preonly")
+    if not opts.hasName("pc_type"):
+        opts.setValue("pc_type", "cholesky")
+    if opts.getString("pc_type") in ("cholesky", "lu") and not opts.hasName("pc_factor_mat_solver_type"):
+        opts.setValue("pc_factor_mat_solver_type", "mumps")
+        if not opts.hasName("mat_mumps_icntl_7"):
+            # approximate minimum fill: on these C1 systems faster than METIS (measured)
+            opts.setValue("mat_mumps_icntl_7", 2)
+
+
+class FEMSystem:
+    """K a = F on the free DOFs of one mesh, distributed over a communicator.
+
+    points (nv, 2), triangles (nt, 3): the (u, v) mesh; fixed_dofs: global
+    DOF indices that are prescribed (rigid); element: 'paper' or 'hct'.
+    """
+
+    def __init__(self, points, triangles, fixed_dofs, element="paper", order=None, comm=None):
+        self.comm, self.mpicomm = mpi_comm(comm)
+        self.rank, self.size = self.mpicomm.rank, self.mpicomm.size
+        self.element_name, self.order = element, order
+        t0 = time.perf_counter()
+        meshlib.check_planar_mesh(points, triangles)
+        self.dofmap = dm = fem.DofMap(points, triangles)
+        fixed = np.zeros(dm.ndof, dtype=bool)
+        fixed_dofs = np.asarray(fixed_dofs, dtype=np.int64).ravel()
+        if fixed_dofs.size and (fixed_dofs.min() < 0 or fixed_dofs.max() >= dm.ndof):
+            raise InputError(f"prescribed DOF index outside 0..{dm.ndof - 1}")
+        fixed[fixed_dofs] = True
+        self.fixed = fixed
+        cell_free = ~fixed[dm.cell_dofs]
+        self.active = np.flatnonzero(cell_free.any(axis=1))
+        self.nfree = int((~fixed).sum())
+        if self.nfree == 0:
+            raise InputError("no free DOF: every DOF is prescribed, nothing to solve")
+
+        parts = collective(self.mpicomm, self._partition)
+        self.parts = parts
+        # owner of a free DOF: lowest partition among its active triangles
+        owner = np.full(dm.ndof, self.size, dtype=np.int64)
+        np.minimum.at(owner, dm.cell_dofs[self.active].ravel(), np.repeat(parts, 12))
+        owner[fixed] = -1
+        free_dofs = np.flatnonzero(~fixed)
+        order_ = np.lexsort((free_dofs, owner[free_dofs]))
+        self.free_dofs = free_dofs[order_]            # global DOF of free index k
+        self.free_index = np.full(dm.ndof, -1, dtype=np.int64)
+        self.free_index[self.free_dofs] = np.arange(self.nfree)
+        counts = np.bincount(owner[self.free_dofs], minlength=self.size)
+        self.ranges = np.concatenate([[0], np.cumsum(counts)])
+        self.rstart, self.rend = int(self.ranges[self.rank]), int(self.ranges[self.rank + 1])
+        self.nlocal = self.rend - self.rstart
+        # own triangles + halo: every active triangle touching a DOF this rank owns
+        touches = (owner[dm.cell_dofs[self.active]] == self.rank).any(axis=1)
+        self.cells = self.active[touches]
+        self.own_cells = self.active[parts == self.rank]
+        self.geometry = fem.Geometry(dm, element, cells=self.cells)
+        self.cell_index = self.free_index[dm.cell_dofs[self.cells]]   # (nc, 12), -1 = fixed
+        self._build_pattern()
+        self.ke = None
+        self.mat = None
+        self.ksp = None
+        self.timings = {"setup_s": time.perf_counter() - t0}
+
+    def _partition(self):
+        if self.size == 1:
+            return np.zeros(len(self.active), dtype=np.int64)
+        parts = None
+        if self.rank == 0:
+            parts = partition_triangles(self.dofmap.triangles[self.active], self.size)
+        return self.mpicomm.bcast(parts, root=0)
+
+    def _build_pattern(self):
+        """Preallocation and insertion lists of the owned rows.
+
+        The pattern is counted on entities (vertices, edges: 36 pairs per
+        triangle, not 144): all DOFs of an entity share an owner, so a row's
+        diagonal/off-diagonal counts are sums over its neighbour entities."""
+        dm = self.dofmap
+        nent = dm.nv + dm.ne
+        cell_ent = np.concatenate([dm.triangles[self.cells], dm.nv + dm.tri_edges[self.cells]], axis=1)
+        free_count = np.concatenate([(~self.fixed[:3 * dm.nv]).reshape(-1, 3).sum(axis=1),
+                                     (~self.fixed[3 * dm.nv:]).astype(np.int64)])
+        ent_owner = np.full(nent, -1, dtype=np.int64)
+        ent_dofs = np.concatenate([3 * np.arange(dm.nv)[:, None] + np.arange(3),
+                                   np.pad(3 * dm.nv + np.arange(dm.ne)[:, None], ((0, 0), (0, 2)),
+                                          constant_values=-1)])
+        for k in range(3):
+            d = ent_dofs[:, k]
+            ok = d >= 0
+            idx = np.where(ok, self.free_index[np.where(ok, d, 0)], -1)
+            has = idx >= 0
+            ent_owner[has] = np.searchsorted(self.ranges, idx[has], side="right") - 1
+        a = np.repeat(cell_ent, 6, axis=1).ravel()
+        b = np.tile(cell_ent, (1, 6)).ravel()
+        keys = np.unique(a * nent + b)
+        a, b = keys // nent, keys % nent
+        local = ent_owner[b] == self.rank
+        d_ent = np.bincount(a, weights=free_count[b] * local, minlength=nent)
+        o_ent = np.bincount(a, weights=free_count[b] * ~local, minlength=nent)
+        row_ent = np.empty(self.nlocal, dtype=np.int64)
+        owned = self.free_dofs[self.rstart:self.rend]
+        row_ent[:] = np.where(owned < 3 * dm.nv, owned // 3, dm.nv + owned - 3 * dm.nv)
+        self.d_nnz = d_ent[row_ent].astype(PETSc.IntType)
+        self.o_nnz = o_ent[row_ent].astype(PETSc.IntType)
+        # element rows that land in owned rows; fixed columns (-1) PETSc ignores
+        idx = self.cell_index
+        rows = idx.ravel()
+        self._row_keep = np.flatnonzero((rows >= self.rstart) & (rows < self.rend))
+        self._rowmap = rows[self._row_keep].astype(PETSc.IntType)
+        self._cols = np.repeat(idx, 12, axis=0)[self._row_keep].ravel().astype(PETSc.IntType)
+        self._iptr = (12 * np.arange(len(self._row_keep) + 1)).astype(PETSc.IntType)
+        self.nnz = int(self.d_nnz.sum() + self.o_nnz.sum())
+
+    # ------------------------------------------------------------ assembly
+
+    def assemble(self, alpha, beta, nodal_stiffness=None, changed_cells=None):
+        """Element matrices and the PETSc Mat.
+
+        alpha, beta: (nt, 3) per triangle of the whole mesh (or (3,) for all).
+        nodal_stiffness: optional (ndof,) added to the diagonal (springs).
+        changed_cells: global triangle indices whose coefficients changed since
+        the last call: only their element matrices are recomputed (the rest is
+        reused) and the values are rewritten in place. Returns how many element
+        matrices this rank recomputed."""
+        t0 = time.perf_counter()
+        nt = len(self.dofmap.triangles)
+        alpha = np.broadcast_to(np.asarray(alpha, dtype=float), (nt, 3))
+        beta = np.broadcast_to(np.asarray(beta, dtype=float), (nt, 3))
+        self.alpha, self.beta = alpha, beta
+        if self.ke is None or changed_cells is None:
+            self.ke = collective(self.mpicomm, self.geometry.stiffness,
+                                 alpha[self.cells], beta[self.cells], self.order)
+            recomputed = len(self.cells)
+        else:
+            where = np.flatnonzero(np.isin(self.cells, np.asarray(changed_cells)))
+            recomputed = len(where)
+            if recomputed:
+                sub = fem.Geometry(self.dofmap, self.geometry.element, cells=self.cells[where])
+                self.ke[where] = sub.stiffness(alpha[self.cells[where]], beta[self.cells[where]], self.order)
+        values = self.ke.reshape(-1, 12)[self._row_keep].ravel()
+        if not np.all(np.isfinite(values)):
+            raise NumericalError("the stiffness matrix has NaN/Inf entries: check alpha, beta and the mesh")
+        if self.mat is None:
+            self.mat = PETSc.Mat().createAIJ(size=((self.nlocal, self.nfree), (self.nlocal, self.nfree)),
+                                             nnz=(self.d_nnz, self.o_nnz), comm=self.comm)
+            self.mat.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+        else:
+            self.mat.zeroEntries()
+        self.mat.setValuesIJV(self._iptr, self._cols, values, addv=PETSc.InsertMode.ADD_VALUES,
+                              rowmap=self._rowmap)
+        if nodal_stiffness is not None:
+            ns = self.owned_rows(np.asarray(nodal_stiffness, dtype=float))
+            if not np.all(np.isfinite(ns)):
+                raise InputError("nodal stiffness contains NaN/Inf")
+            rows = np.arange(self.rstart, self.rend, dtype=PETSc.IntType)
+            self.mat.setValuesIJV(np.arange(self.nlocal + 1, dtype=PETSc.IntType), rows, ns,
+                                  addv=PETSc.InsertMode.ADD_VALUES, rowmap=rows)
+        self.nodal_stiffness = nodal_stiffness
+        self.mat.assemble()
+        # the pattern is fixed from here on: re-assembly must never add a nonzero
+        self.mat.setOption(PETSc.Mat.Option.NEW_NONZERO_LOCATION_ERR, True)
+        self._factored = False
+        self.timings["assemble_s"] = time.perf_counter() - t0
+        self.timings["recomputed"] = recomputed
+        return recomputed
+
+    def owned_rows(self, global_vector):
+        """This rank's slice (in free numbering) of a global (ndof[, ncomp]) vector."""
+        return np.asarray(global_vector)[self.free_dofs[self.rstart:self.rend]]
+
+    def rhs(self, prescribed_values=None, f_const=None, f_vertex=None, nodal_load=None, ncomp=1):
+        """Owned rows of F_free - K_fr a_fixed, (nlocal, ncomp).
+
+        prescribed_values: (ndof[, ncomp]) values at the fixed DOFs (others ignored);
+        f_const (nt[, ncomp]) per-triangle load; f_vertex (nv[, ncomp]) a
+        per-vertex load interpolated linearly; nodal_load (ndof[, ncomp]) added as is."""
+        dm = self.dofmap
+        tri = dm.triangles[self.cells]
+        fe = np.zeros((len(self.cells), 12, ncomp))
+        if f_const is not None or f_vertex is not None:
+            fc = None if f_const is None else np.asarray(f_const, dtype=float).reshape(len(dm.triangles), -1)[self.cells]
+            fv = None if f_vertex is None else np.asarray(f_vertex, dtype=float).reshape(dm.nv, -1)[tri]
+            fe = fe + self.geometry.load(fc, fv, self.order)
+        if prescribed_values is not None:
+            a = np.asarray(prescribed_values, dtype=float).reshape(dm.ndof, -1)
+            a_fixed = np.where(self.fixed[:, None], a, 0.0)[dm.cell_dofs[self.cells]]  # (nc, 12, ncomp)
+            fe = fe - np.einsum("eij,ejc->eic", self.ke, a_fixed)
+        idx = self.cell_index.ravel()
+        own = (idx >= self.rstart) & (idx < self.rend)
+        out = np.zeros((self.nlocal, ncomp))
+        for c in range(ncomp):
+            out[:, c] = np.bincount(idx[own] - self.rstart, weights=fe[..., c].ravel()[own], minlength=self.nlocal)
+        if nodal_load is not None:
+            out += self.owned_rows(np.asarray(nodal_load, dtype=float).reshape(dm.ndof, -1))
+        return out
+
+    # ------------------------------------------------------------ solve
+
+    def setup_solver(self):
+        t0 = time.perf_counter()
+        if self.ksp is None:
+            default_options()
+            self.ksp = PETSc.KSP().create(self.comm)
+            self.ksp.setOperators(self.mat)
+            self.ksp.setFromOptions()
+        else:
+            self.ksp.setOperators(self.mat)
+        try:
+            self.ksp.setUp()
+        except PETSc.Error as exc:
+            raise NumericalError(f"solver set-up failed (factorisation): PETSc error {exc.ierr}; "
+                                 "the system may be singular (too few rigid DOFs?)") from None
+        self._check_pc()
+        self.timings["factor_s"] = time.perf_counter() - t0
+
+    def _check_pc(self):
+        pc = self.ksp.getPC()
+        try:
+            reason = pc.getFailedReason()
+        except Exception:  # pragma: no cover
+            return
+        if reason and int(reason) != 0:
+            raise NumericalError(f"preconditioner set-up failed (PC failed reason {reason}): "
+                                 "the matrix is singular or not positive definite")
+
+    def solve(self, rhs_local):
+        """Solve for each column of rhs_local (nlocal, ncomp): one set-up, ncomp solves.
+
+        Returns the free solution's owned rows and the converged reasons."""
+        if self.ksp is None or not self._factored:
+            self.setup_solver()
+            self._factored = True
+        t0 = time.perf_counter()
+        rhs_local = np.asarray(rhs_local, dtype=float).reshape(self.nlocal, -1)
+        x, b = self.mat.createVecs()
+        out = np.empty_like(rhs_local)
+        reasons, iterations = [], []
+        for c in range(rhs_local.shape[1]):
+            b.array[:] = rhs_local[:, c]
+            self.ksp.solve(b, x)
+            reason = self.ksp.getConvergedReason()
+            reasons.append(KSP_REASONS.get(reason, str(reason)))
+            iterations.append(self.ksp.getIterationNumber())
+            if reason < 0:
+                raise NumericalError(f"KSP did not converge: {KSP_REASONS.get(reason, reason)} "
+                                     f"after {self.ksp.getIterationNumber()} iterations "
+                                     f"(-ksp_type {self.ksp.getType()} -pc_type {self.ksp.getPC().getType()})")
+            out[:, c] = x.array
+        bad = int(self.mpicomm.allreduce(int((~np.isfinite(out)).sum())))
+        if bad:
+            raise NumericalError(f"the solution has {bad} NaN/Inf entries: the system is singular "
+                                 "or badly conditioned")
+        self.timings["solve_s"] = time.perf_counter() - t0
+        self.ksp_reasons, self.ksp_iterations = reasons, iterations
+        return out
+
+    def full_vector(self, free_local, prescribed_values=None):
+        """Whole DOF vector (ndof, ncomp) on every rank from the owned free rows."""
+        free_local = np.asarray(free_local, dtype=float).reshape(self.nlocal, -1)
+        ncomp = free_local.shape[1]
+        parts = self.mpicomm.allgather(free_local)
+        free_all = np.concatenate(parts, axis=0)
+        out = np.zeros((self.dofmap.ndof, ncomp))
+        if prescribed_values is not None:
+            a = np.asarray(prescribed_values, dtype=float).reshape(self.dofmap.ndof, -1)
+            out[self.fixed] = a[self.fixed]
+        out[self.free_dofs] = free_all
+        return out
+
+    def destroy(self):
+        for obj in (self.ksp, self.mat):
+            if obj is not None:
+                obj.destroy()
+        self.ksp = self.mat = None
