@@ -1,0 +1,246 @@
+"""A synthetic head CT with known geometry (HU), for tests and benchmarks.
+
+Geometry (mm, CT coordinates x = col*sx, y = row*sy, z = slice*sz; as in the
+shipped CT, small y is the face and z grows towards the neck):
+
+- head: ellipsoid, centre at the volume centre, radii (a, b, c) = (0.36 FOVx,
+  0.42 FOVy, 0.75 FOVz) so every slice cuts it;
+- nose: a smaller ellipsoid on the front (small y) in the middle third of z,
+  united with the head; its inside (below the skin layer) is muscle;
+- layers inward from the head surface (offset ellipsoids, radii minus depth):
+  skin, dark fat, bright fat, muscle, then bone (cranium in the upper part,
+  a separate mandible in the front half of the lower part, a soft-tissue gap
+  between them, no bone in the back of the lower part: springs there miss),
+  brain (soft tissue) inside.
+
+Partial volume is modelled: each boundary is a linear ramp `w` mm wide
+(first-order signed distance), as a real scanner's blur gives, so thresholds
+locate surfaces to a fraction of a voxel. Along a ray through the centre
+parallel to x, y the layer boundaries are exactly at radius (a - depth).
+"""
+import os
+
+import numpy as np
+
+from facepetsc.errors import InputError
+from facepetsc.schema import atomic_path
+
+HU = {"air": -1000.0, "dark_fat": -120.0, "bright_fat": -60.0, "muscle": 40.0,
+      "skin": 90.0, "bone": 1200.0}
+LAYERS_MM = {"skin": 3.0, "dark_fat": 3.0, "bright_fat": 3.0, "muscle": 4.0, "bone": 5.0}
+
+
+class Phantom:
+    def __init__(self, shape=(48, 96, 96), spacing=(2.0, 1.0, 1.0), layers=None, ramp_mm=None):
+        self.shape = tuple(int(s) for s in shape)
+        self.spacing = np.asarray(spacing, dtype=float)
+        if len(self.shape) != 3 or min(self.shape) < 8 or np.any(self.spacing <= 0):
+            raise InputError(f"phantom: shape must be 3 sizes >= 8 and spacing positive, got {shape}, {spacing}")
+        nz, ny, nx = self.shape
+        sz, sy, sx = self.spacing
+        self.layers = dict(LAYERS_MM if layers is None else layers)
+        self.centre = np.array([(nx - 1) / 2 * sx, (ny - 1) / 2 * sy, (nz - 1) / 2 * sz])  # x, y, z
+        self.radii = np.array([0.36 * nx * sx, 0.42 * ny * sy, 0.75 * nz * sz])
+        self.ramp = float(ramp_mm) if ramp_mm else 1.5 * float(self.spacing[1:].max())
+        fz = nz * sz
+        self.nose_centre = self.centre + np.array([0.0, -self.radii[1] + 0.04 * ny * sy, -0.08 * fz])
+        self.nose_radii = np.array([0.07 * nx * sx, 0.12 * ny * sy, 0.14 * fz])
+        # lower part (large z): jaw below z_jaw + gap, cranium above z_jaw
+        self.z_jaw = self.centre[2] + 0.12 * fz
+        self.jaw_gap = max(4.0, 2.5 * sz)
+        self.depth = {}
+        d = 0.0
+        for name in ("skin", "dark_fat", "bright_fat", "muscle", "bone"):
+            self.depth[name] = (d, d + self.layers[name])
+            d += self.layers[name]
+
+    # -- implicit geometry: first-order signed distances (mm, < 0 inside) --
+    @staticmethod
+    def _ell_dist(p, centre, radii, offset=0.0):
+        """Approximate signed distance to the ellipsoid with radii - offset."""
+        r = radii - offset
+        q = (p - centre) / r
+        n = np.sqrt(np.sum(q * q, axis=-1))
+        g = np.sqrt(np.sum(((p - centre) / r ** 2) ** 2, axis=-1)) / np.maximum(n, 1e-12)
+        return (n - 1.0) / np.maximum(g, 1e-12)
+
+    def d_head(self, p, depth=0.0):
+        return self._ell_dist(p, self.centre, self.radii, depth)
+
+    def d_nose(self, p, depth=0.0):
+        return self._ell_dist(p, self.nose_centre, self.nose_radii, depth)
+
+    def d_skin(self, p):
+        return np.minimum(self.d_head(p), self.d_nose(p))
+
+    def bone_present(self, p):
+        """Cranium above z_jaw; mandible in the front half below z_jaw + gap."""
+        z = p[..., 2]
+        front = p[..., 1] < self.centre[1]
+        return (z < self.z_jaw) | ((z > self.z_jaw + self.jaw_gap) & front)
+
+    def d_bone_outer(self, p):
+        return self.d_head(p, self.depth["bone"][0])
+
+    def _ramp(self, d):
+        return np.clip(0.5 - d / self.ramp, 0.0, 1.0)
+
+    def volume(self, noise_hu=0.0, metal=False, seed=0, dtype=np.int16):
+        """The CT (z, y, x) in HU; optional Gaussian noise and metal streaks."""
+        nz, ny, nx = self.shape
+        sz, sy, sx = self.spacing
+        out = np.empty(self.shape, dtype=dtype)
+        y, x = np.meshgrid(np.arange(ny) * sy, np.arange(nx) * sx, indexing="ij")
+        rng = np.random.default_rng(seed)
+        for k in range(nz):
+            p = np.stack([x, y, np.full_like(x, k * sz)], axis=-1)
+            out[k] = np.round(self._slice(p, k, metal, rng, noise_hu)).astype(dtype)
+        return out
+
+    def _slice(self, p, k, metal, rng, noise_hu):
+        img = np.full(p.shape[:2], HU["air"])
+        lerp = lambda img, val, f: img + (val - img) * f
+        img = lerp(img, HU["skin"], self._ramp(self.d_skin(p)))
+        img = lerp(img, HU["muscle"], self._ramp(self.d_nose(p, self.layers["skin"])))
+        for name in ("dark_fat", "bright_fat", "muscle"):
+            img = lerp(img, HU[name], self._ramp(self.d_head(p, self.depth[name][0])))
+        bone = self._ramp(self.d_head(p, self.depth["bone"][0]))
+        z = p[..., 2]
+        # soft edges of the bone cuts too (jaw gap, back of the lower part)
+        zf = np.clip(0.5 - (z - self.z_jaw) / self.ramp, 0, 1)
+        zj = np.clip(0.5 + (z - self.z_jaw - self.jaw_gap) / self.ramp, 0, 1)
+        yf = np.clip(0.5 - (p[..., 1] - self.centre[1]) / self.ramp, 0, 1)
+        bone = bone * np.maximum(zf, zj * yf)
+        img = lerp(img, HU["bone"], bone)
+        img = lerp(img, HU["muscle"], self._ramp(self.d_head(p, self.depth["bone"][1])) * np.maximum(zf, zj * yf))
+        if metal and abs(k * self.spacing[0] - (self.z_jaw + self.jaw_gap / 2)) < 3 * self.spacing[0]:
+            # streaks radiating from a 'filling' in the front: bright and dark lines
+            c = self.centre + np.array([0.0, -self.radii[1] + self.depth["bone"][1] + 2, 0])
+            ang = np.arctan2(p[..., 1] - c[1], p[..., 0] - c[0])
+            streak = np.cos(ang * 9) ** 40 - np.cos(ang * 9 + 0.7) ** 40
+            img = img + 900.0 * streak * (np.hypot(p[..., 0] - c[0], p[..., 1] - c[1]) < 0.4 * self.radii[0] * 2)
+        if noise_hu:
+            img = img + rng.normal(0.0, noise_hu, img.shape)
+        return np.clip(img, -1024, 3071)
+
+    # -- exact surfaces along outside-in rays --
+    def true_range(self, axis_xy, theta, z, what="skin", rmax=None, step=None):
+        """r(theta, z) where an outside-in ray first meets the skin / outer bone.
+
+        NaN where the ray meets no bone (skull) before the axis.
+        """
+        theta = np.asarray(theta, float)
+        z = np.asarray(z, float)
+        rmax = rmax or float(np.hypot(*(self.spacing[1:] * self.shape[1:])))
+        step = step or 0.1 * float(self.spacing[1:].min())
+        rs = np.arange(rmax, 0.0, -step)
+        T, Z = np.meshgrid(theta, z)
+        out = np.full(T.shape, np.nan)
+
+        def pts(r):
+            return np.stack([axis_xy[0] + r * np.cos(T), axis_xy[1] + r * np.sin(T), Z], axis=-1)
+
+        def inside(r):
+            p = pts(r)
+            if what == "skin":
+                return self.d_skin(p) < 0
+            return (self.d_bone_outer(p) < 0) & (self.d_head(p, self.depth["bone"][1]) > 0) & self.bone_present(p)
+
+        found = np.zeros(T.shape, bool)
+        lo = np.zeros(T.shape)
+        for i, r in enumerate(rs):
+            hit = inside(np.full(T.shape, r)) & ~found
+            lo[hit] = r
+            found |= hit
+            if found.all():
+                break
+        hi = lo + step
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            ins = inside(mid)
+            lo = np.where(ins, mid, lo)
+            hi = np.where(ins, hi, mid)
+        out[found] = 0.5 * (lo + hi)[found]
+        return out
+
+
+def write_phantom(out, phantom=None, noise_hu=0.0, metal=False, seed=0):
+    """Write the phantom as .npz, .h5/.hdf5, or a DICOM series (a directory)."""
+    ph = phantom or Phantom()
+    vol = ph.volume(noise_hu=noise_hu, metal=metal, seed=seed)
+    out = os.fspath(out)
+    low = out.lower()
+    if low.endswith(".npz"):
+        with atomic_path(out) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez_compressed(f, volume=vol, spacing_mm=ph.spacing, intensity_offset=np.float64(0.0))
+    elif low.endswith((".h5", ".hdf5")):
+        import h5py
+        from facepetsc.schema import write_root_attrs
+        with atomic_path(out) as tmp:
+            with h5py.File(tmp, "w") as h5:
+                write_root_attrs(h5, "facepetsc-volume", {"shape": ph.shape, "spacing_mm": ph.spacing,
+                                                          "noise_hu": noise_hu, "metal": metal, "seed": seed},
+                                 source="facepetsc phantom", spacing_mm=ph.spacing, intensity_offset=0.0)
+                d = h5.create_dataset("volume", data=vol, compression="gzip", compression_opts=1)
+                d.attrs["units"] = "HU"
+                d.attrs["description"] = "synthetic head CT (z, y, x)"
+                d.attrs["spacing_mm"] = ph.spacing
+                d.attrs["intensity_offset"] = 0.0
+    else:
+        write_dicom_series(out, vol, ph.spacing)
+    return vol
+
+
+def write_dicom_series(folder, vol, spacing, series_uid=None, positions=None, intercept=-1024.0):
+    """Write (z, y, x) HU int16 as one CT DICOM file per slice (uint16, intercept)."""
+    import shutil
+    import pydicom
+    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+    if os.path.exists(folder) and (not os.path.isdir(folder) or os.listdir(folder)):
+        raise InputError(f"{folder}: exists and is not an empty directory")
+    parent = os.path.dirname(os.path.abspath(folder))
+    tmp = os.path.join(parent, f".{os.path.basename(os.path.abspath(folder))}.tmp{os.getpid()}")
+    os.makedirs(tmp, exist_ok=True)
+    try:
+        series_uid = series_uid or generate_uid()
+        study_uid = generate_uid()
+        sz, sy, sx = (float(s) for s in spacing)
+        for k in range(vol.shape[0]):
+            meta = FileMetaDataset()
+            meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.2"
+            meta.MediaStorageSOPInstanceUID = generate_uid()
+            meta.TransferSyntaxUID = ExplicitVRLittleEndian
+            ds = Dataset()
+            ds.file_meta = meta
+            ds.SOPClassUID = meta.MediaStorageSOPClassUID
+            ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+            ds.Modality = "CT"
+            ds.PatientName = "Phantom^Facepetsc"
+            ds.StudyInstanceUID = study_uid
+            ds.SeriesInstanceUID = series_uid
+            ds.InstanceNumber = k + 1
+            z = positions[k] if positions is not None else k * sz
+            ds.ImagePositionPatient = [0.0, 0.0, float(z)]
+            ds.ImageOrientationPatient = [1, 0, 0, 0, 1, 0]
+            ds.PixelSpacing = [sy, sx]
+            ds.SliceThickness = sz
+            ds.Rows, ds.Columns = vol.shape[1], vol.shape[2]
+            ds.SamplesPerPixel = 1
+            ds.PhotometricInterpretation = "MONOCHROME2"
+            ds.BitsAllocated = 16
+            ds.BitsStored = 16
+            ds.HighBit = 15
+            ds.PixelRepresentation = 0
+            ds.RescaleIntercept = intercept
+            ds.RescaleSlope = 1
+            stored = np.clip(np.round(vol[k].astype(np.float64) - intercept), 0, 65535).astype(np.uint16)
+            ds.PixelData = stored.tobytes()
+            ds.save_as(os.path.join(tmp, f"slice{k:04d}.dcm"), enforce_file_format=True)
+        if os.path.isdir(folder):
+            os.rmdir(folder)
+        os.replace(tmp, folder)
+    finally:
+        if os.path.exists(tmp):
+            shutil.rmtree(tmp)
