@@ -33,7 +33,11 @@ def partition_triangles(triangles, nparts):
         return np.arange(nt, dtype=np.int64) % nparts
     import pymetis
     xadj, adjncy = dual_graph(triangles)
-    _, parts = pymetis.part_graph(nparts, xadj=xadj, adjncy=adjncy)
+    graph = pymetis.CSRAdjacency(xadj, adjncy) if hasattr(pymetis, "CSRAdjacency") else None
+    if graph is not None:
+        _, parts = pymetis.part_graph(nparts, graph)
+    else:  # older pymetis
+        _, parts = pymetis.part_graph(nparts, xadj=xadj, adjncy=adjncy)
     parts = np.asarray(parts, dtype=np.int64)
     # METIS may leave a part empty on tiny or disconnected graphs; keep every rank busy
     for p in range(nparts):
