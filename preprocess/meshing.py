@@ -117,6 +117,8 @@ def adaptive_mesh(U, V, P, max_dev=None, budget=None, coarse=8, max_iter=60):
         raise MeshingError("mesh: the skin range map has holes (NaN) in the meshed z-range; give a --z-range "
                            "inside the scanned body")
     step = max(1, int(coarse))
+    if budget is not None:   # start well below the budget
+        step = max(step, int(np.ceil(np.sqrt(6.0 * nu * nv / budget))))
     ju = np.unique(np.r_[np.arange(0, nu, step), nu - 1])
     jv = np.unique(np.r_[np.arange(0, nv, step), nv - 1])
     sel = (jv[:, None] * nu + ju[None, :]).ravel()
