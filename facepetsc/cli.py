@@ -33,6 +33,14 @@ def build_parser():
     return parser
 
 
+def init_petsc(petsc_args):
+    """Hand the PETSc options (-ksp_type …, -options_file …) to PETSc, once,
+    before any module imports petsc4py.PETSc (command modules import it lazily)."""
+    import petsc4py
+    if "petsc4py.PETSc" not in sys.modules:
+        petsc4py.init(["facepetsc"] + list(petsc_args))
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
@@ -45,6 +53,7 @@ def main(argv=None):
     if unknown:
         parser.error(f"unrecognised arguments: {' '.join(unknown)}")
     args.petsc_args = rest
+    init_petsc(rest)
     try:
         return args.func(args) or 0
     except FacepetscError as exc:
