@@ -293,6 +293,10 @@ class HCTElement(Element):
         if null.shape[0] != 12:
             raise RuntimeError(f"HCT space has dimension {null.shape[0]}, expected 12")
         self.piece_coeffs = null.reshape(12, 3, nm).transpose(1, 0, 2)  # (piece, fun, mono)
+        # re-base to the nodal basis of the reference triangle: then on every
+        # triangle D is block lower triangular (see fem.Geometry._transform)
+        rebase = np.linalg.inv(reference_functionals(self))
+        self.piece_coeffs = np.einsum("fg,pfm->pgm", rebase, self.piece_coeffs)
 
     @staticmethod
     def piece_of(lam):
@@ -313,6 +317,23 @@ class HCTElement(Element):
 
     def quadrature(self, order):
         return centroid_split_rule(order)
+
+
+def reference_functionals(element):
+    """D[i, j] = L_i(N_j) on the reference triangle (0,0), (1,0), (0,1), edge
+    normals pointing outward."""
+    grad = np.array([[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]])  # d lambda_k / d(x, y)
+    normals = np.array([[1.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    normals[0] /= np.sqrt(2.0)
+    vval, vd1 = element.vertex_span()
+    md1 = element.midpoint_span()
+    d = np.empty((12, 12))
+    for k in range(3):
+        g = vd1[k] @ grad
+        d[3 * k], d[3 * k + 1], d[3 * k + 2] = vval[k], g[:, 0], g[:, 1]
+    for m in range(3):
+        d[9 + m] = (md1[m] @ grad) @ normals[m]
+    return d
 
 
 ELEMENTS = {"paper": SeedElement, "hct": HCTElement}
