@@ -26,7 +26,7 @@ class SurfaceError(InputError):
     pass
 
 
-def body_mask(hu, spacing, air_threshold=-400.0, opening_mm=3.0):
+def body_mask(hu, spacing, air_threshold=-400.0, opening_mm=3.0, reconstruct=False):
     """Largest connected component of the opened tissue mask, (z, y, x) bool."""
     sy, sx = float(spacing[1]), float(spacing[2])
     ry = max(1, int(round(opening_mm / sy)))
@@ -41,7 +41,19 @@ def body_mask(hu, spacing, air_threshold=-400.0, opening_mm=3.0):
         raise SurfaceError(f"no tissue above {air_threshold:g} HU: is the intensity offset right?")
     sizes = np.bincount(lab.ravel())
     sizes[0] = 0
-    return lab == np.argmax(sizes)
+    core = lab == np.argmax(sizes)
+    if not reconstruct:
+        return core
+    # give back thin parts of the body next to the core (nasal walls, ears,
+    # nostrils' rims) that the opening removed: tissue within the opening
+    # radius (+1 px) of the core. Structures further out (head rest, sheets,
+    # streaks) stay out.
+    kd = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rx + 3, 2 * ry + 3))
+    for k in range(hu.shape[0]):
+        if core[k].any():
+            near = cv2.dilate(core[k].astype(np.uint8), kd).astype(bool)
+            core[k] = near & (hu[k] > air_threshold)
+    return core
 
 
 def axis_from_mask(mask, spacing):
@@ -140,20 +152,27 @@ def range_maps(hu, mask, spacing, axis_xy, theta, air_threshold=-400.0, bone_thr
     return skin, skull
 
 
-def despike(r, spike_mm=2.0, size=(3, 9), passes=2):
-    """Replace values further than spike_mm from the local median (wrap in theta)."""
+def despike(r, spike_mm=2.0, size=(3, 9), passes=6):
+    """Replace spikes of the range map by the local median along z.
+
+    A spike is a value further than spike_mm from BOTH its median along theta
+    (size[1] rays, wrapping) and its median along z (size[0] slices): narrow
+    in both directions, as Canny gaps and metal streaks are. Features that
+    are narrow in theta but continuous in z (the nose, the ears) survive.
+    """
     r = r.copy()
     nanmask = ~np.isfinite(r)
     pad = size[1] // 2
     replaced = np.zeros(r.shape, bool)
+    fillv = np.nanmedian(r) if np.isfinite(r).any() else 0.0
     for _ in range(passes):
-        fill = np.where(nanmask, np.nanmedian(r) if np.isfinite(r).any() else 0.0, r)
+        fill = np.where(nanmask, fillv, r)
         padded = np.concatenate([fill[:, -pad:], fill, fill[:, :pad]], axis=1) if pad else fill
-        med = ndi.median_filter(padded, size=size, mode="nearest")[:, pad:pad + r.shape[1]] if pad else \
-            ndi.median_filter(padded, size=size, mode="nearest")
-        spikes = (np.abs(fill - med) > spike_mm) & ~nanmask
+        med_t = ndi.median_filter(padded, size=(1, size[1]), mode="nearest")[:, pad:pad + r.shape[1]]
+        med_z = ndi.median_filter(fill, size=(size[0], 1), mode="nearest")
+        spikes = (np.abs(fill - med_t) > spike_mm) & (np.abs(fill - med_z) > spike_mm) & ~nanmask
         replaced |= spikes
-        r[spikes] = med[spikes]
+        r[spikes] = med_z[spikes]
         if not spikes.any():
             break
     return r, replaced
