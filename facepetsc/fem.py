@@ -170,7 +170,7 @@ class Geometry:
         if np.isscalar(out):
             raise ValueError("load needs f_const or f_vertex")
         out = out * self.area[:, None, None]
-        return np.einsum("eji,ejc->eic", self.transform, out)
+        return np.matmul(self.transform.transpose(0, 2, 1), out)
 
     # ------------------------------------------------------------ evaluation
 

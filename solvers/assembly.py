@@ -248,7 +248,7 @@ class FEMSystem:
         if prescribed_values is not None:
             a = np.asarray(prescribed_values, dtype=float).reshape(dm.ndof, -1)
             a_fixed = np.where(self.fixed[:, None], a, 0.0)[dm.cell_dofs[self.cells]]  # (nc, 12, ncomp)
-            fe = fe - np.einsum("eij,ejc->eic", self.ke, a_fixed)
+            fe = fe - np.matmul(self.ke, a_fixed)
         idx = self.cell_index.ravel()
         own = (idx >= self.rstart) & (idx < self.rend)
         out = np.zeros((self.nlocal, ncomp))
