@@ -55,11 +55,6 @@ class BarycentricPoly:
                 np.einsum("nmkl,fm->nfkl", d2, c))
 
 
-def _poly(terms):
-    """BarycentricPoly of one function from {(a, b, c): coeff}."""
-    exps = list(terms)
-    return exps, [terms[e] for e in exps]
-
 
 def _stack_polys(functions):
     """One BarycentricPoly for several {(a,b,c): coeff} dicts."""
@@ -71,9 +66,6 @@ def _stack_polys(functions):
             coeffs[row, index[e]] += c
     return BarycentricPoly(exps, coeffs)
 
-
-def _exp(**powers):
-    return tuple(powers.get(k, 0) for k in ("a", "b", "c"))
 
 
 def _mono(idx_pow):

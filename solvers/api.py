@@ -87,10 +87,12 @@ def solve(points, triangles, alpha, beta, f_const=None, f_vertex=None, prescribe
     for name, arr in (("alpha", alpha), ("beta", beta), ("f_const", f_const), ("f_vertex", f_vertex)):
         if arr is not None and not np.all(np.isfinite(np.asarray(arr, dtype=float))):
             raise InputError(f"{name} contains NaN/Inf")
+    from facepetsc import mesh as meshlib
     from facepetsc.fem import DofMap
-    ndof = DofMap(points, triangles).ndof if prescribed is not None else None
-    dofs, values = normalise_prescribed(prescribed, ndof or 0, ncomp) if prescribed is not None else (np.zeros(0, np.int64), None)
-    system = FEMSystem(points, triangles, dofs, element=element, order=order, comm=comm)
+    meshlib.check_planar_mesh(points, triangles)
+    dofmap = DofMap(points, triangles)
+    dofs, values = normalise_prescribed(prescribed, dofmap.ndof, ncomp)
+    system = FEMSystem(points, triangles, dofs, element=element, order=order, comm=comm, dofmap=dofmap)
     check_anchored(system, nodal_stiffness)
     system.assemble(alpha, beta, nodal_stiffness=nodal_stiffness)
     rhs = collective(system.mpicomm, system.rhs, values, f_const, f_vertex, nodal_load, ncomp)

@@ -35,8 +35,7 @@ def mpi_comm(comm):
         comm = PETSc.COMM_WORLD
     if isinstance(comm, PETSc.Comm):
         return comm, comm.tompi4py()
-    from mpi4py import MPI
-    return PETSc.Comm(comm) if not isinstance(comm, MPI.Comm) else PETSc.Comm(comm), comm
+    return PETSc.Comm(comm), comm  # an mpi4py communicator
 
 
 def collective(mpicomm, func, *args, **kwargs):
@@ -79,13 +78,15 @@ class FEMSystem:
     DOF indices that are prescribed (rigid); element: 'paper' or 'hct'.
     """
 
-    def __init__(self, points, triangles, fixed_dofs, element="paper", order=None, comm=None):
+    def __init__(self, points, triangles, fixed_dofs, element="paper", order=None, comm=None, dofmap=None):
         self.comm, self.mpicomm = mpi_comm(comm)
         self.rank, self.size = self.mpicomm.rank, self.mpicomm.size
         self.element_name, self.order = element, order
         t0 = time.perf_counter()
-        meshlib.check_planar_mesh(points, triangles)
-        self.dofmap = dm = fem.DofMap(points, triangles)
+        if dofmap is None:  # a caller passing its DofMap has checked the mesh
+            meshlib.check_planar_mesh(points, triangles)
+            dofmap = fem.DofMap(points, triangles)
+        self.dofmap = dm = dofmap
         fixed = np.zeros(dm.ndof, dtype=bool)
         fixed_dofs = np.asarray(fixed_dofs, dtype=np.int64).ravel()
         if fixed_dofs.size and (fixed_dofs.min() < 0 or fixed_dofs.max() >= dm.ndof):

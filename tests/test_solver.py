@@ -78,7 +78,6 @@ def test_translation_has_zero_energy(element, comm):
     system.mat.mult(x, y)
     norm_k = system.mat.norm(PETSc.NormType.INFINITY)
     assert y.norm(PETSc.NormType.INFINITY) < 1e-12 * norm_k
-    # and a tilted plane costs only stretching energy
     system.destroy()
 
 
