@@ -39,11 +39,6 @@ def register(subparsers):
     system.set_defaults(func=run_system)
 
 
-def _petsc():
-    from petsc4py import PETSc  # initialised with the command line's options by facepetsc.cli
-    return PETSc
-
-
 def clamped_plate_fem(level, element, comm=None):
     """One clamped-plate solve; returns (row dict, DOF vector)."""
     from facepetsc import fem, mesh
@@ -153,16 +148,23 @@ def observed_orders(rows):
     return {el: [float(np.log2(e1 / e2)) for e1, e2 in zip(errs, errs[1:])] for el, errs in out.items()}
 
 
-def run_plate(args):
-    PETSc = _petsc()
+def fem_rows(args, sizes, run):
+    """Median rows of run(size, element) for each element and size, on all ranks."""
+    from petsc4py import PETSc  # initialised with the command line's options by facepetsc.cli
     comm = PETSc.COMM_WORLD.tompi4py()
     elements = ["paper", "hct"] if args.element == "all" else [args.element]
     rows = []
     for element in elements:
-        for level in range(1, args.levels + 1):
-            row = median_row(lambda: clamped_plate_fem(level, element)[0], args.repeat, comm)
+        for size in sizes:
+            row = median_row(lambda: run(size, element), args.repeat, comm)
             row["ranks"] = comm.size
             rows.append(row)
+    return comm, elements, rows
+
+
+def run_plate(args):
+    comm, elements, rows = fem_rows(args, range(1, args.levels + 1),
+                                    lambda level, element: clamped_plate_fem(level, element)[0])
     if args.peer == "skfem" and comm.rank == 0:
         try:
             import skfem  # noqa: F401
@@ -186,7 +188,8 @@ def run_plate(args):
                 if row["rel_error"] <= target:
                     el = row["element"]
                     best[el] = min(best.get(el, np.inf), row["total_s"])
-            print(f"# fastest to rel. error {target:g}: " + ", ".join(f"{el} {t:.4f} s" for el, t in sorted(best.items())))
+            reached = ", ".join(f"{el} {t:.4f} s" for el, t in sorted(best.items())) or "not reached at these levels"
+            print(f"# fastest to rel. error {target:g}: {reached}")
     return 0
 
 
@@ -228,15 +231,7 @@ def face_system(ntri, element, comm=None):
 
 
 def run_system(args):
-    PETSc = _petsc()
-    comm = PETSc.COMM_WORLD.tompi4py()
-    elements = ["paper", "hct"] if args.element == "all" else [args.element]
-    rows = []
-    for element in elements:
-        for ntri in args.triangles:
-            row = median_row(lambda: face_system(ntri, element), args.repeat, comm)
-            row["ranks"] = comm.size
-            rows.append(row)
+    comm, _, rows = fem_rows(args, args.triangles, face_system)
     columns = ["element", "triangles", "dofs", "free_dofs", "assemble_s", "solve_s", "total_s", "ranks"]
     emit(rows, columns, args, f"out/bench_system_np{comm.size}.csv", comm.rank)
     return 0

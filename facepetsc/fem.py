@@ -126,12 +126,16 @@ class Geometry:
 
     # ------------------------------------------------------------ matrices
 
-    def stiffness(self, alpha, beta, order=None):
-        """Element matrices (nt, 12, 12) for per-triangle alpha, beta (nt, 3)."""
+    def stiffness(self, alpha, beta, order=None, which=None):
+        """Element matrices (nt, 12, 12) for per-triangle alpha, beta (nt, 3);
+        `which` restricts to a subset of this Geometry's triangles (alpha and
+        beta then have one row per selected triangle)."""
         order = self.element.default_order if order is None else order
         ref = self.element.reference_tensors(order)
-        g = self.lam_grad
-        nt = len(self.area)
+        sel = slice(None) if which is None else np.asarray(which)
+        g = self.lam_grad[sel]
+        area = self.area[sel]
+        nt = len(area)
         alpha = np.broadcast_to(np.asarray(alpha, dtype=float), (nt, 3))
         beta = np.broadcast_to(np.asarray(beta, dtype=float), (nt, 3))
         # stretching: sum_ab S_ab g_ka g_lb with S = [[a11, a12/2], [a12/2, a22]]
@@ -149,8 +153,8 @@ class Geometry:
             pmat[:, 2, col] = mult * g[:, kk, 1] * g[:, ll, 1]
         ch = np.matmul(pmat.transpose(0, 2, 1) * beta[:, None, :], pmat).reshape(nt, 36)
         k += ch @ ref["hess"].reshape(36, 144)
-        k = k.reshape(nt, 12, 12) * self.area[:, None, None]
-        x = self.transform
+        k = k.reshape(nt, 12, 12) * area[:, None, None]
+        x = self.transform[sel]
         ke = np.matmul(np.matmul(x.transpose(0, 2, 1), k), x)
         return 0.5 * (ke + ke.transpose(0, 2, 1))
 

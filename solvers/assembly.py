@@ -110,6 +110,7 @@ class FEMSystem:
         self.free_dofs = free_dofs[order_]            # global DOF of free index k
         self.free_index = np.full(dm.ndof, -1, dtype=np.int64)
         self.free_index[self.free_dofs] = np.arange(self.nfree)
+        self._dof_owner = owner
         counts = np.bincount(owner[self.free_dofs], minlength=self.size)
         self.ranges = np.concatenate([[0], np.cumsum(counts)])
         self.rstart, self.rend = int(self.ranges[self.rank]), int(self.ranges[self.rank + 1])
@@ -117,7 +118,6 @@ class FEMSystem:
         # own triangles + halo: every active triangle touching a DOF this rank owns
         touches = (owner[dm.cell_dofs[self.active]] == self.rank).any(axis=1)
         self.cells = self.active[touches]
-        self.own_cells = self.active[parts == self.rank]
         self.geometry = fem.Geometry(dm, element, cells=self.cells)
         self.cell_index = self.free_index[dm.cell_dofs[self.cells]]   # (nc, 12), -1 = fixed
         self._build_pattern()
@@ -145,16 +145,9 @@ class FEMSystem:
         cell_ent = np.concatenate([dm.triangles[self.cells], dm.nv + dm.tri_edges[self.cells]], axis=1)
         free_count = np.concatenate([(~self.fixed[:3 * dm.nv]).reshape(-1, 3).sum(axis=1),
                                      (~self.fixed[3 * dm.nv:]).astype(np.int64)])
-        ent_owner = np.full(nent, -1, dtype=np.int64)
-        ent_dofs = np.concatenate([3 * np.arange(dm.nv)[:, None] + np.arange(3),
-                                   np.pad(3 * dm.nv + np.arange(dm.ne)[:, None], ((0, 0), (0, 2)),
-                                          constant_values=-1)])
-        for k in range(3):
-            d = ent_dofs[:, k]
-            ok = d >= 0
-            idx = np.where(ok, self.free_index[np.where(ok, d, 0)], -1)
-            has = idx >= 0
-            ent_owner[has] = np.searchsorted(self.ranges, idx[has], side="right") - 1
+        # all free DOFs of an entity share an owner; fixed DOFs have owner -1
+        ent_owner = np.concatenate([self._dof_owner[:3 * dm.nv].reshape(-1, 3).max(axis=1),
+                                    self._dof_owner[3 * dm.nv:]])
         a = np.repeat(cell_ent, 6, axis=1).ravel()
         b = np.tile(cell_ent, (1, 6)).ravel()
         keys = np.unique(a * nent + b)
@@ -199,9 +192,9 @@ class FEMSystem:
         else:
             where = np.flatnonzero(np.isin(self.cells, np.asarray(changed_cells)))
             recomputed = len(where)
-            if recomputed:
-                sub = fem.Geometry(self.dofmap, self.geometry.element, cells=self.cells[where])
-                self.ke[where] = sub.stiffness(alpha[self.cells[where]], beta[self.cells[where]], self.order)
+            if recomputed:  # the geometry (and nodal basis) is unchanged: reuse it
+                self.ke[where] = self.geometry.stiffness(alpha[self.cells[where]], beta[self.cells[where]],
+                                                         self.order, which=where)
         values = self.ke.reshape(-1, 12)[self._row_keep].ravel()
         if not np.all(np.isfinite(values)):
             raise NumericalError("the stiffness matrix has NaN/Inf entries: check alpha, beta and the mesh")
