@@ -3,6 +3,7 @@ import argparse
 import importlib
 import sys
 
+from . import log
 from .errors import FacepetscError
 
 # each module has register(subparsers) adding parsers with set_defaults(func=...)
@@ -30,6 +31,9 @@ def build_parser():
                 continue
             raise
         module.register(sub)
+    # --quiet / --verbose before or after the sub-command
+    log.add_arguments(parser)
+    parser.set_defaults(quiet=False, verbose=False)
     return parser
 
 
@@ -53,6 +57,7 @@ def main(argv=None):
     if unknown:
         parser.error(f"unrecognised arguments: {' '.join(unknown)}")
     args.petsc_args = rest
+    log.configure_from_args(args)
     init_petsc(rest)
     try:
         return args.func(args) or 0

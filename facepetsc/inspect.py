@@ -3,7 +3,9 @@
 Root attributes (format, version, provenance; JSON attributes such as
 `parameters` and `software` pretty-printed), then every group with its
 attributes and every dataset with shape, dtype, units, min/max; for result
-files the list of steps with their attributes.
+files the list of steps with their attributes, then a result summary: free
+region size, and per step the maximum and mean displacement, timings and the
+KSP reasons (result_summary).
 """
 import json
 import os
@@ -120,6 +122,111 @@ def summarise(path):
                 lines.append(f"  {n}: datasets {sorted(g.keys())}{extra}")
                 if attrs:
                     lines.append(f"      {attrs}")
+        if fmt == "facepetsc-result":
+            lines.extend(result_summary(h5))
+    return lines
+
+
+# PETSc 3.18 KSPConvergedReason values
+KSP_REASONS = {
+    0: "ITERATING", 1: "CONVERGED_RTOL_NORMAL", 9: "CONVERGED_ATOL_NORMAL", 2: "CONVERGED_RTOL",
+    3: "CONVERGED_ATOL", 4: "CONVERGED_ITS", 5: "CONVERGED_NEG_CURVE", 6: "CONVERGED_STEP_LENGTH",
+    7: "CONVERGED_HAPPY_BREAKDOWN", -2: "DIVERGED_NULL", -3: "DIVERGED_ITS", -4: "DIVERGED_DTOL",
+    -5: "DIVERGED_BREAKDOWN", -6: "DIVERGED_BREAKDOWN_BICG", -7: "DIVERGED_NONSYMMETRIC",
+    -8: "DIVERGED_INDEFINITE_PC", -9: "DIVERGED_NANORINF", -10: "DIVERGED_INDEFINITE_MAT",
+    -11: "DIVERGED_PC_FAILED",
+}
+
+
+def _attr(g, key):
+    """A step attribute as a Python value (JSON strings decoded), or None."""
+    if key not in g.attrs:
+        return None
+    v = g.attrs[key]
+    if isinstance(v, bytes):
+        v = v.decode(errors="replace")
+    js = _try_json(v)
+    if js is not None:
+        return js
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def _reasons(v):
+    if v is None:
+        return "?"
+    vals = v if isinstance(v, (list, tuple)) else [v]
+    names = []
+    for x in vals:
+        try:
+            names.append(KSP_REASONS.get(int(x), str(x)))
+        except (TypeError, ValueError):
+            names.append(str(x))
+    if len(set(names)) == 1 and len(names) > 1:
+        return f"{names[0]} x{len(names)}"
+    return ",".join(names)
+
+
+def _num(v, fmt="{:.3g}"):
+    if v is None:
+        return "-"
+    if isinstance(v, (list, tuple)):
+        return ",".join(_num(x, fmt) for x in v)
+    try:
+        return fmt.format(float(v))
+    except (TypeError, ValueError):
+        return str(v)
+
+
+def result_summary(h5):
+    """Lines summarising a result file's free region and steps (any subset of datasets)."""
+    lines = ["result summary:"]
+    planned = h5.attrs.get("steps")
+    done = h5.attrs.get("steps_done")
+    names = sorted(h5["steps"].keys()) if "steps" in h5 else []
+    lines.append(f"  steps written {len(names)}, steps_done {_fmt_value(done) if done is not None else '?'}, "
+                 f"planned {_fmt_value(planned) if planned is not None else '?'}")
+    free = h5["free/vertex"][()].astype(bool) if "free/vertex" in h5 else None
+    if free is not None:
+        nv = free.size
+        text = f"  free region: {int(free.sum())} of {nv} vertices ({100.0 * free.sum() / max(nv, 1):.1f} %)"
+        if "mesh/triangles" in h5:
+            tri = h5["mesh/triangles"][()]
+            if tri.size and tri.max() < nv:
+                touch = int(free[tri].any(axis=1).sum())
+                text += f", {touch} of {len(tri)} triangles touch a free vertex"
+        lines.append(text)
+    else:
+        lines.append("  free region: unknown (no /free/vertex)")
+    if not names:
+        return lines
+    mean_label = "mean|d| free" if free is not None else "mean|d| all"
+    header = ["step", "fraction", "max|d| mm", mean_label, "assemble s", "solve s",
+              "ksp its", "patches", "ksp reason (x, y, z)"]
+    rows = []
+    total_a = total_s = 0.0
+    for n in names:
+        g = h5["steps"][n]
+        dmax = dmean = None
+        if "displacement" in g:
+            mag = np.linalg.norm(g["displacement"][()], axis=1)
+            dmax = float(mag.max()) if mag.size else 0.0
+            sel = mag[free] if (free is not None and free.shape == mag.shape and free.any()) else mag
+            dmean = float(sel.mean()) if sel.size else 0.0
+        a, s = _attr(g, "assemble_s"), _attr(g, "solve_s")
+        total_a += float(a) if isinstance(a, (int, float)) else 0.0
+        total_s += float(s) if isinstance(s, (int, float)) else 0.0
+        rows.append([n, _num(_attr(g, "fraction")), _num(dmax, "{:.4g}"), _num(dmean, "{:.4g}"),
+                     _num(a), _num(s), _num(_attr(g, "ksp_iterations"), "{:.0f}"),
+                     _num(_attr(g, "patches_recomputed"), "{:.0f}"), _reasons(_attr(g, "ksp_reason"))])
+    widths = [max(len(r[i]) for r in rows + [header]) for i in range(len(header))]
+    lines.append("  " + "  ".join(h.rjust(w) for h, w in zip(header, widths)))
+    for r in rows:
+        lines.append("  " + "  ".join(c.rjust(w) for c, w in zip(r, widths)))
+    lines.append(f"  total: assemble {total_a:.3g} s, solve {total_s:.3g} s")
     return lines
 
 
