@@ -24,6 +24,7 @@ log = get_logger(__name__)
 SKIN_RGB = (0.93, 0.76, 0.66)
 BONE_RGB = (0.94, 0.92, 0.84)
 BACKGROUND = (1.0, 1.0, 1.0)
+OUTLINE_RGB = (0.15, 0.3, 0.85)
 COLUMNS = ("before", "after", "displacement")
 VIEWS = {
     # name: (direction from the focal point to the camera, screen up)
@@ -176,7 +177,7 @@ def _pyvista():
     return pv
 
 
-def render_result(path, out, step=None, size=(1800, 1200), skull=False):
+def render_result(path, out, step=None, size=(1800, 1200), skull=False, outline=True):
     """Render the panels of one step into the PNG `out` (atomically); returns the Layout."""
     data = load_step(path, step, skull=skull)
     pv = _pyvista()
@@ -247,14 +248,38 @@ def render_result(path, out, step=None, size=(1800, 1200), skull=False):
             cam.SetParallelScale(half)
             plotter.renderer.ResetCameraClippingRange()
     img = plotter.screenshot(return_img=True)
+    depth = plotter.get_image_depth(fill_value=np.nan) if outline else None
     plotter.close()
     if img.shape[:2] != (h, w):
         raise RuntimeError(f"renderer returned {img.shape[1]}x{img.shape[0]}, asked for {w}x{h}")
+    img = np.ascontiguousarray(img[..., :3])
+    if outline:
+        _draw_outlines(img, depth, layout, [r for r in rows if r != "frontal"], max(1, int(round(ph / 250))))
     from .texture import write_rgb
-    write_rgb(out, img[..., :3])
+    write_rgb(out, img)
     log.info("wrote %s (%dx%d, step %d of %d, max |displacement| %.3g mm)",
              out, w, h, data["step"], data["steps_done"], dmax)
     return layout
+
+
+def _draw_outlines(img, depth, layout, rows, thickness):
+    """The before panel's outer contour (from the depth buffer: where the surface
+    is) drawn on the before and after panels of `rows`, in OUTLINE_RGB: where
+    the face moved, the after panel shows the old outline beside the new one;
+    where it did not, both panels stay identical."""
+    import cv2
+    colour = tuple(int(round(255 * c)) for c in OUTLINE_RGB)
+    for row in rows:
+        x0, y0, x1, y1 = layout.panels[(row, "before")]
+        mask = np.isfinite(depth[y0:y1, x0:x1]).astype(np.uint8)
+        mask[:int(0.08 * (y1 - y0))] = 0            # the title band
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        for col in ("before", "after"):
+            a0, b0, a1, b1 = layout.panels[(row, col)]
+            ww, hh = min(a1 - a0, x1 - x0), min(b1 - b0, y1 - y0)
+            panel = np.ascontiguousarray(img[b0:b0 + hh, a0:a0 + ww])
+            cv2.drawContours(panel, contours, -1, colour, thickness, lineType=cv2.LINE_AA)
+            img[b0:b0 + hh, a0:a0 + ww] = panel
 
 
 # ---------------------------------------------------------------- export

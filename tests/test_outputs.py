@@ -115,6 +115,22 @@ def test_render_size_panels_and_change(rendered):
     after_px = layout.project("profile", "after", info["skin"][moved] + [0.0, -AMP, 0.0])
     assert np.all(after_px[:, 0] - layout.panels[("profile", "after")][0]
                   > before_px[:, 0] - layout.panels[("profile", "before")][0] + 5)
+    # the pre-operative outline (blue) on both profile panels; where the chin moved,
+    # the new skin reaches beyond it
+    blue = np.array([int(round(255 * c)) for c in outputs.OUTLINE_RGB])
+    r0, r1 = _band_rows(layout, "profile", "before", 130.0, 145.0)
+    for col in ("before", "after"):
+        x0, _, x1, _ = layout.panels[("profile", col)]
+        band = img[r0:r1, x0:x1]
+        is_blue = np.abs(band - blue).max(axis=2) < 60
+        is_skin = (band.sum(axis=2) < 740) & ~is_blue
+        assert is_blue.any(), col
+        right_blue = np.nonzero(is_blue.any(axis=0))[0].max()
+        right_skin = np.nonzero(is_skin.any(axis=0))[0].max()
+        if col == "before":
+            assert right_skin <= right_blue + 2          # anti-aliased edge
+        else:
+            assert right_skin > right_blue + 5
     # the coloured panel: bright (high viridis) where the chin moved, dark where rigid
     x0, _, x1, _ = layout.panels[("frontal", "displacement")]
     chin = layout.project("frontal", "displacement", info["skin"][moved]).round().astype(int)
