@@ -21,8 +21,9 @@ FACE_DIRECTIONS = {"-y": -np.pi / 2, "+y": np.pi / 2, "-x": np.pi, "+x": 0.0}
 
 def default_params(**over):
     p = {"intensity_offset": None, "slice_tol": 0.01, "air_threshold": -400.0, "bone_threshold": 300.0,
-         "thresholds": None, "stiffness": None, "body_opening_mm": 3.0, "dtheta_deg": None,
+         "thresholds": None, "stiffness": None, "body_opening_mm": 3.0, "face_reconstruct_mm": 30.0, "dtheta_deg": None,
          "face_direction": "-y", "z_range_mm": None, "spike_mm": 2.0, "spike_window": (3, 9),
+         "metal_hu": 2000.0, "metal_min_voxels": 20,
          "max_deviation_mm": 0.5, "triangles": None, "coarse": 8, "max_spring_length_mm": 40.0,
          "trace_step_mm": None, "stiffness_step_mm": None, "canny": (40, 120)}
     unknown = set(over) - set(p)
@@ -49,7 +50,10 @@ def run_pipeline(source, params):
     lap("read")
     if not np.all(np.isfinite(hu)):
         raise InputError(f"{vol.source}: volume contains NaN/Inf")
-    mask = surface.body_mask(hu, sp, p["air_threshold"], p["body_opening_mm"])
+    if p["face_direction"] not in FACE_DIRECTIONS:
+        raise InputError(f"--face-direction must be one of {sorted(FACE_DIRECTIONS)}")
+    face_theta = FACE_DIRECTIONS[p["face_direction"]]
+    mask = surface.body_mask(hu, sp, p["air_threshold"], p["body_opening_mm"], face_theta, p["face_reconstruct_mm"])
     lap("body_mask")
     if p["thresholds"] is not None:
         thresholds = np.asarray(p["thresholds"], float)
@@ -60,9 +64,6 @@ def run_pipeline(source, params):
     bone_thr = float(thresholds[-1])
     lap("tissue")
     axis_xy = surface.axis_from_mask(mask, sp)
-    if p["face_direction"] not in FACE_DIRECTIONS:
-        raise InputError(f"--face-direction must be one of {sorted(FACE_DIRECTIONS)}")
-    face_theta = FACE_DIRECTIONS[p["face_direction"]]
     theta_seam = float(np.mod(face_theta + np.pi, 2 * np.pi))
     area = mask.sum(axis=(1, 2))
     r_est = float(np.sqrt(area[area > 0].mean() / np.pi) * sp[2])
@@ -81,14 +82,25 @@ def run_pipeline(source, params):
             raise InputError(f"--z-range {zlo:g},{zhi:g} mm holds fewer than 2 slices (scan z 0..{z_all[-1]:g} mm)")
     else:
         rows = np.arange(hu.shape[0])
+    metal = surface.metal_slices(hu, p["metal_hu"], p["metal_min_voxels"])
     skin_raw, skull_r = surface.range_maps(hu, mask, sp, axis_xy, theta, p["air_threshold"], bone_thr,
                                            p["max_spring_length_mm"], canny=p["canny"], slices=rows)
     lap("range_maps")
     skin_r, spikes = surface.despike(skin_raw, p["spike_mm"], tuple(p["spike_window"]))
+    mrows = metal[rows]
+    skin_r, holes = surface.restore_holes(hu, sp, axis_xy, theta, rows, skin_raw, skin_r, p["air_threshold"],
+                                          keep_rows=~mrows)
+    spikes &= ~holes
+    corrupt = np.zeros(skin_raw.shape, bool)
+    corrupt[mrows] = surface.streak_rays(hu, sp, axis_xy, theta, rows[mrows], skin_raw[mrows], p["air_threshold"],
+                                         p["metal_hu"])
+    skin_r, streaks = surface.streak_repair(skin_r, corrupt, mrows, p["spike_mm"], tuple(p["spike_window"]))
+    spikes |= streaks
     if p["z_range_mm"] is None:
         lo, hi, nose = surface.face_z_range(skin_r, z_all[rows], theta, face_theta)
         sl = slice(lo, hi + 1)
         rows, skin_r, skin_raw, skull_r, spikes = rows[sl], skin_r[sl], skin_raw[sl], skull_r[sl], spikes[sl]
+        streaks, mrows = streaks[sl], mrows[sl]
     lap("despike")
     z = z_all[rows]
     bad = ~np.isfinite(skin_r)
@@ -126,7 +138,9 @@ def run_pipeline(source, params):
     used.update({"thresholds_used": thresholds, "stiffness_table": {n: table[n] for n in tissue.NAMES},
                  "ntheta": nt, "z_rows": [int(rows[0]), int(rows[-1])], **{k: v for k, v in gmm.items()}})
     info = {"volume": vol, "times": times, "mesh": minfo, "axis_xy": axis_xy, "R": R, "theta_seam": theta_seam,
-            "params": used, "spikes_replaced": int(spikes.sum()), "skin_raw": skin_raw, "rows": rows,
+            "params": used, "spikes_replaced": int(spikes.sum()), "holes_kept": int(holes.sum()),
+            "streak_replaced": streaks,
+            "metal_rows": mrows, "skin_raw": skin_raw, "rows": rows,
             "mask": mask, "misses": int((~hit).sum())}
     return model, info
 
@@ -168,7 +182,8 @@ def _floats(text, n, what):
 
 def params_from_args(args):
     over = {}
-    for key in ("intensity_offset", "slice_tol", "air_threshold", "bone_threshold", "body_opening_mm", "dtheta_deg",
+    for key in ("intensity_offset", "slice_tol", "air_threshold", "bone_threshold", "body_opening_mm",
+                "face_reconstruct_mm", "metal_hu", "metal_min_voxels", "dtheta_deg",
                 "face_direction", "spike_mm", "coarse", "max_spring_length_mm", "trace_step_mm", "stiffness_step_mm",
                 "triangles"):
         over[key] = getattr(args, key)
@@ -228,10 +243,16 @@ def register(subparsers):
                    help="5 increasing HU upper bounds of air,dark_fat,bright_fat,muscle,skin (default: histogram GMM)")
     p.add_argument("--stiffness", default=None, help="e.g. skin=200,muscle=100,bright_fat=20,dark_fat=10 (seed Table 1)")
     p.add_argument("--body-opening-mm", type=float, default=3.0, help="radius of the body-mask opening")
+    p.add_argument("--face-reconstruct-mm", type=float, default=30.0,
+                   help="on the face side, give back the thin tissue the opening removed within this distance "
+                        "of the opened mask (0: off)")
     p.add_argument("--dtheta-deg", type=float, default=None, help="ray angular step (default: ~0.77 voxel at the mean radius)")
     p.add_argument("--face-direction", default="-y", choices=sorted(FACE_DIRECTIONS), help="where the face looks")
     p.add_argument("--z-range", default=None, help="ZMIN,ZMAX mm of the meshed slices (default: automatic chin..forehead)")
     p.add_argument("--spike-mm", type=float, default=2.0, help="spike filter: max distance from the local median")
+    p.add_argument("--metal-hu", type=float, default=2000.0, help="metal (streak source) HU threshold")
+    p.add_argument("--metal-min-voxels", type=int, default=20,
+                   help="a slice with at least this many metal voxels gets the streak repair of its skin rays")
     p.add_argument("--spike-window", default="3,9", help="spike filter window (slices, rays)")
     p.add_argument("--max-deviation-mm", type=float, default=None, help="mesh thinning threshold (default 0.5)")
     p.add_argument("--triangles", type=int, default=None, help="mesh triangle budget instead (e.g. 2500, 7000, 39000)")

@@ -26,34 +26,60 @@ class SurfaceError(InputError):
     pass
 
 
-def body_mask(hu, spacing, air_threshold=-400.0, opening_mm=3.0, reconstruct=False):
-    """Largest connected component of the opened tissue mask, (z, y, x) bool."""
+def metal_slices(hu, metal_hu=2000.0, min_voxels=20):
+    """Slices holding metal (>= min_voxels voxels above metal_hu): bool (nz,).
+
+    Dental metal saturates the scanner (the shipped CT clips at raw 3272,
+    2248 HU) and throws streaks across the slice, in air as well as tissue.
+    """
+    return (hu > metal_hu).sum(axis=(1, 2)) >= min_voxels
+
+
+def body_mask(hu, spacing, air_threshold=-400.0, opening_mm=3.0, face_theta=None, reconstruct_mm=30.0):
+    """Body mask (z, y, x) bool: the opened core, given back its thin parts in front.
+
+    core: per-slice opening with a disk of `opening_mm`, then the largest 3-D
+    component (this cuts the head rest, sheets and hair off the head, but it
+    also erases thin tissue: nasal walls, the nostrils' rims, the columella).
+    If `face_theta` is given (the direction the face looks, radians in the
+    x-y plane), the thin parts are given back on the face side only: the
+    3-D component of the core in core | (tissue in front of the line through
+    the core's axis perpendicular to face_theta, within `reconstruct_mm` of
+    the core in its slice). A ray from the axis lies wholly on one side of
+    that line, so rays towards the face see the unopened tissue and rays
+    towards the back (head rest, cushion) only the opened core.
+    """
     sy, sx = float(spacing[1]), float(spacing[2])
     ry = max(1, int(round(opening_mm / sy)))
     rx = max(1, int(round(opening_mm / sx)))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rx + 1, 2 * ry + 1))
+    tissue = hu > air_threshold
     mask = np.empty(hu.shape, dtype=bool)
     for k in range(hu.shape[0]):
-        m = (hu[k] > air_threshold).astype(np.uint8)
-        mask[k] = cv2.morphologyEx(m, cv2.MORPH_OPEN, kernel).astype(bool)
+        mask[k] = cv2.morphologyEx(tissue[k].view(np.uint8), cv2.MORPH_OPEN, kernel).astype(bool)
     lab, n = ndi.label(mask)
     if n == 0:
         raise SurfaceError(f"no tissue above {air_threshold:g} HU: is the intensity offset right?")
     sizes = np.bincount(lab.ravel())
     sizes[0] = 0
     core = lab == np.argmax(sizes)
-    if not reconstruct:
+    del lab, mask
+    if face_theta is None or not reconstruct_mm:
         return core
-    # give back thin parts of the body next to the core (nasal walls, ears,
-    # nostrils' rims) that the opening removed: tissue within the opening
-    # radius (+1 px) of the core. Structures further out (head rest, sheets,
-    # streaks) stay out.
-    kd = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rx + 3, 2 * ry + 3))
+    ax = axis_from_mask(core, spacing)
+    ny, nx = hu.shape[1:]
+    front = ((np.arange(nx) * sx - ax[0])[None, :] * np.cos(face_theta)
+             + (np.arange(ny) * sy - ax[1])[:, None] * np.sin(face_theta)) > 0
+    grow = core.copy()
     for k in range(hu.shape[0]):
-        if core[k].any():
-            near = cv2.dilate(core[k].astype(np.uint8), kd).astype(bool)
-            core[k] = near & (hu[k] > air_threshold)
-    return core
+        if not core[k].any():
+            continue
+        near = cv2.distanceTransform((~core[k]).view(np.uint8), cv2.DIST_L2, 5) * sx <= reconstruct_mm
+        grow[k] |= tissue[k] & front & near
+    lab, _ = ndi.label(grow)
+    keep = np.unique(lab[core])
+    keep = keep[keep > 0]
+    return np.isin(lab, keep) if len(keep) > 1 else lab == keep[0]
 
 
 def axis_from_mask(mask, spacing):
@@ -126,22 +152,41 @@ def range_maps(hu, mask, spacing, axis_xy, theta, air_threshold=-400.0, bone_thr
     skin = np.full((len(slices), nt), np.nan)
     skull = np.full((len(slices), nt), np.nan)
     depth_px = max_bone_depth / sx
-    rows = np.arange(nt)
+    # bilinear weights of the ray samples, the same for every slice
+    xc, yc = np.clip(X, 0, nx - 1), np.clip(Y, 0, ny - 1)
+    x0 = np.minimum(np.floor(xc), nx - 2).astype(np.int64)
+    y0 = np.minimum(np.floor(yc), ny - 2).astype(np.int64)
+    fx, fy = (xc - x0).astype(np.float32), (yc - y0).astype(np.float32)
+    b00 = y0 * nx + x0
+    win = int(round(2.0 / step))                  # crossing within +-2 px of the edge
     for i, k in enumerate(slices):
-        hits = _edge_maps(hu[k], mask[k], window, canny).ravel()[flat] & inside
-        has = hits.any(axis=1)
+        img = hu[k]
+        flat_img = img.ravel()
+        lin = ((flat_img[b00] * (1 - fx) + flat_img[b00 + 1] * fx) * (1 - fy)
+               + (flat_img[b00 + nx] * (1 - fx) + flat_img[b00 + nx + 1] * fx) * fy)
+        # an edge counts as skin only where the (bilinear) HU crosses the air
+        # threshold near it: edges of sub-threshold haze (partial volume of
+        # sub-voxel walls, hair) are passed, as the range scanner would.
+        above = (lin > air_threshold) & inside
+        cross = above.copy()
+        cross[:, 1:] &= ~above[:, :-1]
+        near = ndi.maximum_filter1d(cross.view(np.uint8), 2 * win + 1, axis=1).astype(bool)
+        edges = _edge_maps(img, mask[k], window, canny).ravel()[flat] & inside
+        hits = edges & near
+        has = edges.any(axis=1)
         if not has.any():
             continue
+        # a ray with no such edge falls back to its first edge
+        hits = np.where(hits.any(axis=1)[:, None], hits, edges)
         j = np.argmax(hits, axis=1)
         r0 = rs[j]
-        img = hu[k]
         # sub-voxel: air-threshold crossing within +-2 px of the edge pixel
         rr = _refine(img, ax_px, cos, sin, r0 + 2.0, np.maximum(r0 - 2.0, 0.0), air_threshold, n=33)
         rr = np.where(np.isfinite(rr), rr, r0)
         rr[~has] = np.nan
         skin[i] = rr * sx
         # skull: first sample above the bone threshold inward from the skin
-        vals = img.ravel()[flat]
+        vals = flat_img[flat]
         inward = (rs[None, :] < rr[:, None]) & (rs[None, :] > rr[:, None] - depth_px)
         bone = (vals > bone_threshold) & inward & inside
         hb = bone.any(axis=1) & has
@@ -176,6 +221,116 @@ def despike(r, spike_mm=2.0, size=(3, 9), passes=6):
         if not spikes.any():
             break
     return r, replaced
+
+
+def _wrap_median(r, size):
+    pad = size[1] // 2
+    padded = np.concatenate([r[:, -pad:], r, r[:, :pad]], axis=1) if pad else r
+    return ndi.median_filter(padded, size=size, mode="nearest")[:, pad:pad + r.shape[1]]
+
+
+def streak_rays(hu, spacing, axis_xy, theta, slices, r, air_threshold, metal_hu, inner_mm=8.0, outer_mm=15.0):
+    """Rays whose skin hit is corrupted by metal streaks: bool (len(slices), ntheta).
+
+    Skin is smooth soft tissue: from the hit `inner_mm` inwards the HU stays
+    between the air threshold and `metal_hu`, and the air `outer_mm` outside
+    it stays below the air threshold. A streak (bright beams in the air,
+    dark bands and saturated spots in the tissue) breaks one of these.
+    """
+    sx = float(spacing[2])
+    t = np.arange(-outer_mm, inner_mm + 1e-9, 0.5 * sx)          # > 0: inwards
+    inner, outer = t > 0.75 * sx, t < -0.75 * sx
+    out = np.zeros(r.shape, bool)
+    cos, sin = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    for i, k in enumerate(slices):
+        ok = np.isfinite(r[i])
+        R = np.where(ok, r[i], 0.0)[:, None] - t[None, :]
+        X = axis_xy[0] / sx + cos * R / sx
+        Y = axis_xy[1] / float(spacing[1]) + sin * R / sx
+        v = ndi.map_coordinates(hu[k], [Y, X], order=1, mode="nearest")
+        out[i] = ok & (((v[:, inner] > metal_hu) | (v[:, inner] < air_threshold)).any(axis=1)
+                       | (v[:, outer] > air_threshold).any(axis=1))
+    return out
+
+
+def inpaint(r, bad, iters=400):
+    """Harmonic fill of r at `bad` from the other values (theta wraps, z by edge copies)."""
+    r = r.copy()
+    if not bad.any():
+        return r
+    r[bad] = _wrap_median(np.where(bad, np.nanmedian(r[~bad]), r), (3, 9))[bad]
+    for _ in range(iters):
+        p = np.concatenate([r[:1], r, r[-1:]], axis=0)
+        avg = 0.25 * (p[:-2] + p[2:] + np.roll(r, 1, axis=1) + np.roll(r, -1, axis=1))
+        r[bad] = avg[bad]
+    return r
+
+
+def streak_repair(r, bad, rows, spike_mm=2.0, size=(3, 9), rounds=12):
+    """Metal-streak slices: replace corrupted rays by interpolation from clean ones.
+
+    `bad`: rays found corrupted (streak_rays), `rows` (bool) the metal
+    slices. The corrupted values are filled harmonically from their clean
+    neighbours in (theta, z); values of metal rows then still further than
+    spike_mm from their (size) local median are taken as corrupted too and
+    the fill repeated (`rounds`). Streak wedges span several slices and tens
+    of rays, so a median filter alone keeps them. Returns (r, replaced).
+    """
+    rows = np.asarray(rows, bool)
+    nan = ~np.isfinite(r)
+    bad = bad & rows[:, None] & ~nan
+    if not rows.any() or nan.all():
+        return r.copy(), np.zeros(r.shape, bool)
+    work = np.where(nan, np.nanmedian(r), r)          # rows without skin (outside the body) stay NaN
+    idx = np.flatnonzero(rows)                         # work on the block of metal rows and a clean margin
+    lo, hi = max(idx[0] - size[0], 0), min(idx[-1] + size[0] + 1, len(r))
+    blk, brows, bnan = work[lo:hi], rows[lo:hi, None], nan[lo:hi]
+    bbad = bad[lo:hi].copy()
+    for _ in range(rounds):
+        out = inpaint(blk, bbad)
+        more = (np.abs(out - _wrap_median(out, size)) > spike_mm) & brows & ~bbad & ~bnan
+        if not more.any():
+            break
+        bbad |= more
+    res = work.copy()
+    res[lo:hi] = out
+    res[nan] = np.nan
+    replaced = np.zeros(r.shape, bool)
+    replaced[lo:hi] = bbad
+    return res, replaced
+
+
+def restore_holes(hu, spacing, axis_xy, theta, slices, raw, filt, air_threshold, keep_rows=None, step_px=0.25):
+    """Give back the filtered values that are real see-through holes.
+
+    A value the spike filter moved outwards (raw < filtered) is a real hole
+    (a nostril seen end-on, the mouth slit) if the ray from the filtered
+    radius in to the raw one runs through air only (bilinear HU below the air
+    threshold): then the raw value is kept. Only in rows with keep_rows True
+    (not in metal slices, where dark streaks look like air). Returns the map
+    and the bool map of restored values.
+    """
+    sx = float(spacing[2])
+    cand = np.isfinite(raw) & np.isfinite(filt) & (raw < filt - 1e-9)
+    if keep_rows is not None:
+        cand &= np.asarray(keep_rows, bool)[:, None]
+    out = filt.copy()
+    restored = np.zeros(filt.shape, bool)
+    if not cand.any():
+        return out, restored
+    ii, jj = np.nonzero(cand)
+    r0, r1 = filt[ii, jj] / sx, raw[ii, jj] / sx + 0.5        # stop half a pixel before the tissue crossing
+    m = max(2, int(np.ceil(np.max(r0 - r1) / step_px)) + 1)
+    t = np.linspace(0.0, 1.0, m)
+    rr = r0[:, None] + (np.minimum(r1, r0) - r0)[:, None] * t[None, :]
+    X = axis_xy[0] / sx + np.cos(theta[jj])[:, None] * rr
+    Y = axis_xy[1] / float(spacing[1]) + np.sin(theta[jj])[:, None] * rr
+    Z = np.broadcast_to(np.asarray(slices)[ii][:, None], X.shape).astype(float)
+    v = ndi.map_coordinates(hu, [Z.ravel(), Y.ravel(), X.ravel()], order=1, mode="nearest").reshape(X.shape)
+    air = (v < air_threshold).all(axis=1)
+    out[ii[air], jj[air]] = raw[ii[air], jj[air]]
+    restored[ii[air], jj[air]] = True
+    return out, restored
 
 
 def face_z_range(skin, z, theta, face_theta, sector_deg=25.0, up_mm=None, down_mm=None, neck_drop_mm=25.0,

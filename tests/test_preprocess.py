@@ -268,3 +268,32 @@ def test_gmm_thresholds_recover_classes():
     assert np.allclose(info["gmm_means"], means, atol=3)
     for k in range(3):
         assert means[k] < t[k + 1] < means[k + 1]
+
+
+def test_streak_repair_and_holes():
+    """Streak repair fills a corrupted block from clean neighbours; a see-through hole survives the filter."""
+    from preprocess import surface
+    nz, nt = 30, 120
+    th = np.linspace(0, 2 * np.pi, nt, endpoint=False)
+    zz = np.arange(nz)[:, None]
+    true = 80.0 + 5.0 * np.cos(th)[None, :] + 0.2 * zz
+    r = true.copy()
+    r[10:16, 30:50] += 12.0 * (np.arange(20) % 3 == 0)      # streak wedges over several slices
+    r[12, 60] -= 9.0
+    rows = np.zeros(nz, bool)
+    rows[9:17] = True
+    bad = np.zeros(r.shape, bool)
+    bad[10:16, 30:40] = True                                  # half the wedge flagged by its HU pattern
+    out, rep = surface.streak_repair(r, bad, rows, spike_mm=2.0)
+    assert np.abs(out - true).max() < 1.0
+    assert not rep[~rows].any()
+    # a hole: air in front of the raw value -> the raw value is kept
+    hu = np.full((3, 64, 64), -1000.0, np.float32)
+    yy, xx = np.mgrid[:64, :64]
+    hu[1][np.hypot(yy - 32, xx - 32) < 20] = 40.0
+    hu[1][(np.abs(yy - 32) < 2) & (xx > 40)] = -1000.0       # slit along theta = 0 down to r = 8 px
+    theta = np.array([0.0, np.pi / 2])
+    raw = np.array([[9.0, 20.0]])
+    filt = np.array([[20.0, 20.0]])
+    out, kept = surface.restore_holes(hu, np.ones(3), np.array([32.0, 32.0]), theta, [1], raw, filt, -400.0)
+    assert kept[0, 0] and out[0, 0] == 9.0 and out[0, 1] == 20.0

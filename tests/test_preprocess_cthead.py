@@ -25,12 +25,14 @@ def ct():
 def independent_skin(hu, spacing, axis_xy, theta, rows, thr=-400.0):
     """Outside-in rays, first bilinear sample above thr inside an independent body mask.
 
-    Mask: scipy (not OpenCV) 2-D opening with a radius-3 disk, then the
-    largest 3-D component; samples every 0.1 px.
+    Mask: the plain threshold mask's largest 3-D component (scipy, no
+    opening, no Canny); samples every 0.1 px. It holds the head rest (which
+    touches the head), but the face rays (within 50 deg of -y, from the axis
+    out) never reach behind the head. An opened mask is no reference for the
+    face: a radius-3 opening erases the nose's thin walls, and rays ran up to
+    80 mm into the head at the nose tip.
     """
     m = hu > thr
-    yy, xx = np.mgrid[-3:4, -3:4]
-    m = ndi.binary_opening(m, structure=(np.hypot(yy, xx) <= 3.0)[None])
     lab, _ = ndi.label(m)
     sizes = np.bincount(lab.ravel())
     sizes[0] = 0
@@ -63,8 +65,6 @@ def _face(model, info):
     return np.abs(d) < np.radians(50)
 
 
-@pytest.mark.xfail(strict=False, reason="known gap (issue 3): thin nasal walls removed by the body-mask opening "
-                   "let rays into the nasal cavity at the nose bridge; measured RMS ~3.5 mm over the face")
 def test_cthead_skin_vs_independent_estimate(ct):
     vol, model, info = ct
     face = _face(model, info)
@@ -78,9 +78,12 @@ def test_cthead_skin_vs_independent_estimate(ct):
     print(f"face RMS {rms:.3f} mm outside the metal slices, {rms_all:.3f} mm with them; "
           f"metal rows RMS {np.sqrt(np.nanmean(diff[metal] ** 2)):.3f} mm")
     assert rms < 1.0, rms
+    nose = (rows >= 44) & (rows <= 64)      # nose bridge to nostrils: thin walls, the nostrils seen end-on
+    rms_nose = np.sqrt(np.nanmean(diff[nose] ** 2))
+    print(f"nose rows RMS {rms_nose:.3f} mm")
+    assert rms_nose < 1.0, rms_nose
 
 
-@pytest.mark.xfail(strict=False, reason="known gap (issue 3): residual lip-region spikes ~13 mm after filtering")
 def test_cthead_lip_spikes_bounded(ct):
     vol, model, info = ct
     face = _face(model, info)
@@ -90,9 +93,15 @@ def test_cthead_lip_spikes_bounded(ct):
     med = ndi.median_filter(r, size=(3, 9), mode="nearest")
     resid = np.abs(r - med)[lip][:, face]
     raw = np.abs(info["skin_raw"] - ndi.median_filter(info["skin_raw"], size=(3, 9), mode="nearest"))[lip][:, face]
-    print(f"lip region: max |r - local median| raw {raw.max():.2f} mm -> filtered {resid.max():.2f} mm")
+    fixed = info["streak_replaced"][lip][:, face].mean()
+    print(f"lip region: max |r - local median| raw {raw.max():.2f} mm -> filtered {resid.max():.2f} mm; "
+          f"{100 * fixed:.1f} % of its face rays interpolated")
     assert resid.max() <= 2.5
     assert raw.max() > resid.max()
+    # the streak repair touches the metal slices only, and leaves most face rays there measured
+    assert not info["streak_replaced"][~info["metal_rows"]].any()
+    assert np.all(info["metal_rows"][(rows >= METAL[0] + 1) & (rows <= METAL[1] - 2)])
+    assert fixed < 0.4
 
 
 def test_cthead_head_rest_not_skin(ct):
