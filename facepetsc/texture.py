@@ -85,11 +85,34 @@ def free_from_rgb(image, uv, uv_min=None, uv_max=None):
     return rgb[:, 0] > rgb[:, 2]
 
 
-def bc_template(uv, triangles, free, shape):
+def relief_shading(skin, triangles):
+    """Per-vertex value in [0, 1]: how squarely the skin faces away from the
+    head's vertical axis (1 = like a cylinder, darker on the nose's flanks,
+    round the eyes and under the chin) - landmarks to paint by."""
+    skin = np.asarray(skin, dtype=float)
+    tri = np.asarray(triangles, dtype=np.int64)
+    p = skin[tri]
+    fn = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])         # area-weighted face normals
+    vn = np.zeros_like(skin)
+    for k in range(3):
+        np.add.at(vn, tri[:, k], fn)
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
+    radial = skin.copy()
+    radial[:, :2] -= skin[:, :2].mean(axis=0)
+    radial[:, 2] = 0.0
+    radial /= np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-30)
+    # the triangles' orientation (outward or inward) does not matter
+    return np.clip(np.abs(np.sum(vn * radial, axis=1)), 0.0, 1.0)
+
+
+def bc_template(uv, triangles, free, shape, skin=None, levels=32):
     """An RGB (H, W, 3) map of a vertex mask, ready to be painted over:
     triangles with a free vertex red, the rest blue, and each vertex's own
     pixel in its own colour, so free_from_rgb(bc_template(...)) gives `free`
-    back (as long as no two vertices of different kinds share a pixel)."""
+    back (as long as no two vertices of different kinds share a pixel).
+
+    skin: (nv, 3) vertex positions; when given, the red and blue are shaded by
+    relief_shading (still pure red or blue hues, so R > B keeps its meaning)."""
     import cv2
     uv = np.asarray(uv, dtype=float)
     tri = np.asarray(triangles, dtype=np.int64)
@@ -100,14 +123,29 @@ def bc_template(uv, triangles, free, shape):
     t = (uv - lo) / (hi - lo)
     xy = np.stack([t[:, 0] * w - 0.5, t[:, 1] * h - 0.5], axis=1)
     pts = np.round(xy * 16).astype(np.int32)[tri]            # (nt, 3, 2)
+    if skin is None:
+        shade_v = np.ones(len(uv))
+    else:
+        shade_v = relief_shading(skin, tri) ** 3           # more contrast near 1
+    # brightness 100..255 in `levels` steps, one fillPoly per (colour, level)
+    level_v = np.round(shade_v * (levels - 1)).astype(int)
+    level_t = np.round(shade_v[tri].mean(axis=1) * (levels - 1)).astype(int)
+
+    def value(level):
+        return int(round(100 + 155 * level / max(levels - 1, 1)))
+
     img = np.zeros((h, w, 3), np.uint8)
-    img[:] = (0, 0, 255)
+    img[..., 2] = 255 if skin is None else value(levels // 2)
     red = free[tri].any(axis=1)
-    if red.any():
-        cv2.fillPoly(img, list(pts[red]), (255, 0, 0), lineType=cv2.LINE_8, shift=4)
+    for is_red in (False, True):
+        for level in np.unique(level_t[red == is_red]):
+            sel = (red == is_red) & (level_t == level)
+            colour = (value(level), 0, 0) if is_red else (0, 0, value(level))
+            cv2.fillPoly(img, list(pts[sel]), colour, lineType=cv2.LINE_8, shift=4)
     row, col = uv_to_pixel(uv, lo, hi, img.shape)
-    img[row[~free], col[~free]] = (0, 0, 255)
-    img[row[free], col[free]] = (255, 0, 0)
+    vals = np.array([value(k) for k in range(levels)], np.uint8)[level_v]
+    img[row[~free], col[~free]] = np.stack([0 * vals, 0 * vals, vals], axis=1)[~free]
+    img[row[free], col[free]] = np.stack([vals, 0 * vals, 0 * vals], axis=1)[free]
     return img
 
 

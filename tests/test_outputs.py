@@ -242,6 +242,25 @@ def test_export_prefix_default_and_errors(result, tmp_path, capsys):
     assert sorted(os.listdir(tmp_path)) == ["sub"]
 
 
+def test_xdmf_opens_in_vtk(result):
+    """The XDMF beside the result (written by ResultWriter) is what ParaView reads."""
+    import vtk
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+    from vtkmodules.vtkCommonExecutionModel import vtkStreamingDemandDrivenPipeline as SDDP
+    path, info = result
+    reader = vtk.vtkXdmfReader()
+    reader.SetFileName(os.path.splitext(path)[0] + ".xdmf")
+    reader.UpdateInformation()
+    assert tuple(reader.GetOutputInformation(0).Get(SDDP.TIME_STEPS())) == (0.0, 1.0, 2.0)
+    reader.UpdateTimeStep(2.0)
+    grid = reader.GetOutputDataObject(0)
+    assert grid.GetNumberOfCells() == len(info["tri"])
+    disp = np.zeros_like(info["skin"])
+    disp[:, 1] = -AMP * info["bump"]
+    np.testing.assert_allclose(vtk_to_numpy(grid.GetPoints().GetData()), info["skin"] + disp, atol=1e-9)
+    np.testing.assert_allclose(vtk_to_numpy(grid.GetPointData().GetArray("displacement_mm")), disp, atol=1e-9)
+
+
 def test_inspect_result_summary(result, capsys):
     path, info = result
     assert cli.main(["inspect", path]) == 0

@@ -55,6 +55,13 @@ def test_bc_map_round_trip_through_png(tmp_path):
     hand[:, :10] = (255, 0, 0)
     hand[:, 10:] = (0, 0, 255)
     assert np.array_equal(texture.free_from_rgb(hand, uv), uv[:, 0] < 100)
+    # shaded by the relief of a surface: still red where free, blue where rigid
+    th = uv[:, 0] / 200 * 2 * np.pi
+    r = 80 + 10 * np.exp(-((uv[:, 0] - 100) ** 2 + (uv[:, 1] - 50) ** 2) / 200.0)    # a "nose"
+    skin = np.stack([r * np.cos(th), r * np.sin(th), uv[:, 1]], axis=1)
+    shaded = texture.bc_template(uv, tri, free, (240, 400), skin=skin)
+    assert len(np.unique(shaded[..., 2])) > 5
+    assert np.array_equal(texture.free_from_rgb(shaded, uv), free)
     with pytest.raises(InputError, match="RGB"):
         texture.free_from_rgb(hand[..., 0], uv)
     with pytest.raises(InputError, match="no such image"):
