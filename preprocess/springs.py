@@ -66,11 +66,12 @@ def trace_to_bone(hu, spacing, start, direction, bone_threshold, max_length, ste
     return start + out_t[:, None] * direction, hit, out_t
 
 
-def series_stiffness(hu, spacing, p0, p1, thresholds, stiffness_table, step=None, chunk=8000):
+def series_stiffness(hu, spacing, p0, p1, thresholds, stiffness_table, step=None, chunk=16000):
     """Length-weighted harmonic mean stiffness of segments p0 -> p1 through the CT.
 
     HU is sampled (trilinear) at points no further apart than `step` (default
-    a quarter of the smallest voxel) and taken as linear between samples; the
+    a quarter of the smallest voxel; segments are processed in chunks of
+    similar length, each with its own number of sub-intervals) and taken as linear between samples; the
     length each class occupies on a sub-interval is then exact for that linear
     profile (interval overlap with the class's HU range). 1/c = (1/l) ∫ dx / c:
     air is left out of the integral (nostrils, mouth, partial volume at the
@@ -79,33 +80,39 @@ def series_stiffness(hu, spacing, p0, p1, thresholds, stiffness_table, step=None
     step = step or 0.25 * float(np.min(spacing))
     thr = np.asarray(thresholds, float)
     inv = inverse_stiffness(stiffness_table)              # per class; air NaN
-    lo = np.r_[-np.inf, thr]
-    hi = np.r_[thr, np.inf]
-    counted = np.isfinite(inv)
-    inv0 = np.where(counted, inv, 0.0)
+    counted = np.isfinite(inv).astype(float)
+    inv0 = np.where(counted > 0, inv, 0.0)
     L = np.linalg.norm(p1 - p0, axis=1)
-    nseg = max(1, int(np.ceil(L.max() / step))) if len(L) else 1
+    order = np.argsort(L, kind="stable")      # chunks of similar length: each its own number of sub-intervals
     out = np.zeros(len(p0))
-    t = np.linspace(0.0, 1.0, nseg + 1)
     for a in range(0, len(p0), chunk):
-        s, e = p0[a:a + chunk], p1[a:a + chunk]
+        idx = order[a:a + chunk]
+        s, e, Lc = p0[idx], p1[idx], L[idx]
+        nseg = max(1, int(np.ceil(Lc.max() / step)))
+        t = np.linspace(0.0, 1.0, nseg + 1)
         pts = s[:, None, :] + t[None, :, None] * (e - s)[:, None, :]
         v = sample(hu, spacing, pts)
-        va, vb = v[:, :-1], v[:, 1:]
-        vmin, vmax = np.minimum(va, vb), np.maximum(va, vb)
-        dv = vmax - vmin
-        flat = dv < 1e-9
-        # fraction of each sub-interval in each class (nseg, class) per segment
-        ov = np.clip(np.minimum(vmax[..., None], hi) - np.maximum(vmin[..., None], lo), 0.0, None)
-        frac = np.where(flat[..., None], 0.0, ov / np.where(flat, 1.0, dv)[..., None])
-        cls_flat = np.searchsorted(thr, va, side="right")
-        frac[flat] = np.eye(len(lo))[cls_flat[flat]]
-        seglen = (L[a:a + chunk] / nseg)[:, None]
-        tissue_len = (frac[..., counted].sum(-1) * seglen).sum(1)
-        integral = ((frac * inv0).sum(-1) * seglen).sum(1)
+        # HU is linear on each sub-interval, so the length-weighted sum over
+        # the classes it crosses is (G(vb) - G(va)) / (vb - va) per unit
+        # length, with G(x) = integral of the class's 1/c up to HU x
+        # (piecewise linear, kinks at the thresholds); likewise T for the
+        # length of tissue (every class but air).
+        xs = np.r_[min(v.min(), thr[0]) - 1.0, thr, max(v.max(), thr[-1]) + 1.0]
+        G = np.r_[0.0, np.cumsum(inv0 * np.diff(xs))]
+        T = np.r_[0.0, np.cumsum(counted * np.diff(xs))]
+        gv, tv = np.interp(v, xs, G), np.interp(v, xs, T)
+        dv = v[:, 1:] - v[:, :-1]
+        flat = np.abs(dv) < 1e-9
+        cls = np.searchsorted(thr, v[:, :-1], side="right")
+        safe = np.where(flat, 1.0, dv)
+        g = np.where(flat, inv0[cls], (gv[:, 1:] - gv[:, :-1]) / safe)
+        tt = np.where(flat, counted[cls], (tv[:, 1:] - tv[:, :-1]) / safe)
+        seglen = Lc / nseg
+        tissue_len = tt.sum(1) * seglen
+        integral = g.sum(1) * seglen
         with np.errstate(divide="ignore", invalid="ignore"):
             c = np.where((tissue_len > 0) & (integral > 0), tissue_len / integral, 0.0)
-        out[a:a + chunk] = c
+        out[idx] = c
     return out
 
 
@@ -117,8 +124,9 @@ def build_springs(hu, spacing, skin, skull, hit, triangles, thresholds, stiffnes
     si = np.concatenate([main_i, ev[:, 0], ev[:, 1]])
     sj = np.concatenate([main_i, ev[:, 1], ev[:, 0]])
     kind = np.concatenate([np.zeros(nv, np.uint8), np.ones(2 * len(ev), np.uint8)])
-    stiff = series_stiffness(hu, spacing, skin[si], skull[sj], thresholds, stiffness_table, step=step)
-    stiff[~hit[sj]] = 0.0
+    stiff = np.zeros(len(si))
+    ok = hit[sj]                              # a spring to a missed skull point has stiffness 0
+    stiff[ok] = series_stiffness(hu, spacing, skin[si[ok]], skull[sj[ok]], thresholds, stiffness_table, step=step)
     rest = np.linalg.norm(skin[si] - skull[sj], axis=1)
     return {"skin_vertex": si.astype(np.int64), "skull_vertex": sj.astype(np.int64), "kind": kind,
             "stiffness": stiff, "rest_length": rest}
