@@ -3,17 +3,20 @@
 1. Body mask: HU > air threshold, a per-slice morphological opening (removes
    thin structures: head-rest cushion, sheets, hair, metal streaks in air),
    then the largest 3-D connected component. The head rest touches the head
-   on the shipped CT, so the opening is what cuts it off.
+   on the shipped CT, so the opening is what cuts it off. On the face side
+   the thin tissue the opening erased (nasal walls, nostrils) is given back.
 2. Per axial slice, Canny edges (OpenCV) on a soft-tissue window; an edge
-   counts only inside the (1-pixel dilated) body mask; the mask's own border
-   is a fallback edge so a gap in Canny's edges cannot let a ray through.
+   counts only inside the (1-pixel dilated) body mask and only where the
+   air threshold is crossed within 2 px; the mask's own border is a fallback
+   edge so a gap in Canny's edges cannot let a ray through.
 3. Rays at angular step dtheta from the cylinder axis; the skin is the first
    counted edge met coming from outside, refined to sub-voxel precision where
    bilinearly interpolated HU crosses the air threshold next to that edge.
    The skull is the first crossing of the bone threshold further in.
-4. Spikes (Canny gaps, metal streaks) are removed by a local median
-   (low-pass) filter of the range map: values further than `spike_mm` from
-   the local median are replaced by it.
+4. Spikes (Canny gaps, wires) are removed by a local median (low-pass)
+   filter of the range map (`despike`), real see-through holes restored
+   (`restore_holes`); in metal slices, streak-corrupted rays are replaced by
+   interpolation from clean ones (`streak_rays`, `streak_repair`).
 """
 import cv2
 import numpy as np
