@@ -62,7 +62,9 @@ def main(argv=None):
     try:
         return args.func(args) or 0
     except FacepetscError as exc:
-        print(f"facepetsc {args.command}: error: {exc}", file=sys.stderr)
+        # collective code raises the same error on every rank: say it once
+        if log.rank() == 0:
+            print(f"facepetsc {args.command}: error: {exc}", file=sys.stderr)
         return 2
 
 

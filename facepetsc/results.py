@@ -11,7 +11,7 @@ import os
 import numpy as np
 
 from .errors import InputError
-from .schema import RESULT_FORMAT, check_format, write_dataset, write_root_attrs
+from .schema import RESULT_FORMAT, check_format, open_h5, write_dataset, write_root_attrs
 
 RESULT_DATASETS = {
     "mesh/uv": ("mm", "parameter coordinates of the skin vertices"),
@@ -141,8 +141,7 @@ def write_xdmf(path, h5):
 
 def read_result(path):
     """Everything in a finished result file as a dict; steps as a list of dicts."""
-    import h5py
-    with h5py.File(path, "r") as h5:
+    with open_h5(path) as h5:
         check_format(h5, RESULT_FORMAT, path)
         out = {name: h5[name][()] for name in RESULT_DATASETS if name in h5}
         out["attrs"] = dict(h5.attrs)

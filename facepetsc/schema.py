@@ -138,10 +138,20 @@ def check_format(h5, fmt, path="file"):
         raise SchemaError(f"{path}: format_version {version}, this facepetsc reads {FORMAT_VERSION}")
 
 
+def open_h5(path):
+    """h5py.File(path, 'r'), with a clear InputError for a missing or non-HDF5 file."""
+    import h5py
+    if not os.path.exists(path):
+        raise InputError(f"{path}: no such file")
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
+
+
 def read_model(path):
     """Read a model.h5 into a dict of arrays (+ 'attrs', 'range_attrs'), validated."""
-    import h5py
-    with h5py.File(path, "r") as h5:
+    with open_h5(path) as h5:
         check_format(h5, MODEL_FORMAT, path)
         missing = [name for name in MODEL_REQUIRED if name not in h5]
         if missing:

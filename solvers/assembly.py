@@ -57,6 +57,11 @@ def collective(mpicomm, func, *args, **kwargs):
     return result
 
 
+def on_root(mpicomm, func, *args, **kwargs):
+    """Run func on rank 0 only (file output); an error there is raised on every rank."""
+    return collective(mpicomm, func if mpicomm.rank == 0 else (lambda *a, **k: None), *args, **kwargs)
+
+
 def default_options():
     """Robust direct Cholesky unless the options database says otherwise."""
     opts = PETSc.Options()
@@ -300,10 +305,14 @@ class FEMSystem:
             reasons.append(KSP_REASONS.get(reason, str(reason)))
             iterations.append(self.ksp.getIterationNumber())
             if reason < 0:
+                x.destroy()
+                b.destroy()
                 raise NumericalError(f"KSP did not converge: {KSP_REASONS.get(reason, reason)} "
                                      f"after {self.ksp.getIterationNumber()} iterations "
                                      f"(-ksp_type {self.ksp.getType()} -pc_type {self.ksp.getPC().getType()})")
             out[:, c] = x.array
+        x.destroy()
+        b.destroy()
         bad = int(self.mpicomm.allreduce(int((~np.isfinite(out)).sum())))
         if bad:
             raise NumericalError(f"the solution has {bad} NaN/Inf entries: the system is singular "

@@ -4,13 +4,14 @@ Under mpirun every rank runs the same tests in the same order. A failure on
 any rank is made a failure on every rank (so no rank goes on alone into a
 collective and hangs), and each rank gets its own temporary directory.
 """
+import gc
 import os
 
 import pytest
 
 try:
     from mpi4py import MPI
-    COMM = MPI.COMM_WORLD
+    COMM = MPI.COMM_WORLD.Dup()  # its own context: never mixed with the library's collectives
 except Exception:  # pragma: no cover - mpi4py is part of the stack
     COMM = None
 
@@ -21,6 +22,22 @@ SIZE = COMM.size if COMM is not None else 1
 def pytest_configure(config):
     if SIZE > 1 and not config.option.basetemp:
         config.option.basetemp = f"/tmp/facepetsc-pytest-{os.getuid()}-np{SIZE}-rank{RANK}"
+    if SIZE > 1:
+        # Destroying a parallel PETSc object is collective. Python's cyclic
+        # collector runs at moments that differ between ranks, so a PETSc object
+        # in a reference cycle (a test's exception traceback holds frames) would
+        # be destroyed on one rank only and hang the next collective. Collect
+        # only at test boundaries, on every rank together (below).
+        gc.disable()
+
+
+@pytest.fixture(autouse=True)
+def collect_petsc_garbage_together():
+    yield
+    if SIZE > 1:
+        gc.collect()
+        from petsc4py import PETSc
+        PETSc.garbage_cleanup(PETSc.COMM_WORLD)
 
 
 @pytest.hookimpl(hookwrapper=True)

@@ -78,6 +78,8 @@ def test_translation_has_zero_energy(element, comm):
     system.mat.mult(x, y)
     norm_k = system.mat.norm(PETSc.NormType.INFINITY)
     assert y.norm(PETSc.NormType.INFINITY) < 1e-12 * norm_k
+    x.destroy()
+    y.destroy()
     system.destroy()
 
 
@@ -162,6 +164,8 @@ def test_partial_reassembly_equals_full():
     system.assemble(0.0, beta2)
     partial.axpy(-1.0, system.mat)
     assert partial.norm(PETSc.NormType.FROBENIUS) <= 1e-12 * system.mat.norm(PETSc.NormType.FROBENIUS)
+    partial.destroy()
+    system.destroy()
 
 
 # ---------------------------------------------------------------- trouble

@@ -1,0 +1,258 @@
+"""The surgical plan (TOML): bone segments and their rigid moves, boundary
+conditions, materials, loading. Validated completely before any work.
+
+Example (run/plans/*.toml)::
+
+    [[segment]]
+    name = "mandible"
+    box_min_mm = [0, 0, 170]          # CT millimetres, x y z
+    box_max_mm = [256, 120, 230]
+    halfspaces = [{point_mm = [0, 0, 175], normal = [0, 0, 1]}]  # keep (p - point).normal >= 0
+    translation_mm = [0, -8, 0]
+    rotation_deg = 0.0
+    rotation_axis = [1, 0, 0]
+    rotation_center_mm = [128, 100, 180]
+
+    [boundary]
+    mode = "auto"          # or "map"
+    margin_mm = 20.0       # auto: free = skin whose springs reach moving bone, plus this margin
+    # map = "bc.png"       # map: red non-rigid, blue rigid (docs/outputs.md)
+
+    [material]
+    alpha = 0.01           # or [a11, a12, a22]; scalar a means [a, 0, a]
+    beta = 0.02            # or [b11, b12, b22]; scalar b means [b, 2b, b] (thin-plate form)
+    # alpha_map = {file = "alpha.png", variation = 0.1}
+
+    [loading]
+    steps = 1
+    force_scale = 1.0      # k_c
+    spring_model = "coupled"   # or "paper" (the seed's one-way forces)
+    stiffening = 1.0           # strain stiffening of the surface between steps
+    initialisation = "lsq"     # or "seed", "range"
+    element = "paper"          # or "hct"
+"""
+import math
+import os
+
+import numpy as np
+
+from facepetsc.errors import InputError
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python < 3.11
+    import tomli as tomllib
+
+SEGMENT_KEYS = {"name": str, "box_min_mm": "vec3", "box_max_mm": "vec3", "halfspaces": list,
+                "translation_mm": "vec3", "rotation_deg": float, "rotation_axis": "vec3",
+                "rotation_center_mm": "vec3"}
+BOUNDARY_KEYS = {"mode": str, "margin_mm": float, "map": str}
+MATERIAL_KEYS = {"alpha": "coef", "beta": "coef", "alpha_map": dict, "beta_map": dict}
+LOADING_KEYS = {"steps": int, "force_scale": float, "spring_model": str, "stiffening": float,
+                "initialisation": str, "element": str}
+TOP_KEYS = {"segment", "boundary", "material", "loading"}
+
+# k_c. coupled: the springs dominate alpha, beta = 0.01, 0.02 by orders of
+# magnitude, so k_c = 1 pins the skin to the bone where springs attach.
+# paper: forces ~ k_c k_i^2 c |t| against K ~ alpha: calibrated on the phantom
+# (1.5k triangles) so that the soft-tissue chin follows an 8 mm advance 1:1;
+# it scales with the mesh (area weight and integral: ~ area^2), see docs/surgery.md.
+DEFAULT_FORCE_SCALE = {"coupled": 1.0, "paper": 7e-9}
+
+
+class Segment:
+    """A bone segment: a region of CT space and a rigid transform."""
+
+    def __init__(self, name, box_min, box_max, halfspaces, translation, angle_deg, axis, center):
+        self.name = name
+        self.box_min, self.box_max = box_min, box_max
+        self.halfspaces = halfspaces
+        self.translation = translation
+        self.angle = math.radians(angle_deg)
+        self.axis = axis / np.linalg.norm(axis)
+        self.center = center
+
+    def contains(self, points):
+        p = np.asarray(points, dtype=float)
+        inside = np.ones(len(p), dtype=bool)
+        if self.box_min is not None:
+            inside &= np.all(p >= self.box_min, axis=1)
+        if self.box_max is not None:
+            inside &= np.all(p <= self.box_max, axis=1)
+        for point, normal in self.halfspaces:
+            inside &= (p - point) @ normal >= 0.0
+        return inside
+
+    def transform(self, points, fraction=1.0):
+        """Points moved by `fraction` of the rotation (about axis through center) then translation."""
+        p = np.asarray(points, dtype=float)
+        angle = fraction * self.angle
+        if angle != 0.0:
+            k = self.axis
+            kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+            rot = np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * (kx @ kx)
+            p = (p - self.center) @ rot.T + self.center
+        return p + fraction * self.translation
+
+    def moves(self):
+        return bool(np.any(self.translation != 0.0) or self.angle != 0.0)
+
+
+class Plan:
+    def __init__(self, segments, boundary, material, loading, text, folder):
+        self.segments = segments
+        self.boundary = boundary
+        self.material = material
+        self.loading = loading
+        self.text = text
+        self.folder = folder
+
+    def resolve(self, path):
+        """A path from the plan, relative to the plan's folder."""
+        return path if os.path.isabs(path) else os.path.join(self.folder, path)
+
+
+def _check_keys(table, allowed, where):
+    if not isinstance(table, dict):
+        raise InputError(f"plan: [{where}] must be a table")
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise InputError(f"plan: unknown key(s) {unknown} in [{where}]; allowed: {sorted(allowed)}")
+
+
+def _value(table, key, kind, where, default=None):
+    if key not in table:
+        return default
+    v = table[key]
+    name = f"{where}.{key}"
+    if kind == "vec3":
+        if not (isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+            raise InputError(f"plan: {name} must be a list of 3 numbers, got {v!r}")
+        arr = np.asarray(v, dtype=float)
+        if not np.all(np.isfinite(arr)):
+            raise InputError(f"plan: {name} contains NaN/Inf")
+        return arr
+    if kind == "coef":
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            arr = np.asarray([v], dtype=float)
+        elif isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            arr = np.asarray(v, dtype=float)
+        else:
+            raise InputError(f"plan: {name} must be a number or a list of 3 numbers, got {v!r}")
+        if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+            raise InputError(f"plan: {name} must be finite and non-negative, got {v!r}")
+        return arr
+    if kind is float:
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            raise InputError(f"plan: {name} must be a finite number, got {v!r}")
+        return float(v)
+    if kind is int:
+        if not isinstance(v, int) or isinstance(v, bool):
+            raise InputError(f"plan: {name} must be an integer, got {v!r}")
+        return v
+    if not isinstance(v, kind):
+        raise InputError(f"plan: {name} must be a {kind.__name__}, got {v!r}")
+    return v
+
+
+def coefficient_triple(arr, bending):
+    """Scalar a -> (a, 0, a) for alpha, (b, 2b, b) for beta; triples as given."""
+    if len(arr) == 3:
+        return arr
+    a = float(arr[0])
+    return np.array([a, 2 * a if bending else 0.0, a])
+
+
+def parse_plan(text, folder="."):
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"plan: not valid TOML: {exc}") from None
+    _check_keys(data, TOP_KEYS, "plan")
+    raw_segments = data.get("segment", [])
+    if not isinstance(raw_segments, list):
+        raise InputError("plan: segments are given as [[segment]] tables")
+    segments = []
+    for n, seg in enumerate(raw_segments):
+        where = f"segment {n + 1}"
+        _check_keys(seg, SEGMENT_KEYS, where)
+        halfspaces = []
+        for h, hs in enumerate(_value(seg, "halfspaces", list, where, [])):
+            hwhere = f"{where}.halfspaces[{h}]"
+            _check_keys(hs, {"point_mm", "normal"}, hwhere)
+            point = _value(hs, "point_mm", "vec3", hwhere)
+            normal = _value(hs, "normal", "vec3", hwhere)
+            if point is None or normal is None or np.linalg.norm(normal) == 0:
+                raise InputError(f"plan: {hwhere} needs point_mm and a non-zero normal")
+            halfspaces.append((point, normal / np.linalg.norm(normal)))
+        box_min = _value(seg, "box_min_mm", "vec3", where)
+        box_max = _value(seg, "box_max_mm", "vec3", where)
+        if box_min is None and box_max is None and not halfspaces:
+            raise InputError(f"plan: {where} has no region (box_min_mm/box_max_mm or halfspaces)")
+        axis = _value(seg, "rotation_axis", "vec3", where, np.array([1.0, 0.0, 0.0]))
+        if np.linalg.norm(axis) == 0:
+            raise InputError(f"plan: {where}.rotation_axis must not be zero")
+        angle = _value(seg, "rotation_deg", float, where, 0.0)
+        center = _value(seg, "rotation_center_mm", "vec3", where)
+        if angle != 0.0 and center is None:
+            raise InputError(f"plan: {where} rotates but has no rotation_center_mm")
+        segments.append(Segment(_value(seg, "name", str, where, f"segment{n + 1}"), box_min, box_max, halfspaces,
+                                _value(seg, "translation_mm", "vec3", where, np.zeros(3)), angle, axis,
+                                np.zeros(3) if center is None else center))
+    boundary = data.get("boundary", {})
+    _check_keys(boundary, BOUNDARY_KEYS, "boundary")
+    mode = _value(boundary, "mode", str, "boundary", "auto")
+    if mode not in ("auto", "map"):
+        raise InputError(f"plan: boundary.mode must be 'auto' or 'map', got {mode!r}")
+    margin = _value(boundary, "margin_mm", float, "boundary", 20.0)
+    if margin < 0:
+        raise InputError("plan: boundary.margin_mm must be >= 0")
+    bmap = _value(boundary, "map", str, "boundary")
+    if mode == "map" and bmap is None:
+        raise InputError("plan: boundary.mode = 'map' needs boundary.map (a PNG)")
+    material = data.get("material", {})
+    _check_keys(material, MATERIAL_KEYS, "material")
+    alpha = coefficient_triple(_value(material, "alpha", "coef", "material", np.array([0.01])), bending=False)
+    beta = coefficient_triple(_value(material, "beta", "coef", "material", np.array([0.02])), bending=True)
+    maps = {}
+    for key in ("alpha_map", "beta_map"):
+        m = _value(material, key, dict, "material")
+        if m is not None:
+            _check_keys(m, {"file", "variation"}, f"material.{key}")
+            f = _value(m, "file", str, f"material.{key}")
+            if f is None:
+                raise InputError(f"plan: material.{key} needs file")
+            maps[key] = (f, _value(m, "variation", float, f"material.{key}", 0.1))
+    loading = data.get("loading", {})
+    _check_keys(loading, LOADING_KEYS, "loading")
+    steps = _value(loading, "steps", int, "loading", 1)
+    if steps < 1:
+        raise InputError("plan: loading.steps must be >= 1")
+    model = _value(loading, "spring_model", str, "loading", "coupled")
+    if model not in ("coupled", "paper"):
+        raise InputError(f"plan: loading.spring_model must be 'coupled' or 'paper', got {model!r}")
+    init = _value(loading, "initialisation", str, "loading", "lsq")
+    if init not in ("lsq", "seed", "range"):
+        raise InputError(f"plan: loading.initialisation must be 'lsq', 'seed' or 'range', got {init!r}")
+    element = _value(loading, "element", str, "loading", "paper")
+    if element not in ("paper", "hct"):
+        raise InputError(f"plan: loading.element must be 'paper' or 'hct', got {element!r}")
+    force_scale = _value(loading, "force_scale", float, "loading", DEFAULT_FORCE_SCALE[model])
+    if force_scale < 0:
+        raise InputError("plan: loading.force_scale must be >= 0")
+    stiffening = _value(loading, "stiffening", float, "loading", 1.0)
+    if stiffening < 0:
+        raise InputError("plan: loading.stiffening must be >= 0")
+    loading = {"steps": steps, "spring_model": model, "initialisation": init, "element": element,
+               "force_scale": force_scale, "stiffening": stiffening}
+    return Plan(segments, {"mode": mode, "margin_mm": margin, "map": bmap},
+                {"alpha": alpha, "beta": beta, "maps": maps}, loading, text, folder)
+
+
+def load_plan(path):
+    try:
+        with open(path, "rb") as f:
+            text = f.read().decode("utf-8")
+    except OSError as exc:
+        raise InputError(f"plan: cannot read {path}: {exc.strerror}") from None
+    return parse_plan(text, os.path.dirname(os.path.abspath(path)))
