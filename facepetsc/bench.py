@@ -29,14 +29,14 @@ def register(subparsers):
     plate.add_argument("--peer", choices=["skfem"], help="also run scikit-fem's Argyris element (rank 0)")
     plate.add_argument("--repeat", type=int, default=3)
     plate.add_argument("--csv", default=None, help="write the rows here (default out/bench_plate.csv)")
-    plate.set_defaults(func=run_plate)
+    plate.set_defaults(func=run_plate, collective=True)
     system = sub.add_parser("system", help="assembly + factorisation + 3 solves of face-sized systems")
     system.add_argument("--triangles", type=int, nargs="+", default=[3100, 40000])
     system.add_argument("--element", default="all", choices=["paper", "hct", "all"])
     system.add_argument("--repeat", type=int, default=3)
     system.add_argument("--json", action="store_true")
     system.add_argument("--csv", default=None, help="default out/bench_system.csv")
-    system.set_defaults(func=run_system)
+    system.set_defaults(func=run_system, collective=True)
 
 
 def clamped_plate_fem(level, element, comm=None):

@@ -62,8 +62,9 @@ def main(argv=None):
     try:
         return args.func(args) or 0
     except FacepetscError as exc:
-        # collective code raises the same error on every rank: say it once
-        if log.rank() == 0:
+        # a collective command (simulate, bench) raises the same error on every
+        # rank: say it once; serial commands run alone on each rank and each speaks
+        if not getattr(args, "collective", False) or log.rank() == 0:
             print(f"facepetsc {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -192,8 +192,12 @@ class Geometry:
         coef = np.einsum("eij,ejc->eic", self.transform[sel], a)  # spanning-set coefficients
         g = self.lam_grad[sel]
         value = np.einsum("nj,ejc->enc", val, coef)
-        grad = np.einsum("njk,ekd,ejc->endc", d1, g, coef)
-        hfull = np.einsum("njkl,eka,elb,ejc->enabc", d2, g, g, coef)
+        # contract the spanning set with the coefficients first (pairwise: a
+        # single four-operand einsum is orders of magnitude slower)
+        dk = np.einsum("njk,ejc->enkc", d1, coef, optimize=True)
+        grad = np.einsum("enkc,ekd->endc", dk, g, optimize=True)
+        dkl = np.einsum("njkl,ejc->enklc", d2, coef, optimize=True)
+        hfull = np.einsum("enklc,eka,elb->enabc", dkl, g, g, optimize=True)
         hess = np.stack([hfull[:, :, 0, 0], hfull[:, :, 0, 1], hfull[:, :, 1, 1]], axis=2)
         if squeeze:
             return value[..., 0], grad[..., 0], hess[..., 0]

@@ -18,7 +18,7 @@ def register(subparsers):
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its last finished step")
     p.add_argument("--max-steps", type=int, default=None,
                    help="stop after this many steps (a batch-queue time slice); continue later with --resume")
-    p.set_defaults(func=cmd_simulate)
+    p.set_defaults(func=cmd_simulate, collective=True)
 
 
 def _say(comm, quiet, message):

@@ -253,4 +253,5 @@ def test_simulate_cli_bad_model_clear_error(tmp_path, capsys):
     code = cli.main(["simulate", str(bad), "--plan", str(plan), "--out", str(out)])
     assert code != 0  # every rank: the error is raised on all of them
     assert not out.exists() and not os.path.exists(str(out) + ".partial")
-    assert "error" in capsys.readouterr().err
+    # said once, by rank 0
+    assert ("error" in capsys.readouterr().err) == (PETSc.COMM_WORLD.rank == 0)
