@@ -168,8 +168,8 @@ def main():
             add("steps-paper", n, run(models[mid], plan_toml(scene, steps=n, model="paper"), base, f"psteps_{n}"),
                 ref_steps_p)
         # plausibility: spring model and its parameters
-        for model, kc in (("coupled", 0.01), ("coupled", 0.1), ("coupled", None),
-                          ("paper", 3.5e-9), ("paper", None), ("paper", 1.4e-8)):
+        for model, kc in (("coupled", 1e-5), ("coupled", 1e-4), ("coupled", 1e-3), ("coupled", None),
+                          ("paper", 1.65e-7), ("paper", None), ("paper", 6.6e-7)):
             res = run(models[mid], plan_toml(scene, model=model, kc=kc), base, f"plaus_{model}_{kc}")
             add(f"plausibility-{model}", "default" if kc is None else kc, res, res)
         for alpha, beta in ((0.1, 0.02), (0.01, 0.2)):

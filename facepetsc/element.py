@@ -228,6 +228,13 @@ class SeedElement(Element):
 
     def span(self, lam, piece=None):
         lam = np.atleast_2d(np.asarray(lam, dtype=float))
+        # the edge functions are 0/0 at the vertices: evaluate a point there
+        # 1e-9 (relative) toward the centroid (the value and gradient limits
+        # are continuous, so this changes them by O(1e-9))
+        at_vertex = lam.max(axis=1) > 1.0 - 1e-12
+        if at_vertex.any():
+            lam = lam.copy()
+            lam[at_vertex] += 1e-9 * (CENTROID - lam[at_vertex])
         cv, c1, c2 = self.cubic.derivatives(lam)
         rv, r1, r2 = quotient_derivatives(self.numer.derivatives(lam), self.denom.derivatives(lam))
         return (np.concatenate([cv, rv], axis=1), np.concatenate([c1, r1], axis=1),

@@ -8,7 +8,7 @@ Spring models, per spring k from skin vertex i to skull point j with relative
 stiffness c_k, area weight k_i and force scale k_c:
 
 - ``paper``: the seed's one-way forces (eq. 20-22),
-  f_i = k_c k_i sum_j c_ij (s_ij - t_j)/|s_ij - t_j| (|s_ij| - |s_ij - t_j|),
+  f_i = k_c (k_i / mean k) sum_j c_ij (s_ij - t_j)/|s_ij - t_j| (|s_ij| - |s_ij - t_j|),
   F = int f Phi dOmega, stepped incrementally: each step's bone increment t_j
   acts on the current spring vectors s_ij.
 - ``coupled``: the springs are also stiffness: an isotropic linear spring
@@ -309,6 +309,10 @@ class Scene:
         kw = meshlib.vertex_area_weights(skin, self.tris)
         weight = kc * kw[self.si] * self.sc
         if self.plan.loading["spring_model"] == "paper":
+            # eq. 20 weights by k_i and eq. 22 integrates over the area again;
+            # k_i relative to its mean keeps the seed's area weighting without
+            # making k_c scale with the mesh resolution (as area^2)
+            weight = kc * (kw / kw.mean())[self.si] * self.sc
             s = skin[self.si] - skull_prev[self.sj]
             t = skull_new[self.sj] - skull_prev[self.sj]
             snew = s - t
