@@ -38,7 +38,7 @@ CT = os.path.join(os.path.dirname(HERE), "..", "shared", "data", "cthead.npz")
 PLANS = {
     # mandible boxes: cthead (University of North Carolina) and the phantom of preprocess/phantom.py
     "cthead": {"box_min": [0.0, 0.0, 158.0], "box_max": [256.0, 110.0, 226.0],
-               "chin_z": (186.0, 204.0), "lip_z": (154.0, 164.0)},
+               "chin_z": (186.0, 204.0), "lip_z": (160.0, 170.0)},
     "phantom": {"box_min": [0.0, 0.0, 78.0], "box_max": [120.0, 59.5, 120.0],
                 "chin_z": (84.0, 100.0), "lip_z": None},
 }
@@ -169,7 +169,7 @@ def main():
                 ref_steps_p)
         # plausibility: spring model and its parameters
         for model, kc in (("coupled", 1e-5), ("coupled", 1e-4), ("coupled", 1e-3), ("coupled", None),
-                          ("paper", 1.65e-7), ("paper", None), ("paper", 6.6e-7)):
+                          ("paper", 4.1e-8), ("paper", None), ("paper", 1.64e-7)):
             res = run(models[mid], plan_toml(scene, model=model, kc=kc), base, f"plaus_{model}_{kc}")
             add(f"plausibility-{model}", "default" if kc is None else kc, res, res)
         for alpha, beta in ((0.1, 0.02), (0.01, 0.2)):

@@ -55,9 +55,9 @@ TOP_KEYS = {"segment", "boundary", "material", "loading"}
 # k_c. coupled: the springs dominate alpha, beta = 0.01, 0.02 by orders of
 # magnitude, so k_c = 1 pins the skin to the bone where springs attach.
 # paper: forces ~ k_c c |t| per unit area against K ~ alpha: calibrated on the
-# phantom (7k triangles, one step) so that the soft-tissue chin follows an 8 mm
-# advance 1:1 (docs/surgery.md has the figures on the real CT).
-DEFAULT_FORCE_SCALE = {"coupled": 1.0, "paper": 3.3e-7}
+# shipped CT (7k triangles, one step) so that the soft-tissue chin follows an
+# 8 mm advance 1:1; on the phantom the same k_c gives 0.25 (docs/surgery.md).
+DEFAULT_FORCE_SCALE = {"coupled": 1.0, "paper": 8.2e-8}
 
 
 class Segment:
