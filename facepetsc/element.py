@@ -204,7 +204,7 @@ class SeedElement(Element):
     """
 
     name = "paper"
-    default_order = 12
+    default_order = 8  # 384 points: reference integrals converged to 7e-12 (order 24 as reference)
 
     def __init__(self):
         functions = []

@@ -124,6 +124,8 @@ class FEMSystem:
         touches = (owner[dm.cell_dofs[self.active]] == self.rank).any(axis=1)
         self.cells = self.active[touches]
         self.geometry = fem.Geometry(dm, element, cells=self.cells)
+        el = self.geometry.element
+        el.reference_tensors(el.default_order if order is None else order)  # once per process, cached
         self.cell_index = self.free_index[dm.cell_dofs[self.cells]]   # (nc, 12), -1 = fixed
         self._build_pattern()
         self.ke = None

@@ -359,5 +359,6 @@ class Scene:
         recomputed_all = int(self.system.mpicomm.allreduce(recomputed))
         info = {"fraction": k / n, "assemble_s": t1 - t0, "solve_s": t2 - t1,
                 "ksp_reason": self.system.ksp_reasons, "ksp_iterations": self.system.ksp_iterations,
-                "patches_recomputed": patches, "element_matrices_computed": recomputed_all}
+                "patches_recomputed": patches, "element_matrices_computed": recomputed_all,
+                "system_setup_s": self.system.timings["setup_s"]}
         return d, skull_new, factor, info
