@@ -255,3 +255,10 @@ def test_simulate_cli_bad_model_clear_error(tmp_path, capsys):
     assert not out.exists() and not os.path.exists(str(out) + ".partial")
     # said once, by rank 0
     assert ("error" in capsys.readouterr().err) == (PETSc.COMM_WORLD.rank == 0)
+
+
+@pytest.mark.parametrize("name", sorted(os.listdir(os.path.join(os.path.dirname(__file__), "..", "run", "plans"))))
+def test_example_plans_are_valid(name):
+    from solvers.plan import load_plan
+    plan = load_plan(os.path.join(os.path.dirname(__file__), "..", "run", "plans", name))
+    assert plan.segments and all(seg.moves() for seg in plan.segments)
