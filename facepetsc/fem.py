@@ -108,12 +108,13 @@ class Geometry:
         # other midpoints and none along its edge). Invert by blocks: 3x3 inverses
         # instead of 12x12; fall back to the full inverse if the structure fails.
         b = np.stack([ds[:, 3 * k:3 * k + 3, 3 * k:3 * k + 3] for k in range(3)], axis=1)
-        off = ds.copy()
-        for k in range(3):
-            off[:, 3 * k:3 * k + 3, 3 * k:3 * k + 3] = 0.0
-        off[:, 9:, :9] = 0.0
-        off[:, [9, 10, 11], [9, 10, 11]] = 0.0
-        if np.abs(off).max() > 1e-12 * max(1.0, np.abs(ds).max()):
+        tol = 1e-12 * max(1.0, float(np.abs(ds).max()))
+        e = ds[:, 9:, 9:]
+        structured = (np.abs(ds[:, :9, 9:]).max() <= tol
+                      and np.abs(e - e * np.eye(3)).max() <= tol
+                      and all(np.abs(ds[:, 3 * k:3 * k + 3, 3 * m:3 * m + 3]).max() <= tol
+                              for k in range(3) for m in range(3) if k != m))
+        if not structured:
             return np.linalg.inv(ds) * scale[:, None, :]
         binv = np.linalg.inv(b)  # (nt, 3, 3, 3)
         x = np.zeros_like(ds)

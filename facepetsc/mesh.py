@@ -108,9 +108,8 @@ def vertex_neighbours(triangles, nv):
     b = np.concatenate([edge_vertices[:, 1], edge_vertices[:, 0]])
     order = np.lexsort((b, a))
     a, b = a[order], b[order]
-    indptr = np.zeros(nv + 1, dtype=np.int64)
-    np.add.at(indptr, a + 1, 1)
-    return np.cumsum(indptr), b
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(a, minlength=nv))])
+    return indptr, b
 
 
 def unit_square_symmetric():

@@ -108,7 +108,9 @@ class FEMSystem:
         self.parts = parts
         # owner of a free DOF: lowest partition among its active triangles
         owner = np.full(dm.ndof, self.size, dtype=np.int64)
-        np.minimum.at(owner, dm.cell_dofs[self.active].ravel(), np.repeat(parts, 12))
+        active_dofs = dm.cell_dofs[self.active]
+        for p in range(self.size - 1, -1, -1):  # lowest partition last: it wins
+            owner[np.unique(active_dofs[parts == p])] = p
         owner[fixed] = -1
         free_dofs = np.flatnonzero(~fixed)
         order_ = np.lexsort((free_dofs, owner[free_dofs]))
@@ -297,6 +299,10 @@ class FEMSystem:
             self._factored = True
         t0 = time.perf_counter()
         rhs_local = np.asarray(rhs_local, dtype=float).reshape(self.nlocal, -1)
+        out = self._direct_multi_solve(rhs_local)
+        if out is not None:
+            self.timings["solve_s"] = time.perf_counter() - t0
+            return out
         x, b = self.mat.createVecs()
         out = np.empty_like(rhs_local)
         reasons, iterations = [], []
@@ -321,6 +327,38 @@ class FEMSystem:
                                  "or badly conditioned")
         self.timings["solve_s"] = time.perf_counter() - t0
         self.ksp_reasons, self.ksp_iterations = reasons, iterations
+        return out
+
+    def _direct_multi_solve(self, rhs_local):
+        """All right-hand sides in one triangular solve of the factor (MatMatSolve)
+        when the KSP is a plain direct solve; None otherwise (then: one KSP
+        solve per column, with the KSP's own convergence test)."""
+        ncomp = rhs_local.shape[1]
+        pc = self.ksp.getPC()
+        if ncomp < 2 or self.ksp.getType() != "preonly" or pc.getType() not in ("cholesky", "lu"):
+            return None
+        b = x = None
+        try:
+            factor = pc.getFactorMatrix()
+            b = PETSc.Mat().createDense(((self.nlocal, self.nfree), (None, ncomp)), comm=self.comm)
+            b.setUp()
+            b.getDenseArray()[:] = rhs_local
+            b.assemble()
+            x = b.duplicate()
+            factor.matSolve(b, x)
+            out = np.array(x.getDenseArray(), copy=True)
+        except PETSc.Error:  # this factor has no MatMatSolve: solve column by column
+            return None
+        finally:
+            for mat in (b, x):
+                if mat is not None:
+                    mat.destroy()
+        bad = int(self.mpicomm.allreduce(int((~np.isfinite(out)).sum())))
+        if bad:
+            raise NumericalError(f"the solution has {bad} NaN/Inf entries: the system is singular "
+                                 "or badly conditioned")
+        self.ksp_reasons = ["CONVERGED_ITS"] * ncomp  # a direct solve: one application of the factor
+        self.ksp_iterations = [1] * ncomp
         return out
 
     def full_vector(self, free_local, prescribed_values=None):

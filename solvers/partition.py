@@ -19,9 +19,8 @@ def dual_graph(triangles):
     dst = np.concatenate([b, a])
     order = np.lexsort((dst, src))
     src, dst = src[order], dst[order]
-    xadj = np.zeros(nt + 1, dtype=np.int64)
-    np.add.at(xadj, src + 1, 1)
-    return np.cumsum(xadj), dst
+    xadj = np.concatenate([[0], np.cumsum(np.bincount(src, minlength=nt))])
+    return xadj, dst
 
 
 def partition_triangles(triangles, nparts):
