@@ -39,10 +39,14 @@ def run_pipeline(source, params):
     times = {}
     t0 = time.perf_counter()
 
+    from facepetsc.log import get_logger
+    log = get_logger(__name__)
+
     def lap(name):
         nonlocal t0
         t = time.perf_counter()
         times[name] = t - t0
+        log.info("%s: %.2f s", name, t - t0)
         t0 = t
 
     vol = source if hasattr(source, "data") else read_volume(source, p["intensity_offset"], p["slice_tol"])

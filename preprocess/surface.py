@@ -23,6 +23,7 @@ import numpy as np
 from scipy import ndimage as ndi
 
 from facepetsc.errors import InputError
+from facepetsc.log import progress
 
 
 class SurfaceError(InputError):
@@ -162,7 +163,7 @@ def range_maps(hu, mask, spacing, axis_xy, theta, air_threshold=-400.0, bone_thr
     fx, fy = (xc - x0).astype(np.float32), (yc - y0).astype(np.float32)
     b00 = y0 * nx + x0
     win = int(round(2.0 / step))                  # crossing within +-2 px of the edge
-    for i, k in enumerate(slices):
+    for i, k in progress(list(enumerate(slices)), desc="range maps (slices)"):
         img = hu[k]
         flat_img = img.ravel()
         lin = ((flat_img[b00] * (1 - fx) + flat_img[b00 + 1] * fx) * (1 - fy)
