@@ -180,12 +180,28 @@ def surface_distance(dofmap, a, surface, geometry=None):
 # ---------------------------------------------------------------- the scene
 
 
+MIN_MAP_PIXELS = 8
+
+
+def read_map(path, what):
+    """A painted (u, v) map as RGB; refused when too small to hold a region.
+
+    Maps scale to the mesh's (u, v) box (facepetsc.texture), so any larger
+    size and aspect ratio is valid."""
+    from facepetsc import texture
+    rgb = texture.read_rgb(path)
+    if min(rgb.shape[:2]) < MIN_MAP_PIXELS:
+        raise InputError(f"plan: {what} {path} is {rgb.shape[1]}x{rgb.shape[0]} pixels; "
+                         f"a map needs at least {MIN_MAP_PIXELS} pixels each way")
+    return rgb
+
+
 def variation_factor(path, uv, tris, variation):
     """Per-triangle factor 1 + variation * (2 g - 1), g in [0, 1] the map's grey
     value at the triangle's centroid (mid grey = 1; the texture convention of
     facepetsc.texture)."""
     from facepetsc import texture
-    rgb = texture.read_rgb(path).astype(float)
+    rgb = read_map(path, "material map").astype(float)
     grey = rgb.mean(axis=2) / 255.0
     centroids = uv[tris].mean(axis=1)
     g = texture.sample(grey, centroids, uv.min(axis=0), uv.max(axis=0))
@@ -267,7 +283,7 @@ class Scene:
         nv = len(self.uv)
         if b["mode"] == "map":
             from facepetsc import texture
-            return texture.free_from_rgb(texture.read_rgb(self.plan.resolve(b["map"])), self.uv)
+            return texture.free_from_rgb(read_map(self.plan.resolve(b["map"]), "boundary map"), self.uv)
         reach = np.zeros(nv, dtype=bool)
         reach[self.si[self.moving_skull[self.sj] & (self.sc > 0)]] = True
         if not reach.any():

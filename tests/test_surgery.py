@@ -107,6 +107,27 @@ def test_missing_map_file_is_refused(model, tmp_path):
         Scene(model, parse_plan(text))
 
 
+def test_too_small_map_is_refused(model, tmp_path):
+    from facepetsc import texture
+    bc = tmp_path / "tiny.png"
+    texture.write_rgb(str(bc), np.full((4, 4, 3), 255, np.uint8))
+    text = plan_text().replace('mode = "auto"', f'mode = "map"\nmap = "{bc}"')
+    with pytest.raises(InputError, match="tiny.png is 4x4 pixels"):
+        Scene(model, parse_plan(text))
+
+
+def test_material_map_varies_the_coefficients(model, tmp_path):
+    from facepetsc import texture
+    img = np.zeros((50, 100, 3), np.uint8)
+    img[:, 50:] = 255  # right half white (+variation), left half black (-variation)
+    path = tmp_path / "beta.png"
+    texture.write_rgb(str(path), img)
+    text = plan_text().replace("beta = 0.02", f'beta = 0.02\nbeta_map = {{file = "{path}", variation = 0.1}}')
+    scene = Scene(model, parse_plan(text))
+    factors = np.unique(np.round(scene.beta0[:, 0] / 0.02, 12))
+    np.testing.assert_allclose(factors, [0.9, 1.1])
+
+
 # ---------------------------------------------------------------- invariants
 
 
