@@ -49,7 +49,7 @@ def clamped_plate_fem(level, element, comm=None):
     bv, be = dm.boundary()
     fixed = np.concatenate([dm.vertex_dofs(bv), dm.edge_dofs(be)])
     t0 = time.perf_counter()
-    system = FEMSystem(pts, tris, fixed, element=element, comm=comm)
+    system = FEMSystem(pts, tris, fixed, element=element, comm=comm)  # its own DofMap: timed
     check_anchored(system)
     system.assemble((0.0, 0.0, 0.0), (1.0, 2.0, 1.0))
     rhs = system.rhs(f_const=np.ones(len(tris)))

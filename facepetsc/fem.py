@@ -56,6 +56,18 @@ class DofMap:
         return np.unique(self.edge_vertices[bedges]), bedges
 
 
+def inverse3(m):
+    """Inverses of a stack (..., 3, 3) by the adjugate (no LAPACK call per matrix)."""
+    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    d, e, f = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    g, h, i = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    co = np.stack([np.stack([e * i - f * h, c * h - b * i, b * f - c * e], -1),
+                   np.stack([f * g - d * i, a * i - c * g, c * d - a * f], -1),
+                   np.stack([d * h - e * g, b * g - a * h, a * e - b * d], -1)], -2)
+    det = a * co[..., 0, 0] + b * co[..., 1, 0] + c * co[..., 2, 0]
+    return co / det[..., None, None]
+
+
 class Geometry:
     """Per-triangle geometry and nodal basis transform (vectorised over triangles).
 
@@ -116,7 +128,7 @@ class Geometry:
                               for k in range(3) for m in range(3) if k != m))
         if not structured:
             return np.linalg.inv(ds) * scale[:, None, :]
-        binv = np.linalg.inv(b)  # (nt, 3, 3, 3)
+        binv = inverse3(b)  # (nt, 3, 3, 3)
         x = np.zeros_like(ds)
         for k in range(3):
             x[:, 3 * k:3 * k + 3, 3 * k:3 * k + 3] = binv[:, k]

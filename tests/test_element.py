@@ -163,3 +163,9 @@ def test_symmetric_mesh_matches_scikit_fem_family():
     area = mesh.check_planar_mesh(pts, tris)
     assert abs(area.sum() - 1.0) < 1e-14
     assert np.any(np.all(np.abs(pts - 0.5) < 1e-15, axis=1))
+
+
+def test_inverse3_matches_lapack():
+    rng = np.random.default_rng(7)
+    m = rng.standard_normal((50, 3, 3, 3))
+    np.testing.assert_allclose(fem.inverse3(m), np.linalg.inv(m), rtol=1e-9, atol=1e-9)
