@@ -65,12 +65,9 @@ def _stats(dset):
 def summarise(path):
     """The summary as a list of lines."""
     import h5py
-    if not os.path.exists(path):
-        raise InputError(f"{path}: no such file")
-    try:
-        h5 = h5py.File(path, "r")
-    except OSError as exc:
-        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
+
+    from .schema import open_h5
+    h5 = open_h5(path)
     lines = []
     with h5:
         size = os.path.getsize(path)

@@ -41,16 +41,10 @@ def load_step(path, step=None, skull=False):
     step: 1-based step number, default the last one written. Returns a dict:
     triangles, skin_before, skin_after, displacement, step, steps_done,
     free (or None), skull_before/skull_after (when skull)."""
-    import h5py
     from .results import step_name
-    from .schema import RESULT_FORMAT, check_format
+    from .schema import RESULT_FORMAT, check_format, open_h5
     path = os.fspath(path)
-    if not os.path.exists(path):
-        raise InputError(f"{path}: no such file")
-    try:
-        h5 = h5py.File(path, "r")
-    except OSError as exc:
-        raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
+    h5 = open_h5(path)
     with h5:
         check_format(h5, RESULT_FORMAT, path)
         for name in ("mesh/triangles", "initial/skin"):
