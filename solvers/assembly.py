@@ -17,6 +17,7 @@ direct Cholesky factorisation with MUMPS.
 import time
 
 import numpy as np
+import scipy.sparse as sp
 from petsc4py import PETSc
 
 from facepetsc import fem
@@ -157,13 +158,15 @@ class FEMSystem:
         # all free DOFs of an entity share an owner; fixed DOFs have owner -1
         ent_owner = np.concatenate([self._dof_owner[:3 * dm.nv].reshape(-1, 3).max(axis=1),
                                     self._dof_owner[3 * dm.nv:]])
-        a = np.repeat(cell_ent, 6, axis=1).ravel()
-        b = np.tile(cell_ent, (1, 6)).ravel()
-        keys = np.unique(a * nent + b)
-        a, b = keys // nent, keys % nent
-        local = ent_owner[b] == self.rank
-        d_ent = np.bincount(a, weights=free_count[b] * local, minlength=nent)
-        o_ent = np.bincount(a, weights=free_count[b] * ~local, minlength=nent)
+        # entity adjacency = pattern of M^T M, M the triangle -> entity incidence
+        # (a sparse product in C++, no sort of all 36 pairs per triangle)
+        nc = len(cell_ent)
+        incidence = sp.csr_matrix((np.ones(6 * nc), cell_ent.ravel(), 6 * np.arange(nc + 1)), shape=(nc, nent))
+        adjacency = (incidence.T @ incidence).tocsr()
+        adjacency.data[:] = 1.0
+        local = ent_owner == self.rank
+        d_ent = adjacency @ (free_count * local)
+        o_ent = adjacency @ (free_count * ~local)
         row_ent = np.empty(self.nlocal, dtype=np.int64)
         owned = self.free_dofs[self.rstart:self.rend]
         row_ent[:] = np.where(owned < 3 * dm.nv, owned // 3, dm.nv + owned - 3 * dm.nv)
@@ -211,6 +214,9 @@ class FEMSystem:
             self.mat = PETSc.Mat().createAIJ(size=((self.nlocal, self.nfree), (self.nlocal, self.nfree)),
                                              nnz=(self.d_nnz, self.o_nnz), comm=self.comm)
             self.mat.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+            # the energy is positive definite once anchored: MUMPS then factors
+            # without pivoting (SYM = 1)
+            self.mat.setOption(PETSc.Mat.Option.SPD, True)
         else:
             self.mat.zeroEntries()
         self.mat.setValuesIJV(self._iptr, self._cols, values, addv=PETSc.InsertMode.ADD_VALUES,
@@ -301,6 +307,7 @@ class FEMSystem:
         rhs_local = np.asarray(rhs_local, dtype=float).reshape(self.nlocal, -1)
         out = self._direct_multi_solve(rhs_local)
         if out is not None:
+            self._check_residual(rhs_local, out)
             self.timings["solve_s"] = time.perf_counter() - t0
             return out
         x, b = self.mat.createVecs()
@@ -325,9 +332,36 @@ class FEMSystem:
         if bad:
             raise NumericalError(f"the solution has {bad} NaN/Inf entries: the system is singular "
                                  "or badly conditioned")
+        if self.ksp.getType() == "preonly":
+            self._check_residual(rhs_local, out)
         self.timings["solve_s"] = time.perf_counter() - t0
         self.ksp_reasons, self.ksp_iterations = reasons, iterations
         return out
+
+    RESIDUAL_TOL = 1e-6
+
+    def _check_residual(self, rhs_local, x_local):
+        """A direct solve reports no convergence: check ||b - K x|| / ||b||.
+
+        A factorisation of a singular K (e.g. a free region whose only rigid
+        DOF is one vertex value under pure bending) can return a finite but
+        meaningless x; its residual gives it away."""
+        x, b = self.mat.createVecs()
+        try:
+            worst = 0.0
+            for c in range(rhs_local.shape[1]):
+                x.array[:] = x_local[:, c]
+                self.mat.mult(x, b)
+                b.array[:] -= rhs_local[:, c]
+                bnorm = float(np.sqrt(self.mpicomm.allreduce(float(np.dot(rhs_local[:, c], rhs_local[:, c])))))
+                if bnorm > 0:
+                    worst = max(worst, b.norm() / bnorm)
+        finally:
+            x.destroy()
+            b.destroy()
+        if not worst <= self.RESIDUAL_TOL:
+            raise NumericalError(f"the direct solve left a relative residual of {worst:.2e}: the system is "
+                                 "singular or too ill-conditioned (too few rigid DOFs for this energy?)")
 
     def _direct_multi_solve(self, rhs_local):
         """All right-hand sides in one triangular solve of the factor (MatMatSolve)

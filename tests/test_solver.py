@@ -177,6 +177,14 @@ def test_no_rigid_dof_is_reported_singular():
         solve(pts, tris, (1, 0, 1), (1, 2, 1), f_const=1.0)
 
 
+def test_singular_system_passing_the_topology_check_is_caught():
+    """Pure bending with one rigid vertex value: linear functions cost nothing,
+    K is singular, yet every region has a rigid w. The residual check reports it."""
+    pts, tris = random_mesh(seed=1, n=5)
+    with pytest.raises(NumericalError, match="singular"):
+        solve(pts, tris, (0, 0, 0), (1, 2, 1), f_const=1.0, prescribed=([0], 0.0))
+
+
 def test_degenerate_triangle_is_named():
     pts, tris = random_mesh(seed=1, n=4)
     pts = pts.copy()
@@ -208,3 +216,18 @@ def test_nan_coefficients_are_refused():
     beta[2, 1] = np.nan
     with pytest.raises(InputError, match="beta"):
         solve(pts, tris, (1, 0, 1), beta, f_const=1.0, prescribed=([0], 0.0))
+
+
+@pytest.mark.parametrize("element", ELEMENTS)
+def test_preallocation_is_exact(element):
+    """Counted on vertices and edges, the preallocation is exactly the pattern:
+    no malloc during assembly, no unused slot, on every rank."""
+    pts, tris = random_mesh(seed=8, n=9)
+    dm = fem.DofMap(pts, tris)
+    system = FEMSystem(pts, tris, boundary_dofs(dm)[::2], element=element)
+    system.assemble((0.1, 0.0, 0.1), (1.0, 2.0, 1.0))
+    info = system.mat.getInfo()
+    assert info["mallocs"] == 0
+    assert info["nz_unneeded"] == 0
+    assert info["nz_used"] > 0
+    system.destroy()
