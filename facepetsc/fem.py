@@ -56,6 +56,15 @@ class DofMap:
         return np.unique(self.edge_vertices[bedges]), bedges
 
 
+# entries of D that vanish for both elements: vertex k's rows on the other
+# vertices' columns, vertex rows on edge columns, edge rows on other edges
+ZERO_BLOCKS = np.ones((12, 12), dtype=bool)
+for _k in range(3):
+    ZERO_BLOCKS[3 * _k:3 * _k + 3, 3 * _k:3 * _k + 3] = False
+ZERO_BLOCKS[9:, :9] = False
+ZERO_BLOCKS[[9, 10, 11], [9, 10, 11]] = False
+
+
 def inverse3(m):
     """Inverses of a stack (..., 3, 3) by the adjugate (no LAPACK call per matrix)."""
     a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
@@ -97,15 +106,17 @@ class Geometry:
         nt = len(self.area)
         vval, vd1 = el.vertex_span()               # (3, 12), (3, 12, 3)
         md1 = el.midpoint_span()                   # (3, 12, 3)
-        g = self.lam_grad[:, None]                                # (nt, 1, 3, 2)
-        vgrad = np.matmul(vd1[None], g)                           # (nt, 3, 12, 2)
-        mgrad = np.matmul(md1[None], g)                           # (nt, 3, 12, 2)
+        g = self.lam_grad                                          # (nt, 3, 2)
         d = np.empty((nt, 12, 12))
-        for k in range(3):
+        for k in range(3):  # tensordot: one GEMM over all triangles
+            grad = np.tensordot(g, vd1[k], axes=([1], [1]))        # (nt, 2, 12)
             d[:, 3 * k] = vval[k]
-            d[:, 3 * k + 1] = vgrad[:, k, :, 0]
-            d[:, 3 * k + 2] = vgrad[:, k, :, 1]
-        d[:, 9:] = np.matmul(mgrad, self.normals[:, :, :, None])[..., 0]
+            d[:, 3 * k + 1] = grad[:, 0]
+            d[:, 3 * k + 2] = grad[:, 1]
+        for m in range(3):
+            grad = np.tensordot(g, md1[m], axes=([1], [1]))        # (nt, 2, 12)
+            n = self.normals[:, m]
+            d[:, 9 + m] = grad[:, 0] * n[:, 0:1] + grad[:, 1] * n[:, 1:2]
         return d
 
     def _transform(self):
@@ -120,13 +131,8 @@ class Geometry:
         # other midpoints and none along its edge). Invert by blocks: 3x3 inverses
         # instead of 12x12; fall back to the full inverse if the structure fails.
         b = np.stack([ds[:, 3 * k:3 * k + 3, 3 * k:3 * k + 3] for k in range(3)], axis=1)
-        tol = 1e-12 * max(1.0, float(np.abs(ds).max()))
-        e = ds[:, 9:, 9:]
-        structured = (np.abs(ds[:, :9, 9:]).max() <= tol
-                      and np.abs(e - e * np.eye(3)).max() <= tol
-                      and all(np.abs(ds[:, 3 * k:3 * k + 3, 3 * m:3 * m + 3]).max() <= tol
-                              for k in range(3) for m in range(3) if k != m))
-        if not structured:
+        tol = 1e-12 * max(1.0, float(np.abs(b).max()))
+        if np.abs(ds[:, ZERO_BLOCKS]).max() > tol:
             return np.linalg.inv(ds) * scale[:, None, :]
         binv = inverse3(b)  # (nt, 3, 3, 3)
         x = np.zeros_like(ds)
