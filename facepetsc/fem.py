@@ -121,27 +121,27 @@ class Geometry:
 
     def _transform(self):
         d = self.functionals()
-        # scale derivative functionals by h so D is O(1) on any triangle size
-        scale = np.ones((len(self.area), 12))
-        scale[:, [1, 2, 4, 5, 7, 8, 9, 10, 11]] = self.h[:, None]
-        ds = d * scale[:, :, None]
         # Both elements' spanning sets make D = [[B, 0], [C, E]]: B block
         # diagonal (3x3 per vertex: a vertex function's value and gradient vanish
         # at the other vertices), E diagonal (an edge function has no slope at the
-        # other midpoints and none along its edge). Invert by blocks: 3x3 inverses
-        # instead of 12x12; fall back to the full inverse if the structure fails.
-        b = np.stack([ds[:, 3 * k:3 * k + 3, 3 * k:3 * k + 3] for k in range(3)], axis=1)
-        tol = 1e-12 * max(1.0, float(np.abs(b).max()))
-        if np.abs(ds[:, ZERO_BLOCKS]).max() > tol:
-            return np.linalg.inv(ds) * scale[:, None, :]
+        # other midpoints and none along its edge). Invert by blocks: 3x3
+        # adjugates instead of 12x12 LU (each block's rows carry one scale, so
+        # no rescaling is needed); fall back to the full inverse, with the
+        # derivative rows scaled by h, if the structure fails.
+        b = np.stack([d[:, 3 * k:3 * k + 3, 3 * k:3 * k + 3] for k in range(3)], axis=1)
+        tol = 1e-12 * float(np.abs(b).max())
+        if np.abs(d[:, ZERO_BLOCKS]).max() > tol:
+            scale = np.ones((len(self.area), 12))
+            scale[:, [1, 2, 4, 5, 7, 8, 9, 10, 11]] = self.h[:, None]
+            return np.linalg.inv(d * scale[:, :, None]) * scale[:, None, :]
         binv = inverse3(b)  # (nt, 3, 3, 3)
-        x = np.zeros_like(ds)
+        x = np.zeros_like(d)
         for k in range(3):
             x[:, 3 * k:3 * k + 3, 3 * k:3 * k + 3] = binv[:, k]
-        einv = 1.0 / ds[:, [9, 10, 11], [9, 10, 11]]
-        x[:, 9:, 9:] = einv[:, :, None] * np.eye(3)
-        x[:, 9:, :9] = -einv[:, :, None] * np.matmul(ds[:, 9:, :9], x[:, :9, :9])
-        return x * scale[:, None, :]
+        einv = 1.0 / d[:, [9, 10, 11], [9, 10, 11]]
+        x[:, [9, 10, 11], [9, 10, 11]] = einv
+        x[:, 9:, :9] = -einv[:, :, None] * np.matmul(d[:, 9:, :9], x[:, :9, :9])
+        return x
 
     # ------------------------------------------------------------ matrices
 
