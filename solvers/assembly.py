@@ -110,11 +110,14 @@ class FEMSystem:
         # owner of a free DOF: lowest partition among its active triangles
         owner = np.full(dm.ndof, self.size, dtype=np.int64)
         active_dofs = dm.cell_dofs[self.active]
+        touched = np.zeros(dm.ndof, dtype=bool)
         for p in range(self.size - 1, -1, -1):  # lowest partition last: it wins
-            owner[np.unique(active_dofs[parts == p])] = p
+            touched[:] = False
+            touched[active_dofs[parts == p].ravel()] = True
+            owner[touched] = p
         owner[fixed] = -1
         free_dofs = np.flatnonzero(~fixed)
-        order_ = np.lexsort((free_dofs, owner[free_dofs]))
+        order_ = np.argsort(owner[free_dofs], kind="stable")  # by owner, then DOF (already ascending)
         self.free_dofs = free_dofs[order_]            # global DOF of free index k
         self.free_index = np.full(dm.ndof, -1, dtype=np.int64)
         self.free_index[self.free_dofs] = np.arange(self.nfree)
