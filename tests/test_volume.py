@@ -1,0 +1,329 @@
+"""The volumetric reference: the hex8 element, the distributed voxel solver
+and the model built from tissue labels and a plan."""
+import contextlib
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from petsc4py import PETSc
+
+from facepetsc import hex8
+from facepetsc.errors import InputError, NumericalError
+from solvers.volume import VoxelElasticity
+
+
+@contextlib.contextmanager
+def petsc_options(**values):
+    opts = PETSc.Options()
+    for key, value in values.items():
+        opts.setValue(key, value)
+    try:
+        yield
+    finally:
+        for key in values:
+            opts.delValue(key)
+
+
+def node_grid(shape, spacing, origin=(0.0, 0.0, 0.0)):
+    """Node coordinates (nnz, nny, nnx, 3) in (x, y, z) of an element grid."""
+    nz, ny, nx = (n + 1 for n in shape)
+    k, j, i = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
+    return np.stack([i, j, k], axis=-1) * np.asarray(spacing) + np.asarray(origin)
+
+
+def boundary_nodes(shape):
+    mask = np.ones(tuple(n + 1 for n in shape), dtype=bool)
+    mask[1:-1, 1:-1, 1:-1] = False
+    return mask
+
+
+# ---------------------------------------------------------------- element
+
+
+@pytest.mark.parametrize("full", [False, True], ids=["reduced", "full"])
+def test_element_has_exactly_the_rigid_modes_as_kernel(full):
+    k_dev, k_vol = hex8.reference_matrices((1.0, 1.5, 0.7), full)
+    mu, kappa = hex8.shear_bulk(3.0, 0.45)
+    ev = np.linalg.eigvalsh(mu * k_dev + kappa * k_vol)
+    assert np.sum(ev < 1e-10 * ev.max()) == 6
+    x = hex8.CORNERS * np.array([1.0, 1.5, 0.7])
+    rotation = np.array([[0.0, -1.0, 2.0], [1.0, 0.0, -0.5], [-2.0, 0.5, 0.0]])
+    u = (x @ rotation.T + [0.3, -1.0, 2.0]).ravel()
+    assert np.abs((mu * k_dev + kappa * k_vol) @ u).max() < 1e-12 * ev.max()
+
+
+def test_element_energy_of_a_uniform_strain():
+    h = np.array([1.0, 2.0, 3.0])
+    grad = np.random.default_rng(1).normal(size=(3, 3))
+    u = (hex8.CORNERS * h) @ grad.T
+    eps = 0.5 * (grad + grad.T)
+    dev = eps - np.trace(eps) / 3 * np.eye(3)
+    k_dev, k_vol = hex8.reference_matrices(h)
+    volume = np.prod(h)
+    assert np.isclose(u.ravel() @ k_dev @ u.ravel(), 2 * volume * np.sum(dev * dev))
+    assert np.isclose(u.ravel() @ k_vol @ u.ravel(), volume * np.trace(eps) ** 2)
+
+
+# ---------------------------------------------------------------- solver
+
+
+def patch_field(grad, shape, spacing):
+    return node_grid(shape, spacing) @ grad.T + [0.1, -0.2, 0.3]
+
+
+def solve_patch(young, spacing, exact, poisson=0.45):
+    with petsc_options(ksp_rtol=1e-14):
+        model = VoxelElasticity(young, spacing, poisson=poisson)
+        u = model.solve(boundary_nodes(young.shape), exact)
+    model.destroy()
+    return u
+
+
+def test_patch_test_any_linear_field_homogeneous():
+    shape, spacing = (5, 6, 7), (1.0, 1.5, 0.7)
+    grad = np.array([[0.01, 0.02, -0.005], [0.0, -0.01, 0.03], [0.02, 0.01, 0.015]])
+    exact = patch_field(grad, shape, spacing)
+    u = solve_patch(np.full(shape, 7.0), spacing, exact)
+    assert np.abs(u - exact).max() < 1e-10 * np.abs(exact).max()
+
+
+def test_patch_test_heterogeneous_moduli():
+    """Layers of random stiffness along z: a linear field solves the continuum
+    problem when the stress has no z traction (sigma.e_z = 0, i.e. eps_xz = eps_yz
+    = 0, eps_zz = -nu/(1-nu) (eps_xx + eps_yy)), plus any rigid rotation; the
+    discrete solution must reproduce it exactly. A linear field whose stress
+    jumps across the layers is not a solution, and is not reproduced."""
+    shape, spacing, poisson = (6, 5, 7), (1.0, 1.5, 0.7), 0.45
+    layers = np.random.default_rng(3).uniform(1.0, 200.0, size=shape[0])
+    young = np.broadcast_to(layers[:, None, None], shape).copy()
+    exx, eyy, exy = 0.01, -0.02, 0.015
+    strain = np.array([[exx, exy, 0.0], [exy, eyy, 0.0], [0.0, 0.0, -poisson / (1 - poisson) * (exx + eyy)]])
+    rotation = np.array([[0.0, -0.01, 0.02], [0.01, 0.0, -0.03], [-0.02, 0.03, 0.0]])
+    exact = patch_field(strain + rotation, shape, spacing)
+    u = solve_patch(young, spacing, exact, poisson)
+    assert np.abs(u - exact).max() < 1e-10 * np.abs(exact).max()
+    # sensitivity: a z-stretch makes the layers' stress jump: no longer reproduced
+    strain[2, 2] += 0.01
+    exact = patch_field(strain + rotation, shape, spacing)
+    assert np.abs(solve_patch(young, spacing, exact, poisson) - exact).max() > 1e-4
+
+
+MMS_AMPLITUDE = np.array([1.0, 2.0, -1.0])
+
+
+def mms_exact(p):
+    return np.prod(np.sin(np.pi * p), axis=1)[:, None] * MMS_AMPLITUDE
+
+
+def mms_force(mu, lam):
+    """-div sigma of u = c sin(pi x) sin(pi y) sin(pi z): -(mu lap u + (lam + mu) grad div u)."""
+    def force(p):
+        s, c = np.sin(np.pi * p), np.cos(np.pi * p)
+        phi = np.prod(s, axis=1)
+        hess = np.empty((len(p), 3, 3))
+        for i in range(3):
+            for j in range(3):
+                hess[:, i, j] = -phi if i == j else c[:, i] * c[:, j] * s[:, 3 - i - j]
+        hess *= np.pi ** 2
+        return -(mu * (-3 * np.pi ** 2) * phi[:, None] * MMS_AMPLITUDE + (lam + mu) * hess @ MMS_AMPLITUDE)
+    return force
+
+
+def l2_error(u, n):
+    """Relative L2 error of the trilinear field u (nodes of an n^3 unit-cube grid)."""
+    h = 1.0 / n
+    offsets, weights = hex8.load_rule((h, h, h), 3)
+    values = hex8.shape_values(2 * offsets / h - 1)
+    k, j, i = np.meshgrid(np.arange(n), np.arange(n), np.arange(n), indexing="ij")
+    ijk = np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1)
+    corners = ijk[:, None, :] + hex8.CORNERS
+    uh = np.einsum("qa,eac->eqc", values, u[corners[..., 2], corners[..., 1], corners[..., 0]])
+    exact = mms_exact((ijk[:, None, :] * h + offsets).reshape(-1, 3)).reshape(uh.shape)
+    w = weights.sum(axis=1)
+    return np.sqrt(np.einsum("q,eqc->", w, (uh - exact) ** 2) / np.einsum("q,eqc->", w, exact ** 2))
+
+
+def mms_errors(poisson, full_integration, sizes=(4, 8, 16), comm=None):
+    mu, kappa = hex8.shear_bulk(1.0, poisson)
+    errors = []
+    for n in sizes:
+        shape = (n, n, n)
+        model = VoxelElasticity(np.ones(shape), (1.0 / n,) * 3, poisson=poisson,
+                                full_integration=full_integration, comm=comm)
+        model.assemble(body_force=mms_force(mu, hex8.lame_lambda(mu, kappa)))
+        with petsc_options(ksp_rtol=1e-10):
+            u = model.solve(boundary_nodes(shape), np.zeros(shape_nodes(shape) + (3,)))
+        model.destroy()
+        errors.append(l2_error(u, n))
+    return np.array(errors)
+
+
+def shape_nodes(shape):
+    return tuple(n + 1 for n in shape)
+
+
+@pytest.mark.parametrize("poisson", [0.3, 0.49])
+def test_manufactured_solution_converges_at_second_order(poisson):
+    errors = mms_errors(poisson, False)
+    orders = np.log2(errors[:-1] / errors[1:])
+    assert np.all(orders > 1.9), (errors, orders)
+    assert errors[-1] < 5e-3, errors
+
+
+def test_full_integration_locks_where_reduced_does_not():
+    """The guard is needed: at nu = 0.49 the fully integrated element is more than
+    twice as wrong and converges below second order; at 0.499 it barely converges,
+    while the selectively reduced element keeps second order."""
+    reduced, full = mms_errors(0.49, False), mms_errors(0.49, True)
+    assert full[-1] > 2.0 * reduced[-1], (reduced, full)
+    assert np.log2(full[0] / full[1]) < 1.8, full
+    reduced, full = mms_errors(0.499, False, (4, 8)), mms_errors(0.499, True, (4, 8))
+    assert np.log2(reduced[0] / reduced[1]) > 1.9, reduced
+    assert np.log2(full[0] / full[1]) < 1.3, full
+    assert full[-1] > 2.0 * reduced[-1], (reduced, full)
+
+
+def layered_block(shape=(8, 9, 10)):
+    """Moduli of a tissue block: layers of different stiffness, a hole of air."""
+    young = np.ones(shape) * 10.0
+    young[:, :, : shape[2] // 3] = 200.0
+    young[2:5, 3:6, 4:7] = 0.0
+    return young
+
+
+def hole_nodes(young):
+    """Nodes touching no element."""
+    touched = np.zeros(shape_nodes(young.shape), dtype=bool)
+    solid = young > 0
+    for a in hex8.CORNERS:
+        touched[a[2]:a[2] + young.shape[0], a[1]:a[1] + young.shape[1], a[0]:a[0] + young.shape[2]] |= solid
+    return ~touched
+
+
+def shear_problem(comm=None, young=None):
+    young = layered_block() if young is None else young
+    spacing = (2.0, 2.0, 1.5)
+    model = VoxelElasticity(young, spacing, poisson=0.45, comm=comm)
+    prescribed = hole_nodes(young)
+    prescribed[0] = True      # bottom fixed
+    prescribed[-1] = True     # top moved
+    values = np.zeros(shape_nodes(young.shape) + (3,))
+    values[-1] = [1.0, -0.5, 0.3]
+    with petsc_options(ksp_rtol=1e-10):
+        u = model.solve(prescribed, values)
+    model.destroy()
+    return u
+
+
+def test_one_rank_and_all_ranks_agree():
+    """Under mpirun -n 2 this compares 2 ranks with 1 (COMM_SELF)."""
+    u_all = shear_problem(PETSc.COMM_WORLD)
+    u_one = shear_problem(PETSc.COMM_SELF)
+    assert np.abs(u_all).max() > 0.1
+    assert np.abs(u_all - u_one).max() <= 1e-8 * np.abs(u_one).max()
+
+
+@pytest.mark.skipif(PETSc.COMM_WORLD.size > 1, reason="starts its own mpirun; run from the 1-rank pass")
+def test_three_ranks_agree_with_one(tmp_path):
+    out = tmp_path / "u3.npy"
+    script = (
+        "import sys, numpy as np\n"
+        f"sys.path.insert(0, {os.path.dirname(__file__)!r})\n"
+        "from test_volume import shear_problem\n"
+        "from petsc4py import PETSc\n"
+        "u = shear_problem()\n"
+        f"PETSc.COMM_WORLD.rank == 0 and np.save({str(out)!r}, u)\n")
+    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+    subprocess.run(["mpirun", "--oversubscribe", "-n", "3", sys.executable, "-c", script],
+                   check=True, env=env, timeout=300, stdout=subprocess.DEVNULL)
+    u_one = shear_problem(PETSc.COMM_SELF)
+    assert np.abs(np.load(out) - u_one).max() <= 1e-8 * np.abs(u_one).max()
+
+
+def test_stiffer_layer_changes_the_answer():
+    """Sensitivity: the moduli decide the field (homogeneous against layered)."""
+    layered = shear_problem()
+    young = layered_block()
+    homogeneous = shear_problem(young=np.where(young > 0, 10.0, 0.0))
+    assert np.abs(layered - homogeneous).max() > 0.05
+
+
+def test_geometric_multigrid_gives_the_same_field():
+    with petsc_options(pc_type="mg", pc_mg_levels=2, pc_mg_galerkin="both"):
+        young = np.where(layered_block((8, 8, 8)) > 0, 10.0, 0.0)
+        u_mg = shear_problem(young=young)
+    u_gamg = shear_problem(young=young)
+    assert np.abs(u_mg - u_gamg).max() <= 1e-7 * np.abs(u_gamg).max()
+
+
+def test_slip_prescribes_only_the_normal_component():
+    """A block on a plane z = 0 that slips: pushed tangentially at its top, its
+    bottom slides (tangential motion), but keeps the prescribed normal motion."""
+    shape, spacing = (4, 5, 5), (1.0, 1.0, 1.0)
+    model = VoxelElasticity(np.ones(shape), spacing, poisson=0.3)
+    normals = np.zeros(shape_nodes(shape) + (3,))
+    normals[0] = [0.0, 0.0, 1.0]
+    model.assemble(slip_normals=normals)
+    prescribed = np.zeros(shape_nodes(shape), dtype=bool)
+    prescribed[-1] = True
+    values = np.zeros(shape_nodes(shape) + (3,))
+    values[-1] = [1.0, 0.0, 0.0]
+    slip_values = np.zeros_like(values)
+    slip_values[0] = [5.0, 5.0, -0.2]        # only the normal part (-0.2) counts
+    with petsc_options(ksp_rtol=1e-10):
+        u = model.solve(prescribed, values, slip_values=slip_values)
+    model.destroy()
+    bottom = u[0]
+    assert np.abs(bottom[..., 2] + 0.2).max() < 1e-3
+    assert bottom[..., 0].mean() > 0.3       # slides along x with the top
+    # bonded (all three components prescribed) the bottom would not move along x
+    assert np.abs(bottom[..., 1]).max() < 0.2
+
+
+def test_zero_load_and_zero_prescription_give_zero():
+    young = layered_block()
+    model = VoxelElasticity(young, (1.0, 1.0, 1.0))
+    prescribed = hole_nodes(young)
+    prescribed[0] = True
+    u = model.solve(prescribed, np.zeros(shape_nodes(young.shape) + (3,)))
+    model.destroy()
+    assert np.all(u == 0.0)
+
+
+# ---------------------------------------------------------------- trouble
+
+
+def test_unprescribed_empty_nodes_are_refused():
+    young = layered_block()
+    model = VoxelElasticity(young, (1.0, 1.0, 1.0))
+    prescribed = np.zeros(shape_nodes(young.shape), dtype=bool)
+    prescribed[0] = True
+    with pytest.raises(InputError, match="touch no tissue element"):
+        model.solve(prescribed, np.zeros(shape_nodes(young.shape) + (3,)))
+    model.destroy()
+
+
+def test_grid_without_tissue_is_refused():
+    with pytest.raises(InputError, match="no tissue"):
+        VoxelElasticity(np.zeros((3, 3, 3)), (1.0, 1.0, 1.0))
+
+
+@pytest.mark.parametrize("poisson", [0.5, -0.1])
+def test_bad_poisson_ratio_is_refused(poisson):
+    with pytest.raises(InputError, match="Poisson"):
+        VoxelElasticity(np.ones((2, 2, 2)), (1.0, 1.0, 1.0), poisson=poisson)
+
+
+def test_non_convergence_is_reported():
+    young = layered_block()
+    model = VoxelElasticity(young, (1.0, 1.0, 1.0))
+    prescribed = hole_nodes(young)
+    prescribed[0] = prescribed[-1] = True
+    values = np.zeros(shape_nodes(young.shape) + (3,))
+    values[-1] = 1.0
+    with petsc_options(pc_type="none", ksp_max_it=3):
+        with pytest.raises(NumericalError, match="DIVERGED_MAX_IT"):
+            model.solve(prescribed, values)
+    model.destroy()
