@@ -1,0 +1,229 @@
+"""CT as scanners and research tools write it (issue 11): DICOM geometry from the tags in every
+orientation and slice order, multi-frame and compressed DICOM, NIfTI and NRRD, bad inputs."""
+import os
+import shutil
+
+import numpy as np
+import pytest
+from ct_inputs import VARIANTS, phantom_affine, shuffled_names, variant
+
+from facepetsc.preprocess.dicom import DicomError, read_dicom, write_dicom
+from facepetsc.preprocess.formats import FormatError, read_itk_volume, write_itk_volume
+from facepetsc.preprocess.orientation import OrientationError, to_internal
+from facepetsc.preprocess.phantom import Phantom
+
+SPACING = (2.0, 1.0, 1.0)
+
+
+@pytest.fixture(scope="module")
+def small():
+    """A small phantom (internal frame) and its affine to LPS."""
+    return Phantom((10, 28, 24), SPACING).volume(), phantom_affine(SPACING)
+
+
+def _sitk_affine(image):
+    """Index (k, j, i) -> LPS from SimpleITK's own reading: the independent reference."""
+    direction = np.array(image.GetDirection()).reshape(3, 3)
+    spacing = np.array(image.GetSpacing())
+    a = np.eye(4)
+    for ax in range(3):
+        a[:3, ax] = direction[:, 2 - ax] * spacing[2 - ax]
+    a[:3, 3] = image.GetOrigin()
+    return a
+
+
+@pytest.mark.parametrize("name", sorted(VARIANTS))
+def test_dicom_geometry_from_tags(tmp_path, small, name):
+    """Every orientation and slice order, shuffled file names: the tags give the affine SimpleITK
+    (GDCM) reads, and reorientation gives back the phantom's voxels and affine exactly."""
+    import SimpleITK as sitk
+    vol, a0 = small
+    v, a = variant(vol, a0, *VARIANTS[name])
+    folder = tmp_path / "series"
+    write_dicom(folder, v, a, names=shuffled_names(v.shape[0]))
+    got = read_dicom(folder)
+    if not np.allclose(got.affine[:3, 0], a[:3, 0]):
+        # the reader orders slices along row x column, whatever order they were written in
+        v, a = variant(v, a, (0, 1, 2), (0,))
+    assert np.array_equal(got.data, v.astype(np.float32))
+    assert np.allclose(got.affine, a, atol=1e-9)
+    reader = sitk.ImageSeriesReader()
+    reader.SetFileNames(reader.GetGDCMSeriesFileNames(str(folder)))
+    image = reader.Execute()
+    assert np.allclose(_sitk_affine(image), got.affine, atol=1e-6)
+    assert np.array_equal(sitk.GetArrayFromImage(image), v)
+    data, geo, _ = to_internal(got.data, got.affine)
+    assert np.array_equal(data, vol.astype(np.float32))
+    assert np.allclose(geo.ct_affine, a0, atol=1e-9)
+    assert np.allclose(geo.spacing, SPACING)
+    assert np.allclose(geo.anterior, [0, -1, 0]) and np.allclose(geo.superior, [0, 0, 1])
+    # internal mm -> LPS is a rotation (no mirror) plus the origin
+    assert np.isclose(np.linalg.det(geo.mm_to_frame[:3, :3]), 1.0)
+    assert np.allclose(geo.to_frame([0.0, 0.0, 0.0]), a0[:3, 3])
+
+
+def test_orientation_moves_the_affine(small):
+    """Sensitivity: a different flip gives a different affine and the same internal voxels."""
+    vol, a0 = small
+    v1, a1 = variant(vol, a0, (0, 1, 2), (0,))
+    v2, a2 = variant(vol, a0, (0, 1, 2), (1,))
+    assert not np.allclose(a1, a2)
+    d1, g1, _ = to_internal(v1, a1)
+    d2, g2, _ = to_internal(v2, a2)
+    assert np.array_equal(d1, d2) and np.allclose(g1.ct_affine, g2.ct_affine)
+    # the same array under a wrong affine lands elsewhere
+    d3, g3, _ = to_internal(v1, a2)
+    assert not np.array_equal(d3, vol)
+
+
+def test_multiframe_and_compressed_read_the_same(tmp_path, small):
+    from pydicom.uid import JPEGLSLossless, RLELossless
+    vol, a0 = small
+    v, a = variant(vol, a0, *VARIANTS["coronal"])
+    ref = None
+    for label, kw in (("series", {}), ("enhanced", {"multiframe": True}),
+                      ("jpegls", {"transfer_syntax": JPEGLSLossless}), ("rle", {"transfer_syntax": RLELossless}),
+                      ("enhanced-jpegls", {"multiframe": True, "transfer_syntax": JPEGLSLossless})):
+        got = read_dicom(write_dicom(tmp_path / label, v, a, **kw))
+        if ref is None:
+            ref = got
+        assert np.array_equal(got.data, ref.data), label
+        assert np.allclose(got.affine, ref.affine, atol=1e-9), label
+    assert "multi-frame" in got.note
+
+
+@pytest.mark.parametrize("ext", [".nii", ".nii.gz", ".nrrd"])
+@pytest.mark.parametrize("name", ["RAS canonical (NIfTI)", "LPS canonical (ITK)", "coronal", "internal"])
+def test_nifti_nrrd_geometry(tmp_path, small, ext, name):
+    vol, a0 = small
+    v, a = variant(vol, a0, *VARIANTS[name])
+    path = tmp_path / f"ct{ext}"
+    write_itk_volume(path, v, a)
+    data, aff = read_itk_volume(path)
+    assert np.array_equal(data, v)
+    assert np.allclose(aff, a, atol=1e-9)
+    internal, geo, _ = to_internal(data, aff)
+    assert np.array_equal(internal, vol) and np.allclose(geo.ct_affine, a0, atol=1e-9)
+
+
+def test_nifti_affine_is_ras_on_disk(tmp_path, small):
+    """Independent of SimpleITK's conversion: the NIfTI header's sform is the LPS affine with x, y negated."""
+    vol, a0 = small
+    path = tmp_path / "ct.nii"
+    write_itk_volume(path, vol, a0)
+    raw = path.read_bytes()
+    srow = np.frombuffer(raw[280:328], "<f4").reshape(3, 4).astype(float)   # srow_x, srow_y, srow_z
+    # NIfTI indexes (i, j, k) = array (x, y, z): columns reversed against our (k, j, i)
+    want = np.diag([-1.0, -1.0, 1.0]) @ a0[:3]
+    assert np.allclose(srow[:, :3], want[:, [2, 1, 0]]) and np.allclose(srow[:, 3], want[:, 3])
+
+
+def _series(tmp_path, vol, a, name="s", **kw):
+    return write_dicom(tmp_path / name, vol, a, **kw)
+
+
+def _edit(folder, index, **tags):
+    import pydicom
+    path = os.path.join(folder, sorted(os.listdir(folder))[index])
+    ds = pydicom.dcmread(path)
+    for key, value in tags.items():
+        if value is None:
+            delattr(ds, key)
+        else:
+            setattr(ds, key, value)
+    ds.save_as(path)
+
+
+def _damage(folder, index, how):
+    path = os.path.join(folder, sorted(os.listdir(folder))[index])
+    raw = bytearray(open(path, "rb").read())
+    if how == "truncate":
+        raw = raw[: len(raw) - 300]
+    elif how == "garble":
+        raw[300:340] = b"\xff" * 40
+    with open(path, "wb") as f:
+        f.write(bytes(raw))
+
+
+def _tilted(a, deg):
+    t = a.copy()
+    t[:3, 0] = t[:3, 0] + np.array([0.0, np.tan(np.radians(deg)) * np.linalg.norm(a[:3, 0]), 0.0])
+    return t
+
+
+def _rotated(a, deg):
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    r = np.eye(4)
+    r[:2, :2] = [[c, -s], [s, c]]
+    return r @ a
+
+
+BAD_SERIES = {
+    "gantry tilt": (lambda tp, v, a: _series(tp, v, _tilted(a, 15.0)), "gantry tilt of 15.0 deg"),
+    "tilt tag": (lambda tp, v, a: _edit(_series(tp, v, a), 0, GantryDetectorTilt=15.0) or tp / "s",
+                 "GantryDetectorTilt"),
+    "oblique": (lambda tp, v, a: _series(tp, v, _rotated(a, 10.0)), "oblique orientation"),
+    "mixed orientation": (lambda tp, v, a: _edit(_series(tp, v, a), 3, ImageOrientationPatient=[1, 0, 0, 0, 0, -1])
+                          or tp / "s", "mixed ImageOrientationPatient"),
+    "MR": (lambda tp, v, a: _series(tp, v, a, modality="MR"), "modality MR, not CT"),
+    "truncated slice": (lambda tp, v, a: _damage(_series(tp, v, a), 4, "truncate") or tp / "s", "truncated"),
+    "no ImagePositionPatient": (lambda tp, v, a: _edit(_series(tp, v, a), 2, ImagePositionPatient=None) or tp / "s",
+                                "no ImagePositionPatient"),
+    "garbled header": (lambda tp, v, a: _damage(_series(tp, v, a), 5, "garble") or tp / "s", "slice0005.dcm"),
+    "no PixelSpacing": (lambda tp, v, a: _edit(_series(tp, v, a), 1, PixelSpacing=None) or tp / "s",
+                        "no PixelSpacing"),
+}
+
+
+def _read_internal(path):
+    got = read_dicom(path)
+    return to_internal(got.data, got.affine)
+
+
+@pytest.mark.parametrize("case", sorted(BAD_SERIES))
+def test_bad_dicom_refused_in_one_line(tmp_path, small, case):
+    vol, a0 = small
+    make, needle = BAD_SERIES[case]
+    folder = make(tmp_path, vol, a0)
+    with pytest.raises((DicomError, OrientationError)) as err:
+        _read_internal(folder)
+    msg = str(err.value)
+    assert needle in msg and "\n" not in msg, msg
+
+
+def test_missing_codec_named(tmp_path, small, monkeypatch):
+    from pydicom.pixels.decoders.base import get_decoder
+    from pydicom.uid import JPEGLSLossless
+    vol, a0 = small
+    folder = _series(tmp_path, vol, a0, transfer_syntax=JPEGLSLossless)
+    decoder = get_decoder(JPEGLSLossless)
+    monkeypatch.setattr(decoder, "_available", {})
+    monkeypatch.setattr(decoder, "_unavailable", {"pyjpegls": ("pyjpegls",)})
+    with pytest.raises(DicomError, match="JPEG-LS Lossless.*no decoder installed.*pyjpegls"):
+        read_dicom(folder)
+
+
+def test_series_choice_and_modality_override(tmp_path, small):
+    import pydicom
+    vol, a0 = small
+    s = _series(tmp_path, vol, a0)
+    o = _series(tmp_path, vol[:, :20, :20], a0, name="o")
+    shutil.copy(os.path.join(o, "slice0000.dcm"), os.path.join(s, "other.dcm"))
+    with pytest.raises(DicomError, match="several DICOM series.*--series"):
+        read_dicom(s)
+    uid = pydicom.dcmread(os.path.join(s, "slice0001.dcm")).SeriesInstanceUID
+    assert np.array_equal(read_dicom(s, series=uid).data, vol.astype(np.float32)[::1])
+    mr = _series(tmp_path, vol, a0, name="mr", modality="MR")
+    assert read_dicom(mr, modalities=("CT", "MR")).data.shape == vol.shape
+
+
+def test_bad_itk_files(tmp_path):
+    bad = tmp_path / "ct.nii"
+    bad.write_bytes(b"not a nifti" * 40)
+    with pytest.raises(FormatError, match="cannot read as NIfTI/NRRD"):
+        read_itk_volume(bad)
+    import SimpleITK as sitk
+    flat = tmp_path / "flat.nrrd"
+    sitk.WriteImage(sitk.Image(8, 8, sitk.sitkInt16), str(flat))
+    with pytest.raises(FormatError, match="3-D scalar"):
+        read_itk_volume(flat)
