@@ -1,16 +1,41 @@
-"""facepetsc: facial surgery simulation with C1 triangles on PETSc."""
+"""facepetsc: facial surgery simulation with C1 triangles on PETSc.
+
+The repository's top-level rooms install under the one `facepetsc` namespace
+(nothing generic lands at site-packages' top level): see README.md, Layout.
+"""
 from setuptools import setup
+
+VERSION = "0.2.0"
 
 setup(
     name="facepetsc",
-    version="0.1.0",
+    version=VERSION,
     description="Predict the face after maxillofacial surgery: C1 triangular FEM of the skin "
                 "tied to the skull by CT-derived springs, assembled and solved with PETSc/MPI.",
-    packages=["facepetsc", "solvers", "preprocess"],
-    package_data={"solvers": ["*.opts"]},
+    packages=["facepetsc", "facepetsc.preprocess", "facepetsc.solvers", "facepetsc.outputs",
+              "facepetsc.bench", "facepetsc.cli"],
+    package_dir={"facepetsc": "facepetsc", "facepetsc.preprocess": "preprocess",
+                 "facepetsc.solvers": "solvers", "facepetsc.outputs": "outputs",
+                 "facepetsc.bench": "bench", "facepetsc.cli": "cli"},
+    package_data={"facepetsc.solvers": ["*.opts"]},
     python_requires=">=3.9",
-    # numpy, mpi4py, h5py and petsc4py come from Debian (see run/setup);
-    # the rest is in run/requirements.txt.
-    install_requires=[],
+    # What pip can install. numpy, scipy, mpi4py, h5py (MPI build) and petsc4py come from the
+    # system (Debian 12: python3-petsc4py 3.18, python3-mpi4py 3.1.4, python3-h5py-mpi 3.7,
+    # python3-numpy 1.24, python3-scipy 1.10; see README.md, Install): a pip build of them
+    # would not match the system's MPI and PETSc. Tested ranges in run/requirements.txt.
+    install_requires=[
+        "pymetis",
+        "opencv-python-headless<4.11",
+        "pydicom>=2.3",
+        "pyvista>=0.43",
+        "vtk>=9.2",
+        "matplotlib>=3.6",
+        "tomli>=1.1; python_version < '3.11'",
+    ],
+    extras_require={
+        # the PETSc stack from PyPI, for machines without a system PETSc (not what we test)
+        "petsc": ["petsc4py", "mpi4py", "h5py", "numpy", "scipy"],
+        "test": ["pytest", "scikit-fem==12.*", "ruff"],
+    },
     entry_points={"console_scripts": ["facepetsc = facepetsc.cli:main"]},
 )

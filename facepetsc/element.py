@@ -168,7 +168,7 @@ class Element:
         val, d1, _ = self.span(MIDPOINTS, piece=np.arange(3))
         return d1
 
-    @functools.lru_cache(maxsize=None)
+    @functools.lru_cache(maxsize=None)  # noqa: B019 - elements are module-level singletons
     def reference_tensors(self, order):
         """Shape-independent integrals over the reference triangle (weights sum to 1).
 

@@ -1,59 +1,77 @@
-"""result.h5: written step by step by `facepetsc simulate`, read by render/export/inspect.
+"""result.h5: written step by step by `facepetsc simulate`, read through ResultFile.
 
 Layout in docs/schema.md. While a run is going the file is `<out>.partial`;
 each finished step is flushed before the next starts, so `--resume` can go on
 from the last one; the file is renamed to its final name only when the last
 step is written. An XDMF file beside it lets ParaView open the steps.
+
+Conventions shared by every model (surface and volume): root attribute
+`model` ("surface" or "volume"), `/free/vertex` always, per step
+`displacement` (nv, 3) always; the C1 DOF vector `dofs` only for the surface
+model. A step's skin positions are initial skin + displacement (not stored).
 """
+from __future__ import annotations
+
 import json
 import os
+from typing import Any, Mapping
 
+import h5py
 import numpy as np
 
 from .errors import InputError
-from .schema import RESULT_FORMAT, check_format, open_h5, write_dataset, write_root_attrs
+from .schema import RESULT_FORMAT, atomic_write_text, check_format, open_h5, write_dataset, write_root_attrs
+
+MODEL_KINDS = ("surface", "volume")
 
 RESULT_DATASETS = {
-    "mesh/uv": ("mm", "parameter coordinates of the skin vertices"),
-    "mesh/triangles": ("1", "vertex indices, counter-clockwise in (u, v)"),
+    "mesh/uv": ("mm", "parameter coordinates of the skin vertices (surface model)"),
+    "mesh/triangles": ("1", "skin triangles: vertex indices, counter-clockwise in (u, v)"),
     "initial/skin": ("mm", "skin vertex positions before surgery"),
     "initial/skull": ("mm", "skull attachment points before surgery"),
-    "initial/dofs": ("mm", "initial DOF vector a_init, columns x, y, z"),
+    "initial/dofs": ("mm", "initial DOF vector a_init, columns x, y, z (surface model)"),
     "free/vertex": ("1", "1 where the vertex has free DOFs (non-rigid)"),
 }
 STEP_DATASETS = {
-    "skin": ("mm", "skin vertex positions after this step"),
-    "displacement": ("mm", "skin minus initial skin"),
+    "displacement": ("mm", "skin vertex displacement from the initial skin"),
     "skull": ("mm", "moved skull attachment points"),
-    "dofs": ("mm", "DOF vector after this step, columns x, y, z"),
+    "dofs": ("mm", "C1 DOF vector after this step, columns x, y, z (surface model)"),
 }
 
 
-def partial_path(path):
+def partial_path(path: str | os.PathLike) -> str:
     return os.fspath(path) + ".partial"
 
 
-def step_name(k):
+def step_name(k: int) -> str:
     return f"steps/{k:04d}"
+
+
+def _attr_value(value: Any) -> Any:
+    return json.dumps(value) if isinstance(value, (dict, list, tuple)) else value
 
 
 class ResultWriter:
     """Rank-0 writer of a result file; use create() or resume()."""
 
-    def __init__(self, path, h5):
+    def __init__(self, path: str | os.PathLike, h5: h5py.File):
         self.path = os.fspath(path)
         self.h5 = h5
 
     @classmethod
-    def create(cls, path, initial, root_attrs, parameters):
+    def create(cls, path: str | os.PathLike, initial: Mapping[str, np.ndarray], root_attrs: Mapping[str, Any],
+               parameters: Mapping[str, Any], model: str = "surface") -> ResultWriter:
         """New `<path>.partial` with the mesh and the initial state.
 
-        initial: dict with the RESULT_DATASETS names."""
-        import h5py
+        initial: dict with the RESULT_DATASETS names (free/vertex required)."""
+        if model not in MODEL_KINDS:
+            raise InputError(f"result model kind {model!r}: one of {MODEL_KINDS}")
+        if "free/vertex" not in initial:
+            raise InputError("a result file needs free/vertex")
         tmp = partial_path(path)
         os.makedirs(os.path.dirname(os.path.abspath(tmp)), exist_ok=True)
         h5 = h5py.File(tmp, "w")
-        write_root_attrs(h5, RESULT_FORMAT, parameters, steps_done=0, **root_attrs)
+        write_root_attrs(h5, RESULT_FORMAT, parameters, steps_done=0, model=model, **root_attrs)
         for name, data in initial.items():
             write_dataset(h5, name, data, table=RESULT_DATASETS)
         h5.create_group("steps")
@@ -61,9 +79,8 @@ class ResultWriter:
         return cls(path, h5)
 
     @classmethod
-    def resume(cls, path):
+    def resume(cls, path: str | os.PathLike) -> tuple[ResultWriter, int]:
         """Re-open `<path>.partial`; returns (writer, steps_done)."""
-        import h5py
         tmp = partial_path(path)
         if not os.path.exists(tmp):
             raise InputError(f"--resume: no unfinished run at {tmp}")
@@ -76,80 +93,158 @@ class ResultWriter:
                 del h5["steps"][key]
         return cls(path, h5), done
 
-    def last_step(self):
-        """(dofs, skull) of the last finished step, or of the initial state."""
+    def last_step(self) -> tuple[np.ndarray, np.ndarray]:
+        """(dofs, skull) of the last finished step, or of the initial state (surface model)."""
         done = int(self.h5.attrs["steps_done"])
         if done == 0:
             return self.h5["initial/dofs"][()], self.h5["initial/skull"][()]
         g = self.h5[step_name(done)]
         return g["dofs"][()], g["skull"][()]
 
-    def write_step(self, k, data, attrs):
-        """Write step k (1-based) and mark it finished (flushed to disk)."""
+    def write_step(self, k: int, data: Mapping[str, np.ndarray], attrs: Mapping[str, Any]) -> None:
+        """Write step k (1-based) and mark it finished (flushed to disk).
+
+        data: `displacement` (required) and optionally `skull`, `dofs`."""
+        if "displacement" not in data:
+            raise InputError("a result step needs its displacement")
         g = self.h5.create_group(step_name(k))
         for name, values in data.items():
-            units, desc = STEP_DATASETS[name]
-            write_dataset(g, name, values, units=units, description=desc)
+            write_dataset(g, name, values, table=STEP_DATASETS)
         for key, value in attrs.items():
-            g.attrs[key] = json.dumps(value) if isinstance(value, (dict, list, tuple)) else value
+            g.attrs[key] = _attr_value(value)
         self.h5.attrs["steps_done"] = k
         self.h5.flush()
         write_xdmf(self.path, self.h5)
 
-    def set_attrs(self, **attrs):
+    def set_attrs(self, **attrs: Any) -> None:
         for key, value in attrs.items():
-            self.h5.attrs[key] = json.dumps(value) if isinstance(value, (dict, list, tuple)) else value
+            self.h5.attrs[key] = _attr_value(value)
 
-    def finish(self):
+    def finish(self) -> None:
         """Close and rename to the final name (the XDMF already points there)."""
         self.h5.close()
         os.replace(partial_path(self.path), self.path)
 
-    def close(self):
+    def close(self) -> None:
         self.h5.close()
 
 
-def write_xdmf(path, h5):
-    """XDMF 3 temporal collection of the steps (step 0 = initial) beside `path`."""
+def write_xdmf(path: str | os.PathLike, h5: h5py.File) -> None:
+    """XDMF 3 temporal collection of the steps (step 0 = initial) beside `path`.
+
+    A step's geometry is the XDMF function initial skin + displacement."""
     nt = h5["mesh/triangles"].shape[0]
     nv = h5["initial/skin"].shape[0]
     fname = os.path.basename(os.fspath(path))
     done = int(h5.attrs["steps_done"])
+
+    def item(name):
+        return (f'<DataItem Dimensions="{nv} 3" NumberType="Float" Precision="8" Format="HDF">'
+                f'{fname}:/{name}</DataItem>')
+
     grids = []
     for k in range(done + 1):
-        geom = "initial/skin" if k == 0 else f"{step_name(k)}/skin"
-        disp = None if k == 0 else f"{step_name(k)}/displacement"
-        attr = "" if disp is None else (
-            f'<Attribute Name="displacement_mm" AttributeType="Vector" Center="Node">'
-            f'<DataItem Dimensions="{nv} 3" NumberType="Float" Precision="8" Format="HDF">{fname}:/{disp}</DataItem>'
-            f'</Attribute>')
+        if k == 0:
+            geom, attr = item("initial/skin"), ""
+        else:
+            disp = f"{step_name(k)}/displacement"
+            geom = (f'<DataItem ItemType="Function" Function="$0 + $1" Dimensions="{nv} 3">'
+                    f'{item("initial/skin")}{item(disp)}</DataItem>')
+            attr = (f'<Attribute Name="displacement_mm" AttributeType="Vector" Center="Node">'
+                    f'{item(disp)}</Attribute>')
         grids.append(
             f'<Grid Name="step{k}" GridType="Uniform"><Time Value="{k}"/>'
             f'<Topology TopologyType="Triangle" NumberOfElements="{nt}">'
-            f'<DataItem Dimensions="{nt} 3" NumberType="Int" Precision="8" Format="HDF">{fname}:/mesh/triangles</DataItem>'
-            f'</Topology><Geometry GeometryType="XYZ">'
-            f'<DataItem Dimensions="{nv} 3" NumberType="Float" Precision="8" Format="HDF">{fname}:/{geom}</DataItem>'
-            f'</Geometry>{attr}</Grid>')
+            f'<DataItem Dimensions="{nt} 3" NumberType="Int" Precision="8" Format="HDF">'
+            f'{fname}:/mesh/triangles</DataItem>'
+            f'</Topology><Geometry GeometryType="XYZ">{geom}</Geometry>{attr}</Grid>')
     text = ('<?xml version="1.0" ?>\n<Xdmf Version="3.0"><Domain>'
             '<Grid Name="skin" GridType="Collection" CollectionType="Temporal">'
             + "".join(grids) + "</Grid></Domain></Xdmf>\n")
-    xdmf = os.path.splitext(os.fspath(path))[0] + ".xdmf"
-    with open(xdmf + ".tmp", "w") as f:
-        f.write(text)
-    os.replace(xdmf + ".tmp", xdmf)
+    atomic_write_text(os.path.splitext(os.fspath(path))[0] + ".xdmf", text)
 
 
-def read_result(path):
-    """Everything in a finished result file as a dict; steps as a list of dicts."""
-    with open_h5(path) as h5:
-        check_format(h5, RESULT_FORMAT, path)
-        out = {name: h5[name][()] for name in RESULT_DATASETS if name in h5}
-        out["attrs"] = dict(h5.attrs)
-        steps = []
-        for key in sorted(h5["steps"].keys()):
-            g = h5["steps"][key]
-            step = {name: g[name][()] for name in STEP_DATASETS if name in g}
-            step["attrs"] = dict(g.attrs)
-            steps.append(step)
-        out["steps"] = steps
-    return out
+class ResultFile:
+    """Read-only, validated view of a result.h5 (finished, or a `.partial` one).
+
+    The one reader of result files: outputs, inspect, bench and tests use it.
+    Use as a context manager; arrays are read on access."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = os.fspath(path)
+        self.h5 = open_h5(self.path)
+        try:
+            check_format(self.h5, RESULT_FORMAT, self.path)
+            for name in ("mesh/triangles", "initial/skin"):
+                if name not in self.h5:
+                    raise InputError(f"{self.path}: missing dataset /{name}")
+            self.attrs: dict[str, Any] = dict(self.h5.attrs)
+            kind = self.attrs.get("model", "surface")
+            kind = kind.decode() if isinstance(kind, bytes) else str(kind)
+            # before the surface/volume convention `model` held the model file's path
+            self.model_kind = kind if kind in MODEL_KINDS else "surface"
+            self.initial_skin = self.h5["initial/skin"][()].astype(float)
+            self.triangles = self.h5["mesh/triangles"][()].astype(np.int64)
+            nv = len(self.initial_skin)
+            tri = self.triangles
+            if tri.ndim != 2 or tri.shape[1] != 3 or tri.size == 0 or tri.min() < 0 or tri.max() >= nv:
+                raise InputError(f"{self.path}: /mesh/triangles must be (nt, 3) indices into {nv} vertices")
+            self.written: list[int] = sorted(int(k) for k in self.h5["steps"].keys()) if "steps" in self.h5 else []
+            self.steps_done = int(self.attrs.get("steps_done", max(self.written, default=0)))
+            # finished steps (a .partial file may hold a step cut short beyond steps_done)
+            self.steps: list[int] = [k for k in self.written if k <= self.steps_done] or self.written
+        except BaseException:
+            self.h5.close()
+            raise
+
+    def __enter__(self) -> ResultFile:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.h5.close()
+
+    @property
+    def nv(self) -> int:
+        return len(self.initial_skin)
+
+    def dataset(self, name: str) -> np.ndarray | None:
+        """A root dataset (RESULT_DATASETS name) or None when absent."""
+        return self.h5[name][()] if name in self.h5 else None
+
+    @property
+    def free(self) -> np.ndarray | None:
+        f = self.dataset("free/vertex")
+        return None if f is None else f.astype(bool)
+
+    def step(self, k: int | None = None, skull: bool = False) -> dict[str, Any]:
+        """Step k (1-based; default the last finished): displacement, skin, dofs
+        (None for the volume model), skull (with skull=True; an InputError when absent), attrs."""
+        if not self.steps:
+            raise InputError(f"{self.path}: the result holds no step yet")
+        k = self.steps[-1] if k is None else int(k)
+        if k not in self.steps:
+            raise InputError(f"{self.path}: step {k} out of range (steps {self.steps[0]}..{self.steps[-1]})")
+        g = self.h5[step_name(k)]
+        if "displacement" not in g:
+            raise InputError(f"{self.path}: missing dataset /{step_name(k)}/displacement")
+        out = {"step": k, "attrs": dict(g.attrs), "fraction": g.attrs.get("fraction"),
+               "displacement": g["displacement"][()].astype(float),
+               "dofs": g["dofs"][()] if "dofs" in g else None}
+        out["skin"] = self.initial_skin + out["displacement"]
+        if skull:
+            for name in ("initial/skull", f"{step_name(k)}/skull"):
+                if name not in self.h5:
+                    raise InputError(f"{self.path}: --skull: missing dataset /{name}")
+            out["skull_before"] = self.h5["initial/skull"][()].astype(float)
+            out["skull"] = g["skull"][()].astype(float)
+        for key in ("displacement", "skull_before", "skull"):
+            if key in out:
+                a = out[key]
+                if a.shape != (self.nv, 3):
+                    raise InputError(f"{self.path}: {key} has shape {a.shape}, expected ({self.nv}, 3)")
+                if not np.all(np.isfinite(a)):
+                    raise InputError(f"{self.path}: {key} of step {k} holds NaN/Inf")
+        return out

@@ -2,15 +2,21 @@
 
 Both halves use these helpers: names and version live here, nowhere else.
 """
+from __future__ import annotations
+
 import contextlib
 import datetime
 import hashlib
 import json
 import os
+import shutil
 import sys
+from typing import Any, Iterator
 
+import h5py
 import numpy as np
 
+from . import __version__
 from .errors import InputError
 
 MODEL_FORMAT = "facepetsc-model"
@@ -24,25 +30,20 @@ MODEL_DATASETS = {
     "mesh/triangles": ("1", "vertex indices, counter-clockwise in (u, v)"),
     "skin/vertices": ("mm", "skin points x_s in CT coordinates (x, y, z)"),
     "skin/normals": ("1", "outward unit vertex normals"),
-    "skin/area_weight": ("mm^2", "k_i: sum of the areas of the triangles around vertex i"),
     "skull/vertices": ("mm", "attachment points x_b along the inward normal"),
     "skull/hit": ("1", "1 where the inward normal met bone, 0 for a miss"),
     "springs/skin_vertex": ("1", "skin end i of each spring"),
     "springs/skull_vertex": ("1", "skull end j of each spring (index into skull/vertices)"),
-    "springs/kind": ("1", "0 main spring, 1 strut spring"),
     "springs/stiffness": ("relative", "series stiffness c_k of each spring; 0 for a miss"),
-    "springs/rest_length": ("mm", "spring length in the extracted geometry"),
     "range/theta": ("rad", "ray angles of the range maps"),
     "range/z": ("mm", "z of the range-map rows"),
     "range/skin": ("mm", "skin range r(theta, z) after spike filtering"),
-    "range/skull": ("mm", "outer skull range r(theta, z), NaN where none"),
     "tissue/names": ("1", "tissue class names"),
     "tissue/stiffness": ("relative", "spring stiffness per tissue class"),
     "tissue/thresholds": ("HU", "upper intensity bound of each class but the last"),
 }
 MODEL_REQUIRED = ["mesh/uv", "mesh/triangles", "skin/vertices", "skull/vertices",
-                  "springs/skin_vertex", "springs/skull_vertex", "springs/stiffness",
-                  "skin/area_weight"]
+                  "springs/skin_vertex", "springs/skull_vertex", "springs/stiffness"]
 
 
 class SchemaError(InputError):
@@ -51,12 +52,7 @@ class SchemaError(InputError):
 
 def software_versions():
     """Versions of the libraries that shaped a file, as a dict."""
-    versions = {"python": sys.version.split()[0], "numpy": np.__version__}
-    try:
-        from importlib.metadata import version
-        versions["facepetsc"] = version("facepetsc")
-    except Exception:
-        versions["facepetsc"] = "unknown"
+    versions = {"python": sys.version.split()[0], "numpy": np.__version__, "facepetsc": __version__}
     for name in ("h5py", "cv2", "petsc4py", "mpi4py", "pydicom"):
         mod = sys.modules.get(name)
         if mod is not None:
@@ -64,7 +60,7 @@ def software_versions():
     return versions
 
 
-def sha256_file(path, chunk=1 << 20):
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(chunk), b""):
@@ -72,7 +68,7 @@ def sha256_file(path, chunk=1 << 20):
     return h.hexdigest()
 
 
-def write_root_attrs(h5, fmt, parameters, **extra):
+def write_root_attrs(h5: h5py.File, fmt: str, parameters: Any, **extra: Any) -> None:
     """Common root attributes: format, version, time, software, parameters."""
     h5.attrs["format"] = fmt
     h5.attrs["format_version"] = FORMAT_VERSION
@@ -91,7 +87,8 @@ def _json_default(obj):
     return str(obj)
 
 
-def write_dataset(h5, name, data, units=None, description=None, table=MODEL_DATASETS, **attrs):
+def write_dataset(h5: h5py.Group, name: str, data: Any, units: str | None = None,
+                  description: str | None = None, table: dict = MODEL_DATASETS, **attrs: Any) -> h5py.Dataset:
     """Create dataset `name` with its units and description attributes."""
     if name in table:
         units = units if units is not None else table[name][0]
@@ -100,7 +97,6 @@ def write_dataset(h5, name, data, units=None, description=None, table=MODEL_DATA
         raise SchemaError(f"dataset {name!r} is not in the schema and has no units/description")
     data = np.asarray(data)
     if data.dtype.kind == "U":
-        import h5py
         dset = h5.create_dataset(name, data=data.astype(object), dtype=h5py.string_dtype())
     else:
         dset = h5.create_dataset(name, data=data)
@@ -112,21 +108,41 @@ def write_dataset(h5, name, data, units=None, description=None, table=MODEL_DATA
 
 
 @contextlib.contextmanager
-def atomic_path(path):
-    """Yield a temporary path next to `path`; rename onto it only on success."""
+def atomic_path(path: str | os.PathLike) -> Iterator[str]:
+    """Yield a temporary path next to `path`; rename onto it only on success.
+
+    The one atomic-write helper: the caller writes a file (or creates a
+    directory) at the temporary path; on an error nothing is left behind and
+    an existing `path` is untouched. An existing empty directory at `path`
+    is replaced by a written directory."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp{os.getpid()}")
+    tmp = os.path.join(folder, f".{os.path.basename(os.path.abspath(path))}.tmp{os.getpid()}")
     try:
         yield tmp
+        if os.path.isdir(tmp) and os.path.isdir(path):
+            os.rmdir(path)
         os.replace(tmp, path)
     finally:
-        if os.path.exists(tmp):
+        if os.path.isdir(tmp):
+            shutil.rmtree(tmp)
+        elif os.path.exists(tmp):
             os.remove(tmp)
 
 
-def check_format(h5, fmt, path="file"):
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write `data` to `path` atomically (atomic_path)."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def check_format(h5: h5py.File, fmt: str, path: str = "file") -> None:
     """Raise SchemaError unless `h5` is a `fmt` file of a version we read."""
     got = h5.attrs.get("format")
     if isinstance(got, bytes):
@@ -138,9 +154,8 @@ def check_format(h5, fmt, path="file"):
         raise SchemaError(f"{path}: format_version {version}, this facepetsc reads {FORMAT_VERSION}")
 
 
-def open_h5(path):
+def open_h5(path: str | os.PathLike) -> h5py.File:
     """h5py.File(path, 'r'), with a clear InputError for a missing or non-HDF5 file."""
-    import h5py
     if not os.path.exists(path):
         raise InputError(f"{path}: no such file")
     try:
@@ -149,7 +164,7 @@ def open_h5(path):
         raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
 
 
-def read_model(path):
+def read_model(path: str | os.PathLike) -> dict[str, Any]:
     """Read a model.h5 into a dict of arrays (+ 'attrs', 'range_attrs'), validated."""
     with open_h5(path) as h5:
         check_format(h5, MODEL_FORMAT, path)

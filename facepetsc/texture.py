@@ -17,9 +17,11 @@ The one convention (docs/outputs.md), shared by whoever paints a map and by
 """
 import os
 
+import cv2
 import numpy as np
 
 from .errors import InputError
+from .schema import atomic_write_bytes
 
 
 def _box(uv_min, uv_max):
@@ -54,7 +56,6 @@ def pixel_to_uv(row, col, uv_min, uv_max, shape):
 
 def read_rgb(path):
     """An image file as an (H, W, 3) uint8 RGB array (alpha dropped)."""
-    import cv2
     path = os.fspath(path)
     if not os.path.exists(path):
         raise InputError(f"{path}: no such image")
@@ -113,7 +114,6 @@ def bc_template(uv, triangles, free, shape, skin=None, levels=32):
 
     skin: (nv, 3) vertex positions; when given, the red and blue are shaded by
     relief_shading (still pure red or blue hues, so R > B keeps its meaning)."""
-    import cv2
     uv = np.asarray(uv, dtype=float)
     tri = np.asarray(triangles, dtype=np.int64)
     free = np.asarray(free, dtype=bool)
@@ -151,23 +151,9 @@ def bc_template(uv, triangles, free, shape, skin=None, levels=32):
 
 def write_rgb(path, image):
     """Write an RGB uint8 image (PNG by the name's extension), atomically."""
-    import cv2
     path = os.fspath(path)
     ext = os.path.splitext(path)[1] or ".png"
     ok, buf = cv2.imencode(ext, np.ascontiguousarray(np.asarray(image)[..., ::-1]))
     if not ok:
         raise InputError(f"{path}: cannot encode an image as {ext}")
-    _atomic_write_bytes(path, buf.tobytes())
-
-
-def _atomic_write_bytes(path, data):
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    atomic_write_bytes(path, buf.tobytes())

@@ -124,7 +124,7 @@ def adaptive_mesh(U, V, P, max_dev=None, budget=None, coarse=8, max_iter=60):
     sel = (jv[:, None] * nu + ju[None, :]).ravel()
     is_sel = np.zeros(len(uv_all), bool)
     is_sel[sel] = True
-    for it in range(max_iter):
+    for it in range(max_iter):  # noqa: B007 - `it` is reported after the loop
         sel = np.flatnonzero(is_sel)
         tris = _triangulate(uv_all[sel])
         dev, owner = deviation(uv_all, P_all, sel, tris)

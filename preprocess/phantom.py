@@ -20,10 +20,13 @@ parallel to x, y the layer boundaries are exactly at radius (a - depth).
 """
 import os
 
+import h5py
 import numpy as np
+from pydicom.dataset import Dataset, FileMetaDataset
+from pydicom.uid import ExplicitVRLittleEndian, generate_uid
 
 from facepetsc.errors import InputError
-from facepetsc.schema import atomic_path
+from facepetsc.schema import atomic_path, write_root_attrs
 
 HU = {"air": -1000.0, "dark_fat": -120.0, "bright_fat": -60.0, "muscle": 40.0,
       "skin": 90.0, "bone": 1200.0}
@@ -98,8 +101,10 @@ class Phantom:
         return out
 
     def _slice(self, p, k, metal, rng, noise_hu):
+        def lerp(img, val, f):
+            return img + (val - img) * f
+
         img = np.full(p.shape[:2], HU["air"])
-        lerp = lambda img, val, f: img + (val - img) * f
         img = lerp(img, HU["skin"], self._ramp(self.d_skin(p)))
         img = lerp(img, HU["muscle"], self._ramp(self.d_nose(p, self.layers["skin"])))
         for name in ("dark_fat", "bright_fat", "muscle"):
@@ -148,7 +153,7 @@ class Phantom:
 
         found = np.zeros(T.shape, bool)
         lo = np.zeros(T.shape)
-        for i, r in enumerate(rs):
+        for r in rs:
             hit = inside(np.full(T.shape, r)) & ~found
             lo[hit] = r
             found |= hit
@@ -175,8 +180,6 @@ def write_phantom(out, phantom=None, noise_hu=0.0, metal=False, seed=0):
             with open(tmp, "wb") as f:
                 np.savez_compressed(f, volume=vol, spacing_mm=ph.spacing, intensity_offset=np.float64(0.0))
     elif low.endswith((".h5", ".hdf5")):
-        import h5py
-        from facepetsc.schema import write_root_attrs
         with atomic_path(out) as tmp:
             with h5py.File(tmp, "w") as h5:
                 write_root_attrs(h5, "facepetsc-volume", {"shape": ph.shape, "spacing_mm": ph.spacing,
@@ -194,16 +197,10 @@ def write_phantom(out, phantom=None, noise_hu=0.0, metal=False, seed=0):
 
 def write_dicom_series(folder, vol, spacing, series_uid=None, positions=None, intercept=-1024.0):
     """Write (z, y, x) HU int16 as one CT DICOM file per slice (uint16, intercept)."""
-    import shutil
-    import pydicom
-    from pydicom.dataset import Dataset, FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
     if os.path.exists(folder) and (not os.path.isdir(folder) or os.listdir(folder)):
         raise InputError(f"{folder}: exists and is not an empty directory")
-    parent = os.path.dirname(os.path.abspath(folder))
-    tmp = os.path.join(parent, f".{os.path.basename(os.path.abspath(folder))}.tmp{os.getpid()}")
-    os.makedirs(tmp, exist_ok=True)
-    try:
+    with atomic_path(folder) as tmp:
+        os.makedirs(tmp)
         series_uid = series_uid or generate_uid()
         study_uid = generate_uid()
         sz, sy, sx = (float(s) for s in spacing)
@@ -238,9 +235,3 @@ def write_dicom_series(folder, vol, spacing, series_uid=None, positions=None, in
             stored = np.clip(np.round(vol[k].astype(np.float64) - intercept), 0, 65535).astype(np.uint16)
             ds.PixelData = stored.tobytes()
             ds.save_as(os.path.join(tmp, f"slice{k:04d}.dcm"), enforce_file_format=True)
-        if os.path.isdir(folder):
-            os.rmdir(folder)
-        os.replace(tmp, folder)
-    finally:
-        if os.path.exists(tmp):
-            shutil.rmtree(tmp)

@@ -6,7 +6,7 @@ CT coordinates: point (x, y, z) mm <-> voxel (z/sz, y/sy, x/sx).
 import numpy as np
 from scipy import ndimage as ndi
 
-from facepetsc.mesh import edges, vertex_area_weights
+from facepetsc.mesh import edges
 
 from .tissue import inverse_stiffness
 
@@ -117,20 +117,13 @@ def series_stiffness(hu, spacing, p0, p1, thresholds, stiffness_table, step=None
 
 
 def build_springs(hu, spacing, skin, skull, hit, triangles, thresholds, stiffness_table, step=None):
-    """Main (i -> i) and strut (i -> neighbour j) springs; stiffness 0 for a miss."""
+    """Main (i -> i, the first nv) and strut (i -> neighbour j) springs; stiffness 0 for a miss."""
     ev, _ = edges(triangles)
     nv = len(skin)
     main_i = np.arange(nv)
     si = np.concatenate([main_i, ev[:, 0], ev[:, 1]])
     sj = np.concatenate([main_i, ev[:, 1], ev[:, 0]])
-    kind = np.concatenate([np.zeros(nv, np.uint8), np.ones(2 * len(ev), np.uint8)])
     stiff = np.zeros(len(si))
     ok = hit[sj]                              # a spring to a missed skull point has stiffness 0
     stiff[ok] = series_stiffness(hu, spacing, skin[si[ok]], skull[sj[ok]], thresholds, stiffness_table, step=step)
-    rest = np.linalg.norm(skin[si] - skull[sj], axis=1)
-    return {"skin_vertex": si.astype(np.int64), "skull_vertex": sj.astype(np.int64), "kind": kind,
-            "stiffness": stiff, "rest_length": rest}
-
-
-def area_weights(skin, triangles):
-    return vertex_area_weights(skin, triangles)
+    return {"skin_vertex": si.astype(np.int64), "skull_vertex": sj.astype(np.int64), "stiffness": stiff}

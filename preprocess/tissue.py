@@ -107,11 +107,6 @@ def histogram_thresholds(hu, body_mask=None, air_threshold=-400.0, bone_threshol
     return t, {"gmm_weights": pi, "gmm_means": mu, "gmm_sigmas": sig}
 
 
-def classify(hu, thresholds):
-    """Class index per voxel (0 = air … 5 = bone), uint8."""
-    return np.searchsorted(np.asarray(thresholds, float), hu, side="right").astype(np.uint8)
-
-
 def inverse_stiffness(table):
     """1/c per class; air is NaN (left out), bone 0 (rigid)."""
     inv = np.empty(len(NAMES))

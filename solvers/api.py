@@ -2,8 +2,8 @@
 
 Example (a simply supported unit square plate under uniform load)::
 
-    from facepetsc import mesh
-    from solvers.api import solve
+    from facepetsc import fem, mesh
+    from facepetsc.solvers.api import solve
     points, tris = mesh.refine_red(*mesh.unit_square_symmetric(), 3)
     dm = fem.DofMap(points, tris)
     bv, _ = dm.boundary()
@@ -13,17 +13,20 @@ Example (a simply supported unit square plate under uniform load)::
 Call it on every rank of the communicator (it is collective); every rank
 gets the whole DOF vector back.
 """
+from __future__ import annotations
+
+from typing import Any, Sequence
+
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 
+from facepetsc import mesh as meshlib
 from facepetsc.errors import InputError, NumericalError
+from facepetsc.fem import DofMap
 
-from .assembly import FEMSystem, collective
-from .partition import dual_graph
+from .assembly import FEMSystem, check_anchored, collective
 
 
-def normalise_prescribed(prescribed, ndof, ncomp):
+def normalise_prescribed(prescribed: tuple | None, ndof: int, ncomp: int) -> tuple[np.ndarray, np.ndarray]:
     """(dofs, values) -> (dof index array, full (ndof, ncomp) value array)."""
     values = np.zeros((ndof, ncomp))
     if prescribed is None:
@@ -46,30 +49,15 @@ def normalise_prescribed(prescribed, ndof, ncomp):
     return dofs, values
 
 
-def check_anchored(system, nodal_stiffness=None):
-    """Raise NumericalError if some connected free region has no rigid value DOF
-    and no spring: its energy is translation invariant, K is singular."""
-    dm = system.dofmap
-    tris = dm.triangles[system.active]
-    xadj, adjncy = dual_graph(tris)
-    graph = sp.csr_matrix((np.ones(len(adjncy)), adjncy, xadj), shape=(len(tris),) * 2)
-    ncomp, labels = connected_components(graph, directed=False)
-    anchored_vertex = system.fixed[0:3 * dm.nv:3].copy()
-    if nodal_stiffness is not None:
-        anchored_vertex |= np.asarray(nodal_stiffness)[0:3 * dm.nv:3] > 0
-    anchored = np.zeros(ncomp, dtype=bool)
-    np.logical_or.at(anchored, np.repeat(labels, 3), anchored_vertex[tris.ravel()])
-    if not anchored.all():
-        sizes = np.bincount(labels, minlength=ncomp)[~anchored]
-        raise NumericalError(
-            f"singular system: {int((~anchored).sum())} free region(s) ({sizes.tolist()} triangles) "
-            "have no rigid vertex value (w) and no spring: a translation costs no energy. "
-            "Make part of the boundary rigid.")
+ArrayLike = Any  # anything np.asarray takes
 
 
-def solve(points, triangles, alpha, beta, f_const=None, f_vertex=None, prescribed=None,
-          element="paper", order=None, nodal_load=None, nodal_stiffness=None, comm=None,
-          return_system=False):
+def solve(points: ArrayLike, triangles: ArrayLike, alpha: ArrayLike, beta: ArrayLike,
+          f_const: ArrayLike | float | None = None, f_vertex: ArrayLike | None = None,
+          prescribed: tuple[Sequence[int], ArrayLike] | None = None, element: str = "paper",
+          order: int | None = None, nodal_load: ArrayLike | None = None,
+          nodal_stiffness: ArrayLike | None = None, comm: Any = None,
+          return_system: bool = False) -> np.ndarray | tuple[np.ndarray, FEMSystem]:
     """Minimise the energy of DESIGN.md 2.4 and return the DOF vector.
 
     points (nv, 2), triangles (nt, 3); alpha, beta (nt, 3) or (3,);
@@ -87,8 +75,6 @@ def solve(points, triangles, alpha, beta, f_const=None, f_vertex=None, prescribe
     for name, arr in (("alpha", alpha), ("beta", beta), ("f_const", f_const), ("f_vertex", f_vertex)):
         if arr is not None and not np.all(np.isfinite(np.asarray(arr, dtype=float))):
             raise InputError(f"{name} contains NaN/Inf")
-    from facepetsc import mesh as meshlib
-    from facepetsc.fem import DofMap
     meshlib.check_planar_mesh(points, triangles)
     dofmap = DofMap(points, triangles)
     dofs, values = normalise_prescribed(prescribed, dofmap.ndof, ncomp)
@@ -104,4 +90,4 @@ def solve(points, triangles, alpha, beta, f_const=None, f_vertex=None, prescribe
     return full[:, 0] if ncomp == 1 else full
 
 
-__all__ = ["solve", "FEMSystem", "NumericalError", "InputError"]
+__all__ = ["solve", "check_anchored", "FEMSystem", "NumericalError", "InputError"]

@@ -18,13 +18,14 @@ import time
 
 import numpy as np
 import scipy.sparse as sp
-from petsc4py import PETSc
+from petsc4py import PETSc  # initialised by facepetsc.cli with the command line's PETSc options
+from scipy.sparse.csgraph import connected_components
 
 from facepetsc import fem
 from facepetsc import mesh as meshlib
 from facepetsc.errors import InputError, NumericalError
 
-from .partition import partition_triangles
+from .partition import dual_graph, partition_triangles
 
 KSP_REASONS = {getattr(PETSc.KSP.ConvergedReason, k): k for k in dir(PETSc.KSP.ConvergedReason)
                if not k.startswith("_") and isinstance(getattr(PETSc.KSP.ConvergedReason, k), int)}
@@ -87,7 +88,7 @@ class FEMSystem:
     def __init__(self, points, triangles, fixed_dofs, element="paper", order=None, comm=None, dofmap=None):
         self.comm, self.mpicomm = mpi_comm(comm)
         self.rank, self.size = self.mpicomm.rank, self.mpicomm.size
-        self.element_name, self.order = element, order
+        self.order = order
         t0 = time.perf_counter()
         if dofmap is None:  # a caller passing its DofMap has checked the mesh
             meshlib.check_planar_mesh(points, triangles)
@@ -106,7 +107,6 @@ class FEMSystem:
             raise InputError("no free DOF: every DOF is prescribed, nothing to solve")
 
         parts = collective(self.mpicomm, self._partition)
-        self.parts = parts
         # owner of a free DOF: lowest partition among its active triangles
         owner = np.full(dm.ndof, self.size, dtype=np.int64)
         active_dofs = dm.cell_dofs[self.active]
@@ -254,7 +254,8 @@ class FEMSystem:
         tri = dm.triangles[self.cells]
         fe = np.zeros((len(self.cells), 12, ncomp))
         if f_const is not None or f_vertex is not None:
-            fc = None if f_const is None else np.asarray(f_const, dtype=float).reshape(len(dm.triangles), -1)[self.cells]
+            fc = (None if f_const is None
+                  else np.asarray(f_const, dtype=float).reshape(len(dm.triangles), -1)[self.cells])
             fv = None if f_vertex is None else np.asarray(f_vertex, dtype=float).reshape(dm.nv, -1)[tri]
             fe = fe + self.geometry.load(fc, fv, self.order)
         if prescribed_values is not None:
@@ -416,3 +417,24 @@ class FEMSystem:
             if obj is not None:
                 obj.destroy()
         self.ksp = self.mat = None
+
+
+def check_anchored(system, nodal_stiffness=None):
+    """Raise NumericalError if some connected free region has no rigid value DOF
+    and no spring: its energy is translation invariant, K is singular."""
+    dm = system.dofmap
+    tris = dm.triangles[system.active]
+    xadj, adjncy = dual_graph(tris)
+    graph = sp.csr_matrix((np.ones(len(adjncy)), adjncy, xadj), shape=(len(tris),) * 2)
+    ncomp, labels = connected_components(graph, directed=False)
+    anchored_vertex = system.fixed[0:3 * dm.nv:3].copy()
+    if nodal_stiffness is not None:
+        anchored_vertex |= np.asarray(nodal_stiffness)[0:3 * dm.nv:3] > 0
+    anchored = np.zeros(ncomp, dtype=bool)
+    np.logical_or.at(anchored, np.repeat(labels, 3), anchored_vertex[tris.ravel()])
+    if not anchored.all():
+        sizes = np.bincount(labels, minlength=ncomp)[~anchored]
+        raise NumericalError(
+            f"singular system: {int((~anchored).sum())} free region(s) ({sizes.tolist()} triangles) "
+            "have no rigid vertex value (w) and no spring: a translation costs no energy. "
+            "Make part of the boundary rigid.")

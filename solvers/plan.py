@@ -120,13 +120,21 @@ def _check_keys(table, allowed, where):
         raise InputError(f"plan: unknown key(s) {unknown} in [{where}]; allowed: {sorted(allowed)}")
 
 
+def _is_number(x):
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _is_vec3(v):
+    return isinstance(v, list) and len(v) == 3 and all(_is_number(x) for x in v)
+
+
 def _value(table, key, kind, where, default=None):
     if key not in table:
         return default
     v = table[key]
     name = f"{where}.{key}"
     if kind == "vec3":
-        if not (isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+        if not _is_vec3(v):
             raise InputError(f"plan: {name} must be a list of 3 numbers, got {v!r}")
         arr = np.asarray(v, dtype=float)
         if not np.all(np.isfinite(arr)):
@@ -135,7 +143,7 @@ def _value(table, key, kind, where, default=None):
     if kind == "coef":
         if isinstance(v, (int, float)) and not isinstance(v, bool):
             arr = np.asarray([v], dtype=float)
-        elif isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+        elif _is_vec3(v):
             arr = np.asarray(v, dtype=float)
         else:
             raise InputError(f"plan: {name} must be a number or a list of 3 numbers, got {v!r}")

@@ -3,8 +3,7 @@ import numpy as np
 import pytest
 
 from facepetsc import fem, mesh
-from facepetsc.element import (CENTROID, VERTICES, centroid_split_rule, duffy_rule, get_element,
-                               vertex_star_rule)
+from facepetsc.element import CENTROID, VERTICES, centroid_split_rule, duffy_rule, get_element, vertex_star_rule
 
 ELEMENTS = ["paper", "hct"]
 
@@ -107,7 +106,7 @@ def test_value_and_normal_slope_agree_across_edges(element):
     scale_v = np.abs(a[0:3 * dm.nv:3]).max()
     scale_s = np.abs(a).max() * 10
     worst_v = worst_s = 0.0
-    for e, sides in values.items():
+    for sides in values.values():
         assert len(sides) == 2
         (v1, s1), (v2, s2) = sides
         worst_v = max(worst_v, np.abs(v1 - v2).max())

@@ -3,7 +3,7 @@ import h5py
 import numpy as np
 
 from facepetsc import cli
-from facepetsc.inspect import summarise
+from facepetsc.outputs.inspect import summarise
 from facepetsc.schema import RESULT_FORMAT, write_dataset, write_root_attrs
 
 

@@ -11,7 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
-from facepetsc import cli, log, outputs
+from facepetsc import cli, log
+from facepetsc.errors import InputError
+from facepetsc.outputs import export, render
 from facepetsc.results import ResultWriter
 
 AMP = 8.0
@@ -40,7 +42,7 @@ def synthetic_result(path, nu=40, nv=30, steps=2, amp=AMP):
     initial = {"mesh/uv": uv, "mesh/triangles": tri, "initial/skin": skin, "initial/skull": skull,
                "initial/dofs": np.zeros((ndof, 3)), "free/vertex": free.astype(np.uint8)}
     w = ResultWriter.create(path, initial,
-                            dict(model="synthetic", model_sha256="0" * 64, plan="synthetic", petsc_options="",
+                            dict(model_path="synthetic", model_sha256="0" * 64, plan="synthetic", petsc_options="",
                                  ranks=1, element="hct", steps=steps, spring_model="synthetic"),
                             {"amp": amp})
     for k in range(1, steps + 1):
@@ -49,7 +51,7 @@ def synthetic_result(path, nu=40, nv=30, steps=2, amp=AMP):
         disp[:, 1] = -amp * frac * bump
         sk = skull.copy()
         sk[jaw, 1] -= amp * frac
-        w.write_step(k, {"skin": skin + disp, "displacement": disp, "skull": sk, "dofs": np.zeros((ndof, 3))},
+        w.write_step(k, {"displacement": disp, "skull": sk, "dofs": np.zeros((ndof, 3))},
                      {"fraction": frac, "ksp_reason": [4, 4, 4], "ksp_iterations": [1, 1, 1],
                       "assemble_s": 0.5 * k, "solve_s": 0.25 * k, "patches_recomputed": 10 * k})
     w.finish()
@@ -68,7 +70,7 @@ def result(tmp_path_factory):
 def rendered(result):
     path, info = result
     png = os.path.join(os.path.dirname(path), "prediction.png")
-    layout = outputs.render_result(path, png, size=(720, 480), skull=False)
+    layout = render.render_result(path, png, size=(720, 480), skull=False)
     return png, layout, info
 
 
@@ -92,7 +94,7 @@ def test_render_size_panels_and_change(rendered):
     assert os.path.getsize(png) > 1000
     img = _read_png(png)
     assert img.shape == (480, 720, 3)
-    assert set(layout.panels) == {(r, c) for r in ("profile", "frontal") for c in outputs.COLUMNS}
+    assert set(layout.panels) == {(r, c) for r in ("profile", "frontal") for c in render.COLUMNS}
     for view in ("profile", "frontal"):
         bx0, _, bx1, _ = layout.panels[(view, "before")]
         ax0, _, ax1, _ = layout.panels[(view, "after")]
@@ -117,7 +119,7 @@ def test_render_size_panels_and_change(rendered):
                   > before_px[:, 0] - layout.panels[("profile", "before")][0] + 5)
     # the pre-operative outline (blue) on both profile panels; where the chin moved,
     # the new skin reaches beyond it
-    blue = np.array([int(round(255 * c)) for c in outputs.OUTLINE_RGB])
+    blue = np.array([int(round(255 * c)) for c in render.OUTLINE_RGB])
     r0, r1 = _band_rows(layout, "profile", "before", 130.0, 145.0)
     for col in ("before", "after"):
         x0, _, x1, _ = layout.panels[("profile", col)]
@@ -149,7 +151,7 @@ def test_render_cli_skull_and_step(result, tmp_path, capsys):
     img = _read_png(str(png))
     assert img.shape == (450, 450, 3)
     # three rows: the skull row's after panel differs from before in the jaw band only
-    layout = outputs.Layout((450, 450), ["profile", "frontal", "skull"], outputs.COLUMNS)
+    layout = render.Layout((450, 450), ["profile", "frontal", "skull"], render.COLUMNS)
     bx0, by0, bx1, by1 = layout.panels[("skull", "before")]
     ax0, ay0, ax1, ay1 = layout.panels[("skull", "after")]
     w = min(bx1 - bx0, ax1 - ax0)
@@ -196,7 +198,7 @@ def test_bad_files(tmp_path, capsys):
 
 
 def _pv_read(path):
-    outputs._pyvista()
+    render._pyvista()
     import pyvista as pv
     mesh = pv.read(path)
     faces = mesh.faces.reshape(-1, 4)
@@ -204,7 +206,7 @@ def _pv_read(path):
     return np.asarray(mesh.points, dtype=float), faces[:, 1:]
 
 
-@pytest.mark.parametrize("fmt", outputs.FORMATS)
+@pytest.mark.parametrize("fmt", export.FORMATS)
 def test_export_round_trip(result, tmp_path, fmt):
     path, info = result
     assert cli.main(["export", path, "--format", fmt, "--out", str(tmp_path) + os.sep, "--skull", "--step", "1"]) == 0
@@ -231,12 +233,12 @@ def test_export_round_trip(result, tmp_path, fmt):
 def test_export_prefix_default_and_errors(result, tmp_path, capsys):
     path, info = result
     prefix = tmp_path / "sub" / "face"
-    paths = outputs.export_result(path, "obj", out=str(prefix))
+    paths = export.export_result(path, "obj", out=str(prefix))
     assert sorted(paths.values()) == [f"{prefix}_skin_after.obj", f"{prefix}_skin_before.obj"]
     text = open(paths["skin_after"]).read()
     assert "step 2" in text and text.count("\nv ") == len(info["skin"]) and text.count("\nf ") == len(info["tri"])
-    with pytest.raises(outputs.InputError, match="--format"):
-        outputs.export_result(path, "3ds", out=str(tmp_path / "x"))
+    with pytest.raises(InputError, match="--format"):
+        export.export_result(path, "3ds", out=str(tmp_path / "x"))
     assert cli.main(["export", path, "--format", "ply", "--step", "9", "--out", str(tmp_path / "y")]) != 0
     assert "step 9 out of range" in capsys.readouterr().err
     assert sorted(os.listdir(tmp_path)) == ["sub"]

@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 
 from facepetsc import cli
-from facepetsc.mesh import check_planar_mesh, vertex_area_weights
+from facepetsc.mesh import check_planar_mesh
+from facepetsc.preprocess import meshing, pipeline, springs, tissue
+from facepetsc.preprocess.ct_io import Volume, read_volume
+from facepetsc.preprocess.defaults import default_params
+from facepetsc.preprocess.phantom import HU, Phantom, write_dicom_series, write_phantom
 from facepetsc.schema import read_model
-from preprocess import commands, meshing, springs, tissue
-from preprocess.phantom import HU, Phantom, write_dicom_series, write_phantom
-from preprocess.volume import Volume, VolumeError, read_dicom_series, read_volume
 
 MID = [0.5 * (HU[a] + HU[b]) for a, b in zip(tissue.NAMES[:-1], tissue.NAMES[1:])]
 
@@ -25,8 +26,8 @@ def phantom():
 def result(phantom):
     ph, vol = phantom
     v = Volume(vol.astype(np.float32), ph.spacing, "phantom", "0" * 64, 0.0)
-    params = commands.default_params(thresholds=MID, z_range_mm=(0.0, 94.0), max_deviation_mm=0.3)
-    return commands.run_pipeline(v, params)
+    params = default_params(thresholds=MID, z_range_mm=(0.0, 94.0), max_deviation_mm=0.3)
+    return pipeline.run_pipeline(v, params)
 
 
 def test_skin_and_skull_within_half_voxel(phantom, result):
@@ -43,10 +44,11 @@ def test_skin_and_skull_within_half_voxel(phantom, result):
     ybone = info["axis_xy"][1] + true_skull * np.sin(T)
     far = ((np.abs(Z - ph.z_jaw) > 6) & (np.abs(Z - ph.z_jaw - ph.jaw_gap) > 6)
            & ~(np.abs(ybone - ph.centre[1]) < 4))
-    both = far & np.isfinite(true_skull) & np.isfinite(model["range/skull"])
-    agree = far & (np.isfinite(true_skull) == np.isfinite(model["range/skull"]))
+    skull_range = info["skull_range"]
+    both = far & np.isfinite(true_skull) & np.isfinite(skull_range)
+    agree = far & (np.isfinite(true_skull) == np.isfinite(skull_range))
     assert agree.sum() > 0.97 * far.sum()
-    rms_b = np.sqrt(np.mean((model["range/skull"][both] - true_skull[both]) ** 2))
+    rms_b = np.sqrt(np.mean((skull_range[both] - true_skull[both]) ** 2))
     assert rms_b < 0.5 * voxel, rms_b
 
 
@@ -142,16 +144,17 @@ def test_model_contents(result):
     # outward: normals point away from the axis
     rad = model["skin/vertices"][:, :2] - info["axis_xy"]
     assert np.mean(np.einsum("ij,ij->i", rad, model["skin/normals"][:, :2]) > 0) > 0.95
-    assert np.allclose(model["skin/area_weight"], vertex_area_weights(model["skin/vertices"], model["mesh/triangles"]))
     hit = model["skull/hit"].astype(bool)
     assert hit.mean() > 0.5 and (~hit).sum() > 0          # the back of the lower part has no bone
     st = model["springs/stiffness"]
-    main = model["springs/kind"] == 0
+    main = np.arange(nv)                                    # the first nv springs: i -> i
+    assert np.all(model["springs/skin_vertex"][main] == main)
+    assert np.all(model["springs/skull_vertex"][main] == main)
     assert np.all(st[main][~hit] == 0)
     assert np.all(st[main][hit] > 0)
-    assert np.all(model["springs/skull_vertex"][main] == model["springs/skin_vertex"][main])
-    # main spring rest length = distance skin -> skull, at most the maximum spring length
-    assert np.all(model["springs/rest_length"] <= 40.0 + 1e-6 + 40.0)
+    # a main spring (skin -> its own skull point) is at most the maximum spring length
+    length = np.linalg.norm(model["skin/vertices"] - model["skull/vertices"], axis=1)
+    assert np.all(length[hit] <= 40.0 + 1e-6)
 
 
 def test_cli_phantom_preprocess_inspect(tmp_path, capsys):
@@ -272,7 +275,7 @@ def test_gmm_thresholds_recover_classes():
 
 def test_streak_repair_and_holes():
     """Streak repair fills a corrupted block from clean neighbours; a see-through hole survives the filter."""
-    from preprocess import surface
+    from facepetsc.preprocess import surface
     nz, nt = 30, 120
     th = np.linspace(0, 2 * np.pi, nt, endpoint=False)
     zz = np.arange(nz)[:, None]

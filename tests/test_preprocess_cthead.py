@@ -6,8 +6,9 @@ import pytest
 from scipy import ndimage as ndi
 
 from facepetsc.mesh import check_planar_mesh
-from preprocess import commands
-from preprocess.volume import read_volume
+from facepetsc.preprocess import pipeline
+from facepetsc.preprocess.ct_io import read_volume
+from facepetsc.preprocess.defaults import default_params
 
 CTHEAD = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "cthead.npz")
 pytestmark = pytest.mark.skipif(not os.path.exists(CTHEAD), reason="shipped CT not found")
@@ -18,7 +19,7 @@ METAL = (72, 85)         # dental-metal streaks
 @pytest.fixture(scope="module")
 def ct():
     vol = read_volume(CTHEAD)
-    model, info = commands.run_pipeline(vol, commands.default_params())
+    model, info = pipeline.run_pipeline(vol, default_params())
     return vol, model, info
 
 
@@ -113,7 +114,7 @@ def test_cthead_head_rest_not_skin(ct):
     theta = model["range/theta"]
     back = np.abs(np.angle(np.exp(1j * (theta - np.pi / 2)))) < np.radians(40)
     cranium = info["rows"] < 60
-    gap = (model["range/skin"] - model["range/skull"])[cranium][:, back]
+    gap = (model["range/skin"] - info["skull_range"])[cranium][:, back]
     gap = gap[np.isfinite(gap)]
     assert gap.size > 100
     assert np.percentile(gap, 99) < 12.0, np.percentile(gap, [50, 99, 100])

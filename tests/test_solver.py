@@ -8,12 +8,12 @@ import sys
 import numpy as np
 import pytest
 from petsc4py import PETSc
+from test_element import random_mesh
 
 from facepetsc import fem, mesh
 from facepetsc.errors import InputError, NumericalError
-from solvers.api import solve
-from solvers.assembly import FEMSystem
-from test_element import random_mesh
+from facepetsc.solvers.api import solve
+from facepetsc.solvers.assembly import FEMSystem
 
 ELEMENTS = ["paper", "hct"]
 PLATE_REFERENCE = 0.001265319064  # clamped square plate, centre, q a^4 / D

@@ -8,12 +8,12 @@ import pytest
 from petsc4py import PETSc
 
 from facepetsc import cli
-from facepetsc.errors import FacepetscError, InputError, NumericalError
-from facepetsc.results import read_result
+from facepetsc.errors import InputError, NumericalError
+from facepetsc.results import ResultFile
 from facepetsc.schema import read_model
-from solvers.commands import run_simulation
-from solvers.plan import parse_plan
-from solvers.surgery import Scene
+from facepetsc.solvers.plan import parse_plan
+from facepetsc.solvers.scene import Scene
+from facepetsc.solvers.simulate import run_simulation
 
 MANDIBLE = """
 [[segment]]
@@ -166,7 +166,8 @@ def test_rigid_nodes_never_move(model, spring_model):
 
 def test_coupled_whole_skull_translation_moves_whole_skin(model):
     t = np.array([1.5, -2.0, 0.5])
-    text = plan_text(t=tuple(t), margin=1000.0).replace("box_min_mm = [0.0, 0.0, 66.0]", "box_min_mm = [-1e3, -1e3, -1e3]") \
+    text = plan_text(t=tuple(t), margin=1000.0) \
+        .replace("box_min_mm = [0.0, 0.0, 66.0]", "box_min_mm = [-1e3, -1e3, -1e3]") \
         .replace("box_max_mm = [96.0, 47.5, 96.0]", "box_max_mm = [1e3, 1e3, 1e3]")
     scene, steps = solve_plan(model, text)
     assert scene.free_vertex.all()
@@ -213,7 +214,8 @@ def test_partial_reassembly_equals_full_reassembly(model):
 
 
 def test_one_way_model_without_rigid_boundary_is_singular(model):
-    text = plan_text(model="paper", margin=1000.0).replace("box_min_mm = [0.0, 0.0, 66.0]", "box_min_mm = [-1e3, -1e3, -1e3]") \
+    text = plan_text(model="paper", margin=1000.0) \
+        .replace("box_min_mm = [0.0, 0.0, 66.0]", "box_min_mm = [-1e3, -1e3, -1e3]") \
         .replace("box_max_mm = [96.0, 47.5, 96.0]", "box_max_mm = [1e3, 1e3, 1e3]")
     with pytest.raises(NumericalError, match="singular"):
         solve_plan(model, text)
@@ -255,10 +257,10 @@ def test_simulate_writes_steps_and_resume_gives_same_result(model_path, tmp_path
     assert cut_short
     if not root:
         return
-    a, b = read_result(full), read_result(cut)
-    assert len(a["steps"]) == len(b["steps"]) == 3
-    for sa, sb in zip(a["steps"], b["steps"]):
-        np.testing.assert_allclose(sb["dofs"], sa["dofs"], rtol=0, atol=1e-10)
+    with ResultFile(full) as a, ResultFile(cut) as b:
+        assert a.steps == b.steps == [1, 2, 3]
+        for k in a.steps:
+            np.testing.assert_allclose(b.step(k)["dofs"], a.step(k)["dofs"], rtol=0, atol=1e-10)
     with h5py.File(full) as h5:
         assert h5.attrs["steps_done"] == 3
         assert h5["steps/0003"].attrs["ksp_reason"]
@@ -280,6 +282,6 @@ def test_simulate_cli_bad_model_clear_error(tmp_path, capsys):
 
 @pytest.mark.parametrize("name", sorted(os.listdir(os.path.join(os.path.dirname(__file__), "..", "run", "plans"))))
 def test_example_plans_are_valid(name):
-    from solvers.plan import load_plan
+    from facepetsc.solvers.plan import load_plan
     plan = load_plan(os.path.join(os.path.dirname(__file__), "..", "run", "plans", name))
     assert plan.segments and all(seg.moves() for seg in plan.segments)

@@ -7,12 +7,17 @@ files the list of steps with their attributes, then a result summary: free
 region size, and per step the maximum and mean displacement, timings and the
 KSP reasons (result_summary).
 """
+from __future__ import annotations
+
 import json
 import os
 
+import h5py
 import numpy as np
 
-from .errors import InputError
+from facepetsc.errors import InputError
+from facepetsc.results import ResultFile
+from facepetsc.schema import RESULT_FORMAT, open_h5
 
 
 def _fmt_value(v, width=100):
@@ -62,11 +67,8 @@ def _stats(dset):
     return ""
 
 
-def summarise(path):
+def summarise(path: str | os.PathLike) -> list[str]:
     """The summary as a list of lines."""
-    import h5py
-
-    from .schema import open_h5
     h5 = open_h5(path)
     lines = []
     with h5:
@@ -119,8 +121,8 @@ def summarise(path):
                 lines.append(f"  {n}: datasets {sorted(g.keys())}{extra}")
                 if attrs:
                     lines.append(f"      {attrs}")
-        if fmt == "facepetsc-result":
-            lines.extend(result_summary(h5))
+    if fmt == RESULT_FORMAT:
+        lines.extend(result_summary(path))
     return lines
 
 
@@ -178,62 +180,54 @@ def _num(v, fmt="{:.3g}"):
         return str(v)
 
 
-def result_summary(h5):
-    """Lines summarising a result file's free region and steps (any subset of datasets)."""
+def result_summary(path: str | os.PathLike) -> list[str]:
+    """Lines summarising a result file's free region and steps."""
     lines = ["result summary:"]
-    planned = h5.attrs.get("steps")
-    done = h5.attrs.get("steps_done")
-    names = sorted(h5["steps"].keys()) if "steps" in h5 else []
-    lines.append(f"  steps written {len(names)}, steps_done {_fmt_value(done) if done is not None else '?'}, "
-                 f"planned {_fmt_value(planned) if planned is not None else '?'}")
-    free = h5["free/vertex"][()].astype(bool) if "free/vertex" in h5 else None
-    if free is not None:
-        nv = free.size
-        text = f"  free region: {int(free.sum())} of {nv} vertices ({100.0 * free.sum() / max(nv, 1):.1f} %)"
-        if "mesh/triangles" in h5:
-            tri = h5["mesh/triangles"][()]
-            if tri.size and tri.max() < nv:
-                touch = int(free[tri].any(axis=1).sum())
-                text += f", {touch} of {len(tri)} triangles touch a free vertex"
-        lines.append(text)
-    else:
-        lines.append("  free region: unknown (no /free/vertex)")
-    if not names:
-        return lines
-    mean_label = "mean|d| free" if free is not None else "mean|d| all"
-    header = ["step", "fraction", "max|d| mm", mean_label, "assemble s", "solve s",
-              "ksp its", "patches", "ksp reason (x, y, z)"]
-    rows = []
-    total_a = total_s = 0.0
-    for n in names:
-        g = h5["steps"][n]
-        dmax = dmean = None
-        if "displacement" in g:
-            mag = np.linalg.norm(g["displacement"][()], axis=1)
-            dmax = float(mag.max()) if mag.size else 0.0
-            sel = mag[free] if (free is not None and free.shape == mag.shape and free.any()) else mag
-            dmean = float(sel.mean()) if sel.size else 0.0
-        a, s = _attr(g, "assemble_s"), _attr(g, "solve_s")
-        total_a += float(a) if isinstance(a, (int, float)) else 0.0
-        total_s += float(s) if isinstance(s, (int, float)) else 0.0
-        rows.append([n, _num(_attr(g, "fraction")), _num(dmax, "{:.4g}"), _num(dmean, "{:.4g}"),
-                     _num(a), _num(s), _num(_attr(g, "ksp_iterations"), "{:.0f}"),
-                     _num(_attr(g, "patches_recomputed"), "{:.0f}"), _reasons(_attr(g, "ksp_reason"))])
+    try:
+        result = ResultFile(path)
+    except InputError as exc:
+        return lines + [f"  not a readable result: {exc}"]
+    with result:
+        planned = result.attrs.get("steps")
+        lines.append(f"  model {result.model_kind}; steps written {len(result.written)}, "
+                     f"steps_done {result.steps_done}, planned {_fmt_value(planned) if planned is not None else '?'}")
+        free = result.free
+        nv = result.nv
+        if free is not None and free.shape == (nv,):
+            tri = result.triangles
+            touch = int(free[tri].any(axis=1).sum())
+            lines.append(f"  free region: {int(free.sum())} of {nv} vertices ({100.0 * free.sum() / max(nv, 1):.1f} %)"
+                         f", {touch} of {len(tri)} triangles touch a free vertex")
+        else:
+            free = None
+            lines.append("  free region: unknown (no /free/vertex)")
+        if not result.written:
+            return lines
+        mean_label = "mean|d| free" if free is not None else "mean|d| all"
+        header = ["step", "fraction", "max|d| mm", mean_label, "assemble s", "solve s",
+                  "ksp its", "patches", "ksp reason (x, y, z)"]
+        rows = []
+        total_a = total_s = 0.0
+        for k in result.written:
+            g = result.h5["steps"][f"{k:04d}"]
+            dmax = dmean = None
+            try:
+                mag = np.linalg.norm(result.step(k)["displacement"], axis=1) if k in result.steps else None
+            except InputError:
+                mag = None
+            if mag is not None:
+                dmax = float(mag.max()) if mag.size else 0.0
+                sel = mag[free] if (free is not None and free.any()) else mag
+                dmean = float(sel.mean()) if sel.size else 0.0
+            a, s = _attr(g, "assemble_s"), _attr(g, "solve_s")
+            total_a += float(a) if isinstance(a, (int, float)) else 0.0
+            total_s += float(s) if isinstance(s, (int, float)) else 0.0
+            rows.append([f"{k:04d}", _num(_attr(g, "fraction")), _num(dmax, "{:.4g}"), _num(dmean, "{:.4g}"),
+                         _num(a), _num(s), _num(_attr(g, "ksp_iterations"), "{:.0f}"),
+                         _num(_attr(g, "patches_recomputed"), "{:.0f}"), _reasons(_attr(g, "ksp_reason"))])
     widths = [max(len(r[i]) for r in rows + [header]) for i in range(len(header))]
     lines.append("  " + "  ".join(h.rjust(w) for h, w in zip(header, widths)))
     for r in rows:
         lines.append("  " + "  ".join(c.rjust(w) for c, w in zip(r, widths)))
     lines.append(f"  total: assemble {total_a:.3g} s, solve {total_s:.3g} s")
     return lines
-
-
-def cmd_inspect(args):
-    for line in summarise(args.file):
-        print(line)
-    return 0
-
-
-def register(subparsers):
-    p = subparsers.add_parser("inspect", help="human summary of a model.h5 / result.h5 (any project HDF5 file)")
-    p.add_argument("file", help="HDF5 file")
-    p.set_defaults(func=cmd_inspect)

@@ -1,23 +1,25 @@
-"""`facepetsc render` and `facepetsc export`: a result.h5 made visible and usable.
+"""`facepetsc render`: a result.h5 made visible.
 
-render: one PNG, a grid of panels (docs/outputs.md). Columns: before, after
+One PNG, a grid of panels (docs/outputs.md). Columns: before, after
 (step K), after coloured by |displacement| with a colour bar in mm. Rows:
 profile (camera on the +x side), frontal (camera in front of the face, on the
 −y side); with --skull a third row, the skull in profile before / after /
 coloured by its own displacement. All panels of a row share one camera
 (parallel projection, screen up = −z), so the before and after panels are
 pixel-comparable. pyvista/VTK off-screen, smooth shading, light kit.
-
-export: skin (and skull) before and after as PLY (binary), OBJ (text) or
-STL (binary), single precision, the result's triangles.
 """
-import os
-import struct
+from __future__ import annotations
 
+import os
+
+import cv2
 import numpy as np
 
-from .errors import InputError
-from .log import get_logger
+from facepetsc.errors import InputError
+from facepetsc.log import get_logger
+from facepetsc.texture import write_rgb
+
+from .step import load_step
 
 log = get_logger(__name__)
 
@@ -33,67 +35,8 @@ VIEWS = {
 }
 
 
-# ---------------------------------------------------------------- reading
-
-def load_step(path, step=None, skull=False):
-    """What render/export need from a result file, validated.
-
-    step: 1-based step number, default the last one written. Returns a dict:
-    triangles, skin_before, skin_after, displacement, step, steps_done,
-    free (or None), skull_before/skull_after (when skull)."""
-    from .results import step_name
-    from .schema import RESULT_FORMAT, check_format, open_h5
-    path = os.fspath(path)
-    h5 = open_h5(path)
-    with h5:
-        check_format(h5, RESULT_FORMAT, path)
-        for name in ("mesh/triangles", "initial/skin"):
-            if name not in h5:
-                raise InputError(f"{path}: missing dataset /{name}")
-        steps = sorted(int(k) for k in h5["steps"].keys()) if "steps" in h5 else []
-        if not steps:
-            raise InputError(f"{path}: the result holds no step yet")
-        done = int(h5.attrs.get("steps_done", max(steps)))
-        steps = [k for k in steps if k <= done] or steps
-        if step is None:
-            step = steps[-1]
-        step = int(step)
-        if step not in steps:
-            raise InputError(f"{path}: step {step} out of range (steps {steps[0]}..{steps[-1]})")
-        g = h5[step_name(step)]
-        if "skin" not in g:
-            raise InputError(f"{path}: missing dataset /{step_name(step)}/skin")
-        out = {
-            "triangles": h5["mesh/triangles"][()].astype(np.int64),
-            "skin_before": h5["initial/skin"][()].astype(float),
-            "skin_after": g["skin"][()].astype(float),
-            "step": step, "steps_done": done,
-            "free": h5["free/vertex"][()].astype(bool) if "free/vertex" in h5 else None,
-            "fraction": g.attrs.get("fraction"),
-        }
-        out["displacement"] = (g["displacement"][()].astype(float) if "displacement" in g
-                               else out["skin_after"] - out["skin_before"])
-        if skull:
-            for name in ("initial/skull", f"{step_name(step)}/skull"):
-                if name not in h5:
-                    raise InputError(f"{path}: --skull: missing dataset /{name}")
-            out["skull_before"] = h5["initial/skull"][()].astype(float)
-            out["skull_after"] = g["skull"][()].astype(float)
-    nv = out["skin_before"].shape[0]
-    tri = out["triangles"]
-    if tri.ndim != 2 or tri.shape[1] != 3 or tri.size == 0 or tri.min() < 0 or tri.max() >= nv:
-        raise InputError(f"{path}: /mesh/triangles must be (nt, 3) indices into {nv} vertices")
-    for key in ("skin_before", "skin_after", "displacement", "skull_before", "skull_after"):
-        if key in out:
-            a = out[key]
-            if a.shape != (nv, 3):
-                raise InputError(f"{path}: {key} has shape {a.shape}, expected ({nv}, 3)")
-            if not np.all(np.isfinite(a)):
-                raise InputError(f"{path}: {key} of step {step} holds NaN/Inf")
-    return out
-
-
-def parse_size(text):
+def parse_size(text: str) -> tuple[int, int]:
+    """'WIDTHxHEIGHT' -> (width, height) in pixels."""
     try:
         w, h = (int(x) for x in str(text).lower().split("x"))
     except ValueError:
@@ -135,7 +78,7 @@ class Layout:
 
 
 def _polydata(points, triangles, scalars=None):
-    import pyvista as pv
+    pv = _pyvista()
     faces = np.hstack([np.full((len(triangles), 1), 3, np.int64), triangles]).ravel()
     mesh = pv.PolyData(np.asarray(points, dtype=float), faces)
     if scalars is not None:
@@ -161,17 +104,20 @@ def _camera(points, view, aspect, margin=1.2, hmargin=1.35):
 def _pyvista():
     """pyvista, off-screen; VTK's "bad X server connection" warning silenced
     (it falls back to off-screen rendering, which is what we want)."""
+    # imported here, not at the top: pyvista/VTK take about a second to import, and
+    # every command of the CLI imports this module
+    import pyvista as pv
     try:
         from vtkmodules.vtkCommonCore import vtkLogger
         vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_ERROR)
     except Exception:  # pragma: no cover - older VTK
         pass
-    import pyvista as pv
     pv.OFF_SCREEN = True
     return pv
 
 
-def render_result(path, out, step=None, size=(1800, 1200), skull=False, outline=True):
+def render_result(path: str | os.PathLike, out: str | os.PathLike, step: int | None = None,
+                  size: tuple[int, int] = (1800, 1200), skull: bool = False, outline: bool = True) -> Layout:
     """Render the panels of one step into the PNG `out` (atomically); returns the Layout."""
     data = load_step(path, step, skull=skull)
     pv = _pyvista()
@@ -249,7 +195,6 @@ def render_result(path, out, step=None, size=(1800, 1200), skull=False, outline=
     img = np.ascontiguousarray(img[..., :3])
     if outline:
         _draw_outlines(img, depth, layout, [r for r in rows if r != "frontal"], max(1, int(round(ph / 250))))
-    from .texture import write_rgb
     write_rgb(out, img)
     log.info("wrote %s (%dx%d, step %d of %d, max |displacement| %.3g mm)",
              out, w, h, data["step"], data["steps_done"], dmax)
@@ -261,7 +206,6 @@ def _draw_outlines(img, depth, layout, rows, thickness):
     is) drawn on the before and after panels of `rows`, in OUTLINE_RGB: where
     the face moved, the after panel shows the old outline beside the new one;
     where it did not, both panels stay identical."""
-    import cv2
     colour = tuple(int(round(255 * c)) for c in OUTLINE_RGB)
     for row in rows:
         x0, y0, x1, y1 = layout.panels[(row, "before")]
@@ -274,119 +218,3 @@ def _draw_outlines(img, depth, layout, rows, thickness):
             panel = np.ascontiguousarray(img[b0:b0 + hh, a0:a0 + ww])
             cv2.drawContours(panel, contours, -1, colour, thickness, lineType=cv2.LINE_AA)
             img[b0:b0 + hh, a0:a0 + ww] = panel
-
-
-# ---------------------------------------------------------------- export
-
-FORMATS = ("ply", "obj", "stl")
-
-
-def _atomic_write(path, data):
-    from .texture import _atomic_write_bytes
-    _atomic_write_bytes(path, data)
-
-
-def mesh_bytes(fmt, points, triangles, comment="", scalars=None):
-    """The file content of a triangle mesh in `fmt` (single precision)."""
-    pts = np.asarray(points, dtype="<f4")
-    tri = np.asarray(triangles, dtype=np.int64)
-    comment = " ".join(comment.split())
-    if fmt == "ply":
-        head = ["ply", "format binary_little_endian 1.0", f"comment {comment}" if comment else None,
-                "comment quality = |displacement| in mm" if scalars is not None else None,
-                f"element vertex {len(pts)}", "property float x", "property float y", "property float z"]
-        vdtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
-        if scalars is not None:
-            # "quality": the per-vertex scalar MeshLab and CloudCompare show
-            head.append("property float quality")
-            vdtype.append(("quality", "<f4"))
-        head += [f"element face {len(tri)}", "property list uchar int vertex_indices", "end_header"]
-        v = np.empty(len(pts), dtype=vdtype)
-        v["x"], v["y"], v["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
-        if scalars is not None:
-            v["quality"] = scalars
-        f = np.empty(len(tri), dtype=[("n", "u1"), ("i", "<i4", 3)])
-        f["n"], f["i"] = 3, tri
-        return ("\n".join(x for x in head if x is not None) + "\n").encode() + v.tobytes() + f.tobytes()
-    if fmt == "obj":
-        lines = [f"# {comment}"] if comment else []
-        lines.append(f"# {len(pts)} vertices, {len(tri)} triangles, mm")
-        body = "\n".join(lines) + "\n"
-        body += "".join(f"v {x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in pts.astype(float))
-        body += "".join(f"f {a} {b} {c}\n" for a, b, c in tri + 1)
-        return body.encode()
-    if fmt == "stl":
-        p = pts.astype(float)[tri]                                    # (nt, 3, 3)
-        n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-        norm = np.linalg.norm(n, axis=1, keepdims=True)
-        n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
-        rec = np.zeros(len(tri), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
-        rec["n"], rec["v"] = n, p
-        header = (comment or "facepetsc").encode("ascii", "replace")[:80].ljust(80, b" ")
-        if header.lower().startswith(b"solid"):         # some readers take "solid" for ASCII STL
-            header = b"facepetsc " + header[:70]
-        return header + struct.pack("<I", len(tri)) + rec.tobytes()
-    raise InputError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
-
-
-def export_paths(path, out, fmt, skull=False):
-    """{key: file path} for skin_before, skin_after (+ skull_before, skull_after)."""
-    stem = os.path.splitext(os.path.basename(os.fspath(path)))[0]
-    if out is None:
-        prefix = os.path.splitext(os.fspath(path))[0]
-    elif os.path.isdir(out) or str(out).endswith(os.sep):
-        prefix = os.path.join(out, stem)
-    else:
-        prefix = os.fspath(out)
-    keys = ["skin_before", "skin_after"] + (["skull_before", "skull_after"] if skull else [])
-    return {k: f"{prefix}_{k}.{fmt}" for k in keys}
-
-
-def export_result(path, fmt, step=None, out=None, skull=False):
-    """Write the meshes; returns {key: path}."""
-    fmt = str(fmt).lower()
-    if fmt not in FORMATS:
-        raise InputError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
-    data = load_step(path, step, skull=skull)
-    paths = export_paths(path, out, fmt, skull)
-    dmag = np.linalg.norm(data["displacement"], axis=1)
-    base = os.path.basename(os.fspath(path))
-    for key, target in paths.items():
-        surface, when = key.split("_")
-        label = "initial" if when == "before" else f"step {data['step']}"
-        comment = f"facepetsc {surface} {when} surgery ({label}) from {base}, mm, CT coordinates"
-        scalars = dmag if (fmt == "ply" and key == "skin_after") else None
-        _atomic_write(target, mesh_bytes(fmt, data[key], data["triangles"], comment, scalars))
-        log.info("wrote %s (%d vertices, %d triangles)", target, len(data[key]), len(data["triangles"]))
-    return paths
-
-
-# ---------------------------------------------------------------- commands
-
-def cmd_render(args):
-    render_result(args.file, args.out, step=args.step, size=parse_size(args.size), skull=args.skull)
-    return 0
-
-
-def cmd_export(args):
-    export_result(args.file, args.format, step=args.step, out=args.out, skull=args.skull)
-    return 0
-
-
-def register(subparsers):
-    p = subparsers.add_parser("render", help="PNG of the face before/after (profile, frontal) and the displacement")
-    p.add_argument("file", help="result.h5")
-    p.add_argument("--out", required=True, help="PNG to write (e.g. prediction.png)")
-    p.add_argument("--step", type=int, default=None, help="step K (1-based; default the last)")
-    p.add_argument("--size", default="1800x1200", help="image WIDTHxHEIGHT in pixels (default 1800x1200)")
-    p.add_argument("--skull", action="store_true", help="add a row with the skull before/after")
-    p.set_defaults(func=cmd_render)
-
-    p = subparsers.add_parser("export", help="skin (and skull) before/after as PLY, OBJ or STL")
-    p.add_argument("file", help="result.h5")
-    p.add_argument("--format", required=True, choices=FORMATS)
-    p.add_argument("--step", type=int, default=None, help="step K (1-based; default the last)")
-    p.add_argument("--out", default=None,
-                   help="folder (existing, or ending in /) or file-name prefix; default beside the result")
-    p.add_argument("--skull", action="store_true", help="the skull attachment surfaces too")
-    p.set_defaults(func=cmd_export)

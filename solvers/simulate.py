@@ -1,45 +1,43 @@
-"""`facepetsc simulate model.h5 --plan plan.toml --out result.h5 [--resume] [PETSc options]`.
+"""The step loop of `facepetsc simulate model.h5 --plan plan.toml --out result.h5`.
 
 Run it under mpirun; every rank reads the model and the plan, the FEM system
 is distributed, rank 0 writes the result after every finished step.
 """
+from __future__ import annotations
+
 import json
 import os
 import time
+from typing import Any
 
 import numpy as np
+from petsc4py import PETSc  # initialised by facepetsc.cli with the command line's PETSc options
+
+from facepetsc.errors import InputError
+from facepetsc.log import get_logger, progress
+from facepetsc.results import ResultWriter
+from facepetsc.schema import read_model, sha256_file
+
+from .assembly import collective, on_root
+from .plan import load_plan
+from .scene import Scene
+
+log = get_logger(__name__)
+
+# model.h5 root attributes a result carries over (the anatomical and coordinate frame)
+FRAME_ATTRS = ("anterior", "superior", "coordinate_frame", "ct_affine")
 
 
-def register(subparsers):
-    p = subparsers.add_parser("simulate", help="move bone as a plan says and predict the face (MPI)")
-    p.add_argument("model", help="model.h5 from facepetsc preprocess")
-    p.add_argument("--plan", required=True, help="plan.toml (see solvers/plan.py, run/plans/)")
-    p.add_argument("--out", required=True, help="result.h5 (result.xdmf is written beside it)")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted run from its last finished step")
-    p.add_argument("--max-steps", type=int, default=None,
-                   help="stop after this many steps (a batch-queue time slice); continue later with --resume")
-    p.set_defaults(func=cmd_simulate, collective=True)
-
-
-def _say(comm, quiet, message):
-    """A status line: rank 0 only (facepetsc.log), silent under quiet / --quiet."""
-    if not quiet:
-        from facepetsc.log import get_logger
-        get_logger(__name__).info(message)
-
-
-def run_simulation(model_path, plan_path, out, resume=False, quiet=True, comm=None, max_steps=None):
+def run_simulation(model_path: str, plan_path: str, out: str, resume: bool = False, quiet: bool = True,
+                   comm: Any = None, max_steps: int | None = None) -> np.ndarray:
     """The batch job; returns the skin displacement (nv, 3) after the last step
     run, on every rank. With max_steps the run stops early and leaves
-    `out`.partial for a later resume."""
-    from petsc4py import PETSc
+    `out`.partial for a later resume. Status lines (rank 0) unless quiet."""
 
-    from facepetsc.errors import InputError
-    from facepetsc.schema import read_model, sha256_file
+    def say(message):
+        if not quiet:
+            log.info(message)
 
-    from .assembly import collective, on_root
-    from .plan import load_plan
-    from .surgery import Scene
     pcomm = comm or PETSc.COMM_WORLD
     mpicomm = pcomm.tompi4py()
     t_start = time.perf_counter()
@@ -49,11 +47,11 @@ def run_simulation(model_path, plan_path, out, resume=False, quiet=True, comm=No
         os.remove(out + ".partial")
     scene = Scene(model, plan, comm=pcomm)
     nv = len(scene.uv)
-    _say(mpicomm, quiet, f"simulate: {len(scene.tris)} triangles, {scene.free_triangles} free triangles, "
+    say(f"simulate: {len(scene.tris)} triangles, {scene.free_triangles} free triangles, "
                          f"{scene.free_dofs} free DOFs per coordinate ({plan.boundary['mode']} region), "
                          f"{mpicomm.size} rank(s), spring model {plan.loading['spring_model']}")
     for name, (rms, mx) in scene.init_report.items():
-        _say(mpicomm, quiet, f"  initial FEM surface ({name}): {rms:.3f} mm RMS, {mx:.3f} mm max from the extracted surface")
+        say(f"  initial FEM surface ({name}): {rms:.3f} mm RMS, {mx:.3f} mm max from the extracted surface")
 
     writer = None
     done = 0
@@ -61,7 +59,6 @@ def run_simulation(model_path, plan_path, out, resume=False, quiet=True, comm=No
     skull = scene.skull0.copy()
 
     def open_writer():
-        from facepetsc.results import ResultWriter
         nonlocal writer, done, d, skull
         if resume:
             writer, done = ResultWriter.resume(out)
@@ -77,8 +74,9 @@ def run_simulation(model_path, plan_path, out, resume=False, quiet=True, comm=No
                        "initial/skull": scene.skull0, "initial/dofs": scene.a_init,
                        "free/vertex": scene.free_vertex.astype(np.uint8)}
             opts = PETSc.Options().getAll()
+            frame = {k: model["attrs"][k] for k in FRAME_ATTRS if k in model["attrs"]}
             writer = ResultWriter.create(out, initial, {
-                "model": os.path.abspath(model_path), "model_sha256": sha256_file(model_path),
+                **frame, "model_path": os.path.abspath(model_path), "model_sha256": sha256_file(model_path),
                 "plan": plan.text, "petsc_options": json.dumps(opts), "ranks": mpicomm.size,
                 "element": plan.loading["element"], "steps": plan.loading["steps"],
                 "spring_model": plan.loading["spring_model"],
@@ -92,22 +90,21 @@ def run_simulation(model_path, plan_path, out, resume=False, quiet=True, comm=No
         d = mpicomm.bcast(d, root=0)
         skull = mpicomm.bcast(skull, root=0)
         if done >= plan.loading["steps"]:
-            _say(mpicomm, quiet, f"simulate: all {done} steps were already done")
+            say(f"simulate: all {done} steps were already done")
     # None: the first step of this process assembles every triangle (a resumed
     # run too; partial re-assembly equals full to rounding)
     factor = None
-    from facepetsc.log import progress
     last = plan.loading["steps"] if max_steps is None else min(plan.loading["steps"], done + max_steps)
     for k in progress(range(done + 1, last + 1), total=last - done, desc="steps", quiet=quiet):
         d, skull, factor, info = scene.run_step(k, d, skull, factor)
         a = scene.a_init + d
         skin = a[0:3 * nv:3]
-        _say(mpicomm, quiet, f"  step {k}/{plan.loading['steps']}: max displacement "
+        say(f"  step {k}/{plan.loading['steps']}: max displacement "
                              f"{np.linalg.norm(d[0:3 * nv:3], axis=1).max():.3f} mm, "
                              f"{info['patches_recomputed']} patches recomputed, "
                              f"assemble {info['assemble_s']:.3f} s, solve {info['solve_s']:.3f} s, "
                              f"KSP {','.join(info['ksp_reason'])}")
-        on_root(mpicomm, lambda: writer.write_step(k, {"skin": skin, "displacement": skin - scene.skin0,
+        on_root(mpicomm, lambda: writer.write_step(k, {"displacement": skin - scene.skin0,
                                                         "skull": skull, "dofs": a}, info))
 
     def finish():
@@ -119,13 +116,7 @@ def run_simulation(model_path, plan_path, out, resume=False, quiet=True, comm=No
     on_root(mpicomm, finish)
     scene.close()
     if last == plan.loading["steps"]:
-        _say(mpicomm, quiet, f"simulate: wrote {out} (and {os.path.splitext(out)[0]}.xdmf)")
+        say(f"simulate: wrote {out} (and {os.path.splitext(out)[0]}.xdmf)")
     else:
-        _say(mpicomm, quiet, f"simulate: stopped after step {last}; continue with --resume ({out}.partial)")
+        say(f"simulate: stopped after step {last}; continue with --resume ({out}.partial)")
     return d[0:3 * nv:3]
-
-
-def cmd_simulate(args):
-    run_simulation(args.model, args.plan, args.out, resume=args.resume, quiet=False,
-                   max_steps=args.max_steps)
-    return 0

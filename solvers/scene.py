@@ -27,192 +27,20 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
-from facepetsc import fem
+from facepetsc import fem, texture
 from facepetsc import mesh as meshlib
+from facepetsc.cylinder import CylinderSurface
 from facepetsc.errors import InputError
 
-from .api import check_anchored
-from .assembly import FEMSystem, collective
-
-
-# ---------------------------------------------------------------- the surface S(u, v)
-
-
-class CylinderSurface:
-    """The extracted skin as a function of (u, v), from the range map r(theta, z)."""
-
-    def __init__(self, model):
-        ra = model["range_attrs"]
-        self.theta = np.asarray(model["range/theta"], dtype=float)
-        self.z = np.asarray(model["range/z"], dtype=float)
-        r = np.asarray(model["range/skin"], dtype=float)
-        if np.any(~np.isfinite(r)):
-            raise InputError("model: range/skin has NaN values; cannot evaluate the surface")
-        self.radius = float(ra["reference_radius"])
-        self.seam = float(ra["theta_seam"])
-        self.axis_xy = np.asarray(ra["axis_xy"], dtype=float)
-        self.r = r
-        dth = np.diff(self.theta)
-        self.dtheta = float(np.mean(dth))
-        self.dz = float(np.mean(np.diff(self.z))) if len(self.z) > 1 else 1.0
-        self.r_theta = np.gradient(r, self.dtheta, axis=1)
-        self.r_z = np.gradient(r, self.dz, axis=0) if len(self.z) > 1 else np.zeros_like(r)
-
-    def _interp(self, field, th, z):
-        fi = (th - self.theta[0]) / self.dtheta
-        fj = (z - self.z[0]) / self.dz
-        fi = np.clip(fi, 0, len(self.theta) - 1 - 1e-9)
-        fj = np.clip(fj, 0, len(self.z) - 1 - 1e-9)
-        i0, j0 = np.floor(fi).astype(int), np.floor(fj).astype(int)
-        a, b = fi - i0, fj - j0
-        i1 = np.minimum(i0 + 1, len(self.theta) - 1)
-        j1 = np.minimum(j0 + 1, len(self.z) - 1)
-        return ((1 - a) * (1 - b) * field[j0, i0] + a * (1 - b) * field[j0, i1]
-                + (1 - a) * b * field[j1, i0] + a * b * field[j1, i1])
-
-    def theta_of(self, u):
-        return self.seam + np.asarray(u) / self.radius
-
-    def evaluate(self, uv):
-        """Points (n, 3) and derivatives dS/du, dS/dv (n, 3) at (u, v)."""
-        uv = np.asarray(uv, dtype=float)
-        th = self.theta_of(uv[:, 0])
-        z = uv[:, 1]
-        r = self._interp(self.r, th, z)
-        rt = self._interp(self.r_theta, th, z)
-        rz = self._interp(self.r_z, th, z)
-        c, s = np.cos(th), np.sin(th)
-        p = np.stack([self.axis_xy[0] + r * c, self.axis_xy[1] + r * s, z], axis=1)
-        du = np.stack([rt * c - r * s, rt * s + r * c, np.zeros_like(r)], axis=1) / self.radius
-        dv = np.stack([rz * c, rz * s, np.ones_like(r)], axis=1)
-        return p, du, dv
-
-
-# ---------------------------------------------------------------- initialisation
-
-
-def _dofs_from_derivatives(dofmap, values, du_v, dv_v, du_m, dv_m):
-    """(ndof, 3) DOF vector from vertex values/derivatives and midpoint derivatives."""
-    a = np.empty((dofmap.ndof, 3))
-    nv = dofmap.nv
-    a[0:3 * nv:3] = values
-    a[1:3 * nv:3] = du_v
-    a[2:3 * nv:3] = dv_v
-    n = dofmap.edge_normals()
-    a[3 * nv:] = n[:, 0:1] * du_m + n[:, 1:2] * dv_m
-    return a
-
-
-def init_seed(dofmap, skin, normals, surface):
-    """Seed eq. 18-19: directions from the vertex normal (w_u along a_cyl x n,
-    w_v along w_u x n), magnitudes from the cylindrical parameterisation."""
-    _, du, _ = surface.evaluate(dofmap.points)
-    axis = np.array([0.0, 0.0, 1.0])
-    tu = np.cross(axis, normals)
-    tu /= np.linalg.norm(tu, axis=1, keepdims=True)
-    tu *= np.sign(np.einsum("ij,ij->i", tu, du))[:, None]
-    w_u = tu * np.linalg.norm(du, axis=1, keepdims=True)
-    tv = np.cross(w_u, normals)
-    tv = tv / tv[:, 2:3]  # v = z: the z component of w_v is 1
-    ev = dofmap.edge_vertices
-    return _dofs_from_derivatives(dofmap, skin, w_u, tv, w_u[ev].mean(axis=1), tv[ev].mean(axis=1))
-
-
-def init_lsq(dofmap, skin):
-    """Least-squares quadratic fit of the skin over each vertex's two-ring in (u, v)."""
-    nv = dofmap.nv
-    indptr, nbr = meshlib.vertex_neighbours(dofmap.triangles, nv)
-    import scipy.sparse as sp
-    adj = sp.csr_matrix((np.ones(len(nbr)), nbr, indptr), shape=(nv, nv))
-    ring2 = ((adj + adj @ adj) > 0).tocsr()
-    ring2.setdiag(0)
-    ring2.eliminate_zeros()
-    counts = np.diff(ring2.indptr)
-    rows = np.repeat(np.arange(nv), counts)
-    cols = ring2.indices
-    d = dofmap.points[cols] - dofmap.points[rows]                      # (m, 2)
-    phi = np.stack([d[:, 0], d[:, 1], 0.5 * d[:, 0] ** 2, d[:, 0] * d[:, 1], 0.5 * d[:, 1] ** 2], axis=1)
-    h2 = np.bincount(rows, weights=np.sum(d * d, axis=1), minlength=nv) / np.maximum(counts, 1)
-    w = 1.0 / (np.sum(d * d, axis=1) + 1e-3 * h2[rows])                # nearer points weigh more
-    mtx = np.zeros((nv, 5, 5))
-    rhs = np.zeros((nv, 5, 3))
-    dx = skin[cols] - skin[rows]
-    for p in range(5):
-        rhs[:, p] = np.stack([np.bincount(rows, weights=w * phi[:, p] * dx[:, c], minlength=nv) for c in range(3)], 1)
-        for q in range(p, 5):
-            mtx[:, p, q] = mtx[:, q, p] = np.bincount(rows, weights=w * phi[:, p] * phi[:, q], minlength=nv)
-    # tiny Tikhonov term on the curvature keeps boundary fits with few neighbours regular
-    scale = np.maximum(np.trace(mtx, axis1=1, axis2=2), 1e-300)
-    mtx[:, 2:, 2:] += 1e-10 * scale[:, None, None] * np.eye(3)
-    coef = np.linalg.solve(mtx, rhs)                                   # (nv, 5, 3)
-    g_u, g_v = coef[:, 0], coef[:, 1]
-    huu, huv, hvv = coef[:, 2], coef[:, 3], coef[:, 4]
-    ev = dofmap.edge_vertices
-    mid = dofmap.edge_midpoints()
-    du_m = np.zeros((dofmap.ne, 3))
-    dv_m = np.zeros((dofmap.ne, 3))
-    for end in range(2):
-        i = ev[:, end]
-        off = mid - dofmap.points[i]
-        du_m += g_u[i] + huu[i] * off[:, 0:1] + huv[i] * off[:, 1:2]
-        dv_m += g_v[i] + huv[i] * off[:, 0:1] + hvv[i] * off[:, 1:2]
-    return _dofs_from_derivatives(dofmap, skin, g_u, g_v, 0.5 * du_m, 0.5 * dv_m)
-
-
-def init_range(dofmap, skin, surface):
-    """Exact derivatives of the range-map surface S(u, v) at vertices and midpoints."""
-    _, du, dv = surface.evaluate(dofmap.points)
-    _, du_m, dv_m = surface.evaluate(dofmap.edge_midpoints())
-    return _dofs_from_derivatives(dofmap, skin, du, dv, du_m, dv_m)
-
-
-def surface_distance(dofmap, a, surface, geometry=None):
-    """RMS and max distance (mm) of the FEM surface from S(u, v) at 4 points per triangle."""
-    geo = geometry or fem.Geometry(dofmap, "paper")
-    lam = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
-    val, _, _ = geo.evaluate(a[dofmap.cell_dofs], lam)                   # (nt, 4, 3)
-    uv = np.einsum("qk,ekd->eqd", lam, dofmap.points[dofmap.triangles]).reshape(-1, 2)
-    p, _, _ = surface.evaluate(uv)
-    dist = np.linalg.norm(val.reshape(-1, 3) - p, axis=1)
-    return float(np.sqrt(np.mean(dist ** 2))), float(dist.max())
-
-
-# ---------------------------------------------------------------- the scene
-
-
-MIN_MAP_PIXELS = 8
-
-
-def read_map(path, what):
-    """A painted (u, v) map as RGB; refused when too small to hold a region.
-
-    Maps scale to the mesh's (u, v) box (facepetsc.texture), so any larger
-    size and aspect ratio is valid."""
-    from facepetsc import texture
-    rgb = texture.read_rgb(path)
-    if min(rgb.shape[:2]) < MIN_MAP_PIXELS:
-        raise InputError(f"plan: {what} {path} is {rgb.shape[1]}x{rgb.shape[0]} pixels; "
-                         f"a map needs at least {MIN_MAP_PIXELS} pixels each way")
-    return rgb
-
-
-def variation_factor(path, uv, tris, variation):
-    """Per-triangle factor 1 + variation * (2 g - 1), g in [0, 1] the map's grey
-    value at the triangle's centroid (mid grey = 1; the texture convention of
-    facepetsc.texture)."""
-    from facepetsc import texture
-    rgb = read_map(path, "material map").astype(float)
-    grey = rgb.mean(axis=2) / 255.0
-    centroids = uv[tris].mean(axis=1)
-    g = texture.sample(grey, centroids, uv.min(axis=0), uv.max(axis=0))
-    return 1.0 + variation * (2.0 * g - 1.0)
-
+from .assembly import FEMSystem, check_anchored, collective
+from .initialisation import init_lsq, init_range, init_seed, surface_distance
+from .maps import read_map, variation_factor
 
 
 class Scene:
     """Everything a plan needs on a model, identical on every rank."""
 
-    def __init__(self, model, plan, comm=None, log=print):
+    def __init__(self, model, plan, comm=None):
         self.plan = plan
         self.uv = np.asarray(model["mesh/uv"], dtype=float)
         self.tris = np.asarray(model["mesh/triangles"], dtype=np.int64)
@@ -282,7 +110,6 @@ class Scene:
         b = self.plan.boundary
         nv = len(self.uv)
         if b["mode"] == "map":
-            from facepetsc import texture
             return texture.free_from_rgb(read_map(self.plan.resolve(b["map"]), "boundary map"), self.uv)
         reach = np.zeros(nv, dtype=bool)
         reach[self.si[self.moving_skull[self.sj] & (self.sc > 0)]] = True

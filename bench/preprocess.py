@@ -1,4 +1,4 @@
-"""Stage-by-stage preprocessing times: `python bench/bench_preprocess.py [--big] [--csv out.csv]`.
+"""Stage-by-stage preprocessing times: `facepetsc bench preprocess [--big] [--csv out.csv]`.
 
 `--picture docs/preprocess_cthead.png` also draws the cthead skin and skull
 meshes; `--cthead-only` skips the phantom.
@@ -14,14 +14,17 @@ import time
 
 import numpy as np
 
-from preprocess import commands
-from preprocess.phantom import Phantom
-from preprocess.volume import Volume, read_volume
+from facepetsc.preprocess.ct_io import Volume, read_volume
+from facepetsc.preprocess.defaults import default_params
+from facepetsc.preprocess.phantom import Phantom
+from facepetsc.preprocess.pipeline import run_pipeline, write_model
 
-CTHEAD = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "cthead.npz")
+# the shipped CT beside the checkout (../shared/data); FACEPETSC_CT overrides
+CTHEAD = os.environ.get("FACEPETSC_CT", os.path.join(os.getcwd(), "..", "shared", "data", "cthead.npz"))
 
 
 def picture(model, path):
+    # matplotlib only for this figure: a late import keeps the other benchmarks free of it
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -40,21 +43,23 @@ def picture(model, path):
         pc = Poly3DCollection(p, facecolors=np.clip(np.outer(shade, colour), 0, 1), edgecolors="none")
         ax.add_collection3d(pc)
         c, h = v.mean(0), 0.36 * np.ptp(v, axis=0).max()
-        ax.set_xlim(c[0] - h, c[0] + h); ax.set_ylim(c[1] - h, c[1] + h); ax.set_zlim(c[2] - h, c[2] + h)
+        ax.set_xlim(c[0] - h, c[0] + h)
+        ax.set_ylim(c[1] - h, c[1] + h)
+        ax.set_zlim(c[2] - h, c[2] + h)
         ax.set_box_aspect((1, 1, 1))
         ax.view_init(elev=10, azim=-65)           # from the face side (small y), three-quarter view
         ax.set_axis_off()
         ax.set_title(f"cthead.npz {title}: {len(tris)} triangles", fontsize=9)
-    fig.text(0.5, 0.02, "CT: Stanford CThead, courtesy of North Carolina Memorial Hospital, University of North Carolina",
-             ha="center", fontsize=8)
+    fig.text(0.5, 0.02, "CT: Stanford CThead, courtesy of North Carolina Memorial Hospital, "
+             "University of North Carolina", ha="center", fontsize=8)
     fig.subplots_adjust(left=0, right=1, bottom=0.04, top=0.96, wspace=0)
     fig.savefig(path, dpi=100)
 
 
 def run(name, src, out, pic=None):
     t = time.perf_counter()
-    model, info = commands.run_pipeline(src, commands.default_params())
-    commands.write_model(out, model, info)
+    model, info = run_pipeline(src, default_params())
+    write_model(out, model, info)
     total = time.perf_counter() - t
     if pic:
         picture(model, pic)
@@ -65,16 +70,11 @@ def run(name, src, out, pic=None):
     return row
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--big", action="store_true")
-    ap.add_argument("--csv", default="bench_preprocess.csv")
-    ap.add_argument("--picture", default=None, help="draw the cthead skin and skull meshes to this PNG")
-    ap.add_argument("--cthead-only", action="store_true")
-    a = ap.parse_args()
+def run_preprocess(a: argparse.Namespace) -> int:
+    """The stage table of the cases (and CSV)."""
     rows = [run("cthead 256x256x113", read_volume(CTHEAD), "/tmp/bench_cthead_model.h5", a.picture)]
     if a.cthead_only:
-        return
+        return 0
     shape = (300, 512, 512) if a.big else (150, 256, 256)
     sp = (0.6, 0.5, 0.5) if a.big else (1.0, 0.8, 0.8)
     ph = Phantom(shape, sp)
@@ -83,11 +83,9 @@ def main():
     print(f"phantom generation {time.perf_counter() - t:.1f} s (not counted)")
     rows.append(run(f"phantom {shape[2]}x{shape[1]}x{shape[0]}", vol, "/tmp/bench_phantom_model.h5"))
     keys = list(dict.fromkeys(k for r in rows for k in r))
+    os.makedirs(os.path.dirname(os.path.abspath(a.csv)), exist_ok=True)
     with open(a.csv, "w", newline="") as f:
         w = csv.DictWriter(f, keys)
         w.writeheader()
         w.writerows(rows)
-
-
-if __name__ == "__main__":
-    main()
+    return 0

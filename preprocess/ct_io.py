@@ -73,7 +73,8 @@ def _check_array(vol, spacing, path):
     vol = np.asarray(vol)
     spacing = np.asarray(spacing, dtype=float).ravel()
     if vol.ndim != 3 or min(vol.shape) < 2:
-        raise VolumeError(f"{path}: volume must be 3-D (z, y, x) with at least 2 voxels per axis, got shape {vol.shape}")
+        raise VolumeError(f"{path}: volume must be 3-D (z, y, x) with at least 2 voxels per axis, "
+                          f"got shape {vol.shape}")
     if vol.dtype.kind not in "iuf":
         raise VolumeError(f"{path}: volume has non-numeric dtype {vol.dtype}")
     if spacing.shape != (3,) or not np.all(np.isfinite(spacing)) or np.any(spacing <= 0):

@@ -3,8 +3,8 @@ predicted-displacement error against wall time (triangle budget, automatic
 region margin, step count). One rank; prints tables, writes CSV and a PNG.
 
     source run/env.sh
-    python bench/bench_surgery.py                 # shipped CT and the phantom
-    python bench/bench_surgery.py --quick         # smaller budgets, for a look
+    facepetsc bench surgery                 # shipped CT and the phantom
+    facepetsc bench surgery --quick         # smaller budgets, for a look
 
 Error = displacement of a run minus that of a fine reference run, evaluated
 at the reference mesh's skin vertices in (u, v) (every model of one CT shares
@@ -14,26 +14,28 @@ moves by more than 0.1 mm.
 import argparse
 import csv
 import os
-import sys
 import time
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.dirname(HERE))
+from facepetsc import fem
+from facepetsc.preprocess.defaults import default_params
+from facepetsc.preprocess.phantom import Phantom, write_phantom
+from facepetsc.preprocess.pipeline import run_pipeline, write_model
+from facepetsc.results import ResultFile
+from facepetsc.solvers.simulate import run_simulation
 
-import petsc4py  # noqa: E402
+from .preprocess import CTHEAD as CT
 
-petsc4py.init([])
 
-from scipy.spatial import cKDTree  # noqa: E402
-
-from facepetsc import cli, fem  # noqa: E402
-from facepetsc.results import read_result  # noqa: E402
-from facepetsc.schema import read_model  # noqa: E402
-from solvers.commands import run_simulation  # noqa: E402
-
-CT = os.path.join(os.path.dirname(HERE), "..", "shared", "data", "cthead.npz")
+def read_last_step(path):
+    """The mesh, initial state, root attributes and last step of a result file."""
+    with ResultFile(path) as r:
+        steps = [r.step(k) for k in r.steps]
+        return {"mesh/uv": r.dataset("mesh/uv"), "mesh/triangles": r.triangles,
+                "initial/skin": r.initial_skin, "initial/dofs": r.dataset("initial/dofs"),
+                "attrs": r.attrs, "steps": steps}
 
 PLANS = {
     # mandible boxes: cthead (University of North Carolina) and the phantom of preprocess/phantom.py
@@ -103,7 +105,7 @@ def run(model, text, out, tag):
     t0 = time.perf_counter()
     run_simulation(model, plan, path)
     wall = time.perf_counter() - t0
-    res = read_result(path)
+    res = read_last_step(path)
     st = [s["attrs"] for s in res["steps"]]
     res["fem_s"] = float(sum(a["assemble_s"] + a["solve_s"] for a in st))
     res["wall_s"] = wall
@@ -118,28 +120,25 @@ def error(res, ref):
     return float(np.sqrt(np.mean(diff ** 2))), float(diff.max())
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--out", default="out/bench_surgery")
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--scenes", nargs="+", default=["cthead", "phantom"])
-    args = ap.parse_args()
+def run_surgery(args: argparse.Namespace) -> int:
+    """The studies of the scenes (tables, CSV, PNG); one rank."""
     os.makedirs(args.out, exist_ok=True)
     budgets = [2500, 7000] if args.quick else [2500, 7000, 39000]
     rows = []
     for scene in args.scenes:
         base = os.path.join(args.out, scene)
         if scene == "cthead":
-            src, extra = CT, ["--intensity-offset", "-1024"]
+            src, extra = CT, {"intensity_offset": -1024.0}
         else:
-            src, extra = base + "_ct.npz", []
+            src, extra = base + "_ct.npz", {}
             if not os.path.exists(src):
-                cli.main(["phantom", "--out", src, "--shape", "60,120,120"])
+                write_phantom(src, Phantom((60, 120, 120), (2.0, 1.0, 1.0)))
         models = {}
         for b in budgets:
             models[b] = f"{base}_model_{b}.h5"
             if not os.path.exists(models[b]):
-                cli.main(["preprocess", src, "--out", models[b], "--triangles", str(b), "--quiet"] + extra)
+                model, info = run_pipeline(src, default_params(triangles=b, **extra))
+                write_model(models[b], model, info)
         fine, mid = budgets[-1], budgets[1]
         ref = run(models[fine], plan_toml(scene, margin=20.0), base, f"ref_{fine}")
 
@@ -158,7 +157,8 @@ def main():
             add("budget", b, res, ref)
         ref_all = run(models[mid], plan_toml(scene, margin=1000.0), base, "margin_all")
         for margin in (10.0, 20.0, 40.0):
-            add("margin", margin, run(models[mid], plan_toml(scene, margin=margin), base, f"margin_{margin:g}"), ref_all)
+            res = run(models[mid], plan_toml(scene, margin=margin), base, f"margin_{margin:g}")
+            add("margin", margin, res, ref_all)
         add("margin", "all", ref_all, ref_all)
         ref_steps = run(models[mid], plan_toml(scene, steps=16), base, "steps_16")
         for n in (1, 2, 4, 8):
@@ -182,6 +182,7 @@ def main():
         w.writerows(rows)
     print(f"# wrote {path}")
     try:
+        # matplotlib only for this figure: a late import keeps the other benchmarks free of it
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
@@ -202,7 +203,4 @@ def main():
         print(f"# wrote {png}")
     except ImportError:
         pass
-
-
-if __name__ == "__main__":
-    main()
+    return 0

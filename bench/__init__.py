@@ -1,0 +1,1 @@
+"""facepetsc.bench: the benchmarks, one home (`facepetsc bench plate|system|preprocess|surgery`)."""

@@ -1,0 +1,62 @@
+"""`facepetsc bench plate|system|preprocess|surgery`: the benchmarks (facepetsc.bench),
+speed against error, printed as tables and written as CSV (and PNG)."""
+from __future__ import annotations
+
+import argparse
+
+# The handlers import the benchmark modules late: plate, system and surgery import
+# petsc4py.PETSc, which must come after facepetsc.cli.init_petsc has handed PETSc the
+# command line's options (-log_view, -ksp_type ...).
+
+def cmd_plate(args: argparse.Namespace) -> int:
+    from facepetsc.bench.plate import run_plate
+    return run_plate(args)
+
+
+def cmd_system(args: argparse.Namespace) -> int:
+    from facepetsc.bench.system import run_system
+    return run_system(args)
+
+
+def cmd_preprocess(args: argparse.Namespace) -> int:
+    from facepetsc.bench.preprocess import run_preprocess
+    return run_preprocess(args)
+
+
+def cmd_surgery(args: argparse.Namespace) -> int:
+    from facepetsc.bench.surgery import run_surgery
+    return run_surgery(args)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("bench", help="benchmarks: speed against error")
+    sub = p.add_subparsers(dest="bench", metavar="BENCH", required=True)
+    plate = sub.add_parser("plate", help="clamped unit square plate under uniform load (MPI)")
+    plate.add_argument("--element", default="all", choices=["paper", "hct", "all"])
+    plate.add_argument("--levels", type=int, default=5, help="refinement levels 1..N (level L: 4*4^L triangles)")
+    plate.add_argument("--json", action="store_true", help="one JSON object per row")
+    plate.add_argument("--peer", choices=["skfem"], help="also run scikit-fem's Argyris element (rank 0)")
+    plate.add_argument("--repeat", type=int, default=3)
+    plate.add_argument("--csv", default=None, help="write the rows here (default out/bench_plate.csv)")
+    plate.set_defaults(func=cmd_plate, collective=True)
+
+    system = sub.add_parser("system", help="assembly + factorisation + 3 solves of face-sized systems (MPI)")
+    system.add_argument("--triangles", type=int, nargs="+", default=[3100, 40000])
+    system.add_argument("--element", default="all", choices=["paper", "hct", "all"])
+    system.add_argument("--repeat", type=int, default=3)
+    system.add_argument("--json", action="store_true")
+    system.add_argument("--csv", default=None, help="default out/bench_system_np<ranks>.csv")
+    system.set_defaults(func=cmd_system, collective=True)
+
+    pre = sub.add_parser("preprocess", help="stage-by-stage preprocess times on the shipped CT and a phantom")
+    pre.add_argument("--big", action="store_true", help="phantom 512x512x300 instead of 256x256x150")
+    pre.add_argument("--csv", default="out/bench_preprocess.csv")
+    pre.add_argument("--picture", default=None, help="draw the cthead skin and skull meshes to this PNG")
+    pre.add_argument("--cthead-only", action="store_true")
+    pre.set_defaults(func=cmd_preprocess)
+
+    surgery = sub.add_parser("surgery", help="surgery plausibility and displacement error against time (1 rank)")
+    surgery.add_argument("--out", default="out/bench_surgery")
+    surgery.add_argument("--quick", action="store_true", help="smaller budgets, for a look")
+    surgery.add_argument("--scenes", nargs="+", default=["cthead", "phantom"], choices=["cthead", "phantom"])
+    surgery.set_defaults(func=cmd_surgery)

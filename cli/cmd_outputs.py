@@ -1,0 +1,48 @@
+"""`facepetsc render`, `facepetsc export` and `facepetsc inspect`: result files made
+visible, exported and summarised (facepetsc.outputs)."""
+from __future__ import annotations
+
+import argparse
+
+from facepetsc.outputs.export import FORMATS, export_result
+from facepetsc.outputs.inspect import summarise
+from facepetsc.outputs.render import parse_size, render_result
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    render_result(args.file, args.out, step=args.step, size=parse_size(args.size), skull=args.skull)
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    export_result(args.file, args.format, step=args.step, out=args.out, skull=args.skull)
+    return 0
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    for line in summarise(args.file):
+        print(line)
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("render", help="PNG of the face before/after (profile, frontal) and the displacement")
+    p.add_argument("file", help="result.h5")
+    p.add_argument("--out", required=True, help="PNG to write (e.g. prediction.png)")
+    p.add_argument("--step", type=int, default=None, help="step K (1-based; default the last)")
+    p.add_argument("--size", default="1800x1200", help="image WIDTHxHEIGHT in pixels (default 1800x1200)")
+    p.add_argument("--skull", action="store_true", help="add a row with the skull before/after")
+    p.set_defaults(func=cmd_render)
+
+    p = subparsers.add_parser("export", help="skin (and skull) before/after as PLY, OBJ or STL")
+    p.add_argument("file", help="result.h5")
+    p.add_argument("--format", required=True, choices=FORMATS)
+    p.add_argument("--step", type=int, default=None, help="step K (1-based; default the last)")
+    p.add_argument("--out", default=None,
+                   help="folder (existing, or ending in /) or file-name prefix; default beside the result")
+    p.add_argument("--skull", action="store_true", help="the skull attachment surfaces too")
+    p.set_defaults(func=cmd_export)
+
+    p = subparsers.add_parser("inspect", help="human summary of a model.h5 / result.h5 (any project HDF5 file)")
+    p.add_argument("file", help="HDF5 file")
+    p.set_defaults(func=cmd_inspect)

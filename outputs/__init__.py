@@ -1,0 +1,1 @@
+"""facepetsc.outputs: result files made visible and usable (render, export, inspect)."""

@@ -1,0 +1,164 @@
+"""CT in, model.h5 out: the preprocess pipeline (`facepetsc preprocess`).
+
+The pipeline (docs/preprocess.md): read -> body mask -> tissue thresholds ->
+range maps (Canny + outside-in rays) -> spike filter -> face z-range ->
+adaptive (u, v) mesh -> normals, skull points along inward normals ->
+springs with series stiffness -> model.h5 (facepetsc.schema, atomic write).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from typing import Any
+
+import h5py
+import numpy as np
+
+from facepetsc.cylinder import cylinder_points, u_of_theta
+from facepetsc.errors import InputError
+from facepetsc.log import get_logger
+from facepetsc.schema import MODEL_FORMAT, atomic_path, write_dataset, write_root_attrs
+
+from . import meshing, springs, surface, tissue
+from .ct_io import Volume, read_volume
+from .defaults import FACE_DIRECTIONS
+
+log = get_logger(__name__)
+
+
+def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> tuple[dict, dict]:
+    """Everything up to the file write; returns (model dict, info dict).
+
+    source: a Volume or a CT path; params: preprocess.defaults.default_params()."""
+    p = params
+    times = {}
+    t0 = time.perf_counter()
+
+    def lap(name):
+        nonlocal t0
+        t = time.perf_counter()
+        times[name] = t - t0
+        log.info("%s: %.2f s", name, t - t0)
+        t0 = t
+
+    vol = source if isinstance(source, Volume) else read_volume(source, p["intensity_offset"], p["slice_tol"])
+    hu, sp = vol.data, np.asarray(vol.spacing, float)
+    lap("read")
+    if not np.all(np.isfinite(hu)):
+        raise InputError(f"{vol.source}: volume contains NaN/Inf")
+    if p["face_direction"] not in FACE_DIRECTIONS:
+        raise InputError(f"--face-direction must be one of {sorted(FACE_DIRECTIONS)}")
+    face_theta = FACE_DIRECTIONS[p["face_direction"]]
+    mask = surface.body_mask(hu, sp, p["air_threshold"], p["body_opening_mm"], face_theta, p["face_reconstruct_mm"])
+    lap("body_mask")
+    if p["thresholds"] is not None:
+        thresholds = np.asarray(p["thresholds"], float)
+        gmm = {}
+    else:
+        thresholds, gmm = tissue.histogram_thresholds(hu, mask, p["air_threshold"], p["bone_threshold"])
+    table = tissue.DEFAULT_STIFFNESS if p["stiffness"] is None else p["stiffness"]
+    bone_thr = float(thresholds[-1])
+    lap("tissue")
+    axis_xy = surface.axis_from_mask(mask, sp)
+    theta_seam = float(np.mod(face_theta + np.pi, 2 * np.pi))
+    area = mask.sum(axis=(1, 2))
+    r_est = float(np.sqrt(area[area > 0].mean() / np.pi) * sp[2])
+    if p["dtheta_deg"]:
+        nt = int(round(360.0 / float(p["dtheta_deg"])))
+    else:
+        nt = int(np.ceil(2 * np.pi * r_est * 1.3 / sp[2]))
+    if nt < 16:
+        raise InputError(f"angular step too coarse: {nt} rays")
+    theta = theta_seam + np.arange(nt) * (2 * np.pi / nt)
+    z_all = np.arange(hu.shape[0]) * sp[0]
+    if p["z_range_mm"] is not None:
+        zlo, zhi = (float(v) for v in p["z_range_mm"])
+        rows = np.flatnonzero((z_all >= zlo - 1e-9) & (z_all <= zhi + 1e-9))
+        if len(rows) < 2:
+            raise InputError(f"--z-range {zlo:g},{zhi:g} mm holds fewer than 2 slices (scan z 0..{z_all[-1]:g} mm)")
+    else:
+        rows = np.arange(hu.shape[0])
+    metal = surface.metal_slices(hu, p["metal_hu"], p["metal_min_voxels"])
+    skin_raw, skull_r = surface.range_maps(hu, mask, sp, axis_xy, theta, p["air_threshold"], bone_thr,
+                                           p["max_spring_length_mm"], canny=p["canny"], slices=rows)
+    lap("range_maps")
+    skin_r, spikes = surface.despike(skin_raw, p["spike_mm"], tuple(p["spike_window"]))
+    mrows = metal[rows]
+    skin_r, holes = surface.restore_holes(hu, sp, axis_xy, theta, rows, skin_raw, skin_r, p["air_threshold"],
+                                          keep_rows=~mrows)
+    spikes &= ~holes
+    corrupt = np.zeros(skin_raw.shape, bool)
+    corrupt[mrows] = surface.streak_rays(hu, sp, axis_xy, theta, rows[mrows], skin_raw[mrows], p["air_threshold"],
+                                         p["metal_hu"])
+    skin_r, streaks = surface.streak_repair(skin_r, corrupt, mrows, p["spike_mm"], tuple(p["spike_window"]))
+    spikes |= streaks
+    if p["z_range_mm"] is None:
+        lo, hi, nose = surface.face_z_range(skin_r, z_all[rows], theta, face_theta)
+        sl = slice(lo, hi + 1)
+        rows, skin_r, skin_raw, skull_r, spikes = rows[sl], skin_r[sl], skin_raw[sl], skull_r[sl], spikes[sl]
+        streaks, mrows = streaks[sl], mrows[sl]
+    lap("despike")
+    z = z_all[rows]
+    bad = ~np.isfinite(skin_r)
+    if bad.any():
+        k = np.flatnonzero(bad.any(axis=1))
+        raise InputError(f"no skin found on {int(bad.sum())} rays in slices z = {z[k[0]]:g}..{z[k[-1]]:g} mm; "
+                         f"give a --z-range inside the body")
+    R = float(np.median(skin_r))
+    U = u_of_theta(theta, R, theta_seam)
+    P = cylinder_points(axis_xy, skin_r, theta[None, :], z[:, None])
+    uv, tris, sel, minfo = meshing.adaptive_mesh(U, z, P, max_dev=None if p["triangles"] else p["max_deviation_mm"],
+                                                 budget=p["triangles"], coarse=p["coarse"])
+    skin_v = P.reshape(-1, 3)[sel]
+    lap("mesh")
+    normals = springs.vertex_normals(skin_v, tris, axis_xy)
+    skull_v, hit, _ = springs.trace_to_bone(hu, sp, skin_v, -normals, bone_thr, p["max_spring_length_mm"],
+                                            step=p["trace_step_mm"])
+    lap("skull")
+    spr = springs.build_springs(hu, sp, skin_v, skull_v, hit, tris, thresholds, table, step=p["stiffness_step_mm"])
+    lap("springs")
+    model = {
+        "mesh/uv": uv, "mesh/triangles": tris.astype(np.int64), "skin/vertices": skin_v, "skin/normals": normals,
+"skull/vertices": skull_v, "skull/hit": hit.astype(np.uint8),
+        "range/theta": theta, "range/z": z, "range/skin": skin_r,
+        "tissue/names": np.array(tissue.NAMES),
+        "tissue/stiffness": np.array([table[n] for n in tissue.NAMES], float),
+        "tissue/thresholds": thresholds,
+    }
+    for key, val in spr.items():
+        model[f"springs/{key}"] = val
+    used = dict(p)
+    used.update({"thresholds_used": thresholds, "stiffness_table": {n: table[n] for n in tissue.NAMES},
+                 "ntheta": nt, "z_rows": [int(rows[0]), int(rows[-1])], **{k: v for k, v in gmm.items()}})
+    info = {"volume": vol, "times": times, "mesh": minfo, "axis_xy": axis_xy, "R": R, "theta_seam": theta_seam,
+            "params": used, "spikes_replaced": int(spikes.sum()), "holes_kept": int(holes.sum()),
+            "streak_replaced": streaks,
+            "metal_rows": mrows, "skin_raw": skin_raw, "rows": rows,
+            "mask": mask, "misses": int((~hit).sum()), "skull_range": skull_r}
+    return model, info
+
+
+def write_model(path: str | os.PathLike, model: dict[str, Any], info: dict[str, Any]) -> None:
+    """Write model.h5 atomically (docs/schema.md)."""
+    vol = info["volume"]
+    t = time.perf_counter()
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w") as h5:
+            write_root_attrs(h5, MODEL_FORMAT, info["params"], source=str(vol.source), source_sha256=vol.sha256,
+                             intensity_offset=float(vol.intensity_offset), spacing_mm=np.asarray(vol.spacing, float),
+                             volume_shape=np.asarray(vol.shape, np.int64), origin_mm=np.asarray(vol.origin, float),
+                             input_note=vol.note, stage_seconds=json.dumps(info["times"]))
+            for name, data in model.items():
+                write_dataset(h5, name, data)
+            g = h5["range"]
+            g.attrs["axis_xy"] = np.asarray(info["axis_xy"], float)
+            g.attrs["reference_radius"] = float(info["R"])
+            g.attrs["theta_seam"] = float(info["theta_seam"])
+            g.attrs["axis"] = np.array([0.0, 0.0, 1.0])
+            g.attrs["spikes_replaced"] = info["spikes_replaced"]
+            m = h5["mesh"]
+            for key in ("deviation_rms_mm", "deviation_max_mm", "min_angle_deg", "target"):
+                m.attrs[key] = info["mesh"][key]
+            h5["skull"].attrs["misses"] = info["misses"]
+    info["times"]["write"] = time.perf_counter() - t

@@ -1,0 +1,126 @@
+"""Imports go one way, down (README.md, Layout): the ground floor facepetsc/ <
+preprocess/, solvers/, outputs/ (never each other) < bench/ < cli/.
+
+Every module of the tree is parsed with `ast` (nothing is imported), each
+import is resolved to an installed module name (facepetsc.solvers.api ...),
+and an import of a higher layer or of a sibling room fails the test.
+"""
+import ast
+import os
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# folder -> (installed package, layer); rooms on one layer must not import each other
+ROOMS = {
+    "facepetsc": ("facepetsc", 0),
+    "preprocess": ("facepetsc.preprocess", 1),
+    "solvers": ("facepetsc.solvers", 1),
+    "outputs": ("facepetsc.outputs", 1),
+    "bench": ("facepetsc.bench", 2),
+    "cli": ("facepetsc.cli", 3),
+}
+# names the folders had before they were installed under facepetsc
+OLD_TOP_LEVEL = {"preprocess", "solvers", "outputs", "bench", "cli"}
+
+
+def room_of(module):
+    """(package, layer) of an installed module name, or None outside facepetsc."""
+    best = None
+    for package, layer in ROOMS.values():
+        if module == package or module.startswith(package + "."):
+            if best is None or len(package) > len(best[0]):
+                best = (package, layer)
+    return best
+
+
+def imports_of(source, module, is_package):
+    """The absolute module names a module's source imports (relative ones resolved)."""
+    names = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            names += [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                parts = module.split(".")
+                base = parts if is_package else parts[:-1]
+                base = base[:len(base) - (node.level - 1)]
+                prefix = ".".join(base)
+                target = f"{prefix}.{node.module}" if node.module else prefix
+                names += [target] if node.module else [f"{prefix}.{a.name}" for a in node.names]
+            else:
+                names.append(node.module)
+                names += [f"{node.module}.{a.name}" for a in node.names]
+    return names
+
+
+def violations(source, module, is_package=False):
+    """Messages for each import of `module` that goes up or sideways."""
+    here = room_of(module)
+    found = []
+    for name in imports_of(source, module, is_package):
+        top = name.split(".")[0]
+        if top in OLD_TOP_LEVEL:
+            found.append(f"{module} imports {name}: not installed under that name (use facepetsc.{name})")
+            continue
+        there = room_of(name)
+        if there is None or here is None or there[0] == here[0]:
+            continue
+        if there[1] > here[1]:
+            found.append(f"{module} (layer {here[1]}) imports {name} from a higher layer ({there[1]})")
+        elif there[1] == here[1]:
+            found.append(f"{module} imports {name} from its sibling room {there[0]}")
+    return found
+
+
+def tree_modules():
+    """(path, module name, is package) of every module in the rooms' folders."""
+    out = []
+    for folder, (package, _) in ROOMS.items():
+        for name in sorted(os.listdir(os.path.join(ROOT, folder))):
+            if name.endswith(".py"):
+                stem = name[:-3]
+                is_pkg = stem == "__init__"
+                out.append((os.path.join(ROOT, folder, name), package if is_pkg else f"{package}.{stem}", is_pkg))
+    return out
+
+
+def test_every_room_is_a_package():
+    for folder in ROOMS:
+        assert os.path.exists(os.path.join(ROOT, folder, "__init__.py")), folder
+
+
+def test_imports_only_go_down():
+    modules = tree_modules()
+    assert len(modules) > 30  # the walk found the tree
+    problems = []
+    for path, module, is_pkg in modules:
+        with open(path, encoding="utf-8") as f:
+            problems += violations(f.read(), module, is_pkg)
+    assert not problems, "\n".join(problems)
+
+
+@pytest.mark.parametrize("module, source, needle", [
+    ("facepetsc.outputs.render", "from facepetsc.solvers import api\n", "sibling"),
+    ("facepetsc.preprocess.pipeline", "import facepetsc.outputs.export\n", "sibling"),
+    ("facepetsc.schema", "from facepetsc.preprocess.defaults import PARAMETERS\n", "higher layer"),
+    ("facepetsc.solvers.scene", "from facepetsc.bench import plate\n", "higher layer"),
+    ("facepetsc.bench.plate", "from facepetsc.cli import main\n", "higher layer"),
+    ("facepetsc.mesh", "from .cli import main\n", "higher layer"),
+    ("facepetsc.bench.surgery", "from solvers.simulate import run_simulation\n", "not installed"),
+    ("facepetsc.outputs.render", "from ..solvers import api\n", "sibling"),
+])
+def test_the_check_catches_upward_and_sideways_imports(module, source, needle):
+    found = violations(source, module)
+    assert found and needle in found[0], found
+
+
+@pytest.mark.parametrize("module, source", [
+    ("facepetsc.cli.cmd_simulate", "from facepetsc.solvers.simulate import run_simulation\n"),
+    ("facepetsc.bench.plate", "from facepetsc.solvers.assembly import FEMSystem\nfrom .tables import emit\n"),
+    ("facepetsc.solvers.scene", "from facepetsc.cylinder import CylinderSurface\nfrom .maps import read_map\n"),
+    ("facepetsc.outputs", "from . import render\n"),
+])
+def test_downward_and_same_room_imports_pass(module, source):
+    assert violations(source, module, is_package=module == "facepetsc.outputs") == []
