@@ -45,6 +45,7 @@ def clamped_plate_fem(level, element, comm=None):
 def clamped_plate_skfem(level):
     """scikit-fem's Argyris element, fully clamped (w, grad w, w_n and the
     tangential second derivatives w_tt, w_tn on the boundary)."""
+    # scikit-fem is the optional peer (only `--peer skfem` needs it): imported here
     from skfem import Basis, BilinearForm, ElementTriArgyris, MeshTri, asm, condense, solve
     from skfem.helpers import dd, ddot
     from skfem.models.poisson import unit_load

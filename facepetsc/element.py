@@ -19,6 +19,8 @@ import functools
 
 import numpy as np
 
+from .errors import InputError
+
 # ---------------------------------------------------------------- polynomials
 
 
@@ -344,5 +346,4 @@ def get_element(name):
     try:
         return ELEMENTS[name]()
     except KeyError:
-        from .errors import InputError
         raise InputError(f"unknown element {name!r}; choose one of {sorted(ELEMENTS)}") from None

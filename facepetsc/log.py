@@ -105,10 +105,6 @@ def set_verbosity(quiet=False, verbose=False):
     _configure()
 
 
-def is_quiet():
-    return _state["quiet"]
-
-
 def add_arguments(parser):
     """--quiet / --verbose on a parser and on its nested sub-command parsers
     (cli.py calls it for the top parser and every sub-command)."""

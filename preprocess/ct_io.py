@@ -8,7 +8,10 @@ import hashlib
 import os
 from dataclasses import dataclass, field
 
+import h5py
 import numpy as np
+import pydicom
+from pydicom.errors import InvalidDicomError
 
 from facepetsc.errors import InputError
 from facepetsc.schema import sha256_file
@@ -100,7 +103,6 @@ def read_npz(path, intensity_offset=None):
 
 
 def read_h5(path, intensity_offset=None):
-    import h5py
     try:
         h5 = h5py.File(path, "r")
     except Exception as exc:
@@ -128,8 +130,6 @@ def read_dicom_series(folder, intensity_offset=None, slice_tol=0.01):
     `slice_tol` is the tolerated relative deviation of a slice step from the
     median step. HU = slope * stored + intercept (+ intensity_offset if given).
     """
-    import pydicom
-    from pydicom.errors import InvalidDicomError
     names = sorted(os.listdir(folder))
     slices = []
     for name in names:

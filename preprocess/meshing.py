@@ -14,7 +14,7 @@ border (collinear points); they are dropped, which leaves a valid planar
 triangulation whose border is the rectangle's. Unused points are compacted.
 """
 import numpy as np
-from scipy.spatial import Delaunay
+from scipy.spatial import Delaunay, cKDTree
 
 from facepetsc.errors import InputError
 from facepetsc.mesh import check_planar_mesh, min_angles_deg, signed_areas
@@ -60,7 +60,6 @@ def _locate(uv_sel, tris, uv_all):
         # nodes in dropped zero-area triangles (on the border) or missed: brute-force
         # among our triangles by nearest centroid in a small candidate set
         cent = uv_sel[tris].mean(axis=1)
-        from scipy.spatial import cKDTree
         tree = cKDTree(cent)
         _, cand = tree.query(uv_all[bad], k=min(8, len(tris)))
         cand = np.atleast_2d(cand)

@@ -1,5 +1,6 @@
 """METIS partition of the triangles (their dual graph: shared edges)."""
 import numpy as np
+import pymetis
 
 from facepetsc import mesh as meshlib
 
@@ -30,7 +31,6 @@ def partition_triangles(triangles, nparts):
         return np.zeros(nt, dtype=np.int64)
     if nt < nparts:
         return np.arange(nt, dtype=np.int64) % nparts
-    import pymetis
     xadj, adjncy = dual_graph(triangles)
     graph = pymetis.CSRAdjacency(xadj, adjncy) if hasattr(pymetis, "CSRAdjacency") else None
     if graph is not None:
