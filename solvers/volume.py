@@ -78,9 +78,11 @@ class VoxelElasticity:
         (self.xs, self.xe), (self.ys, self.ye), (self.zs, self.ze) = da.getRanges()
         (self.gxs, self.gys, self.gzs), (self.gxm, self.gym, self.gzm) = da.getGhostCorners()
         self.k_dev, self.k_vol = hex8.reference_matrices(self.spacing, full_integration)
+        self.young_mask = young > 0
         self._local_elements(young)
         self.mat = None
         self.ksp = None
+        self._body_force = self.slip_normals = self._prescribed = None
         self.timings = {"setup_s": time.perf_counter() - t0}
 
     # ------------------------------------------------------------ layout
@@ -108,70 +110,178 @@ class VoxelElasticity:
 
     # ------------------------------------------------------------ assembly
 
-    def assemble(self, body_force=None, slip_normals=None):
-        """The stiffness matrix and the load vector of a body force.
+    def set_loads(self, body_force=None, slip_normals=None):
+        """A body force (callable (n, 3) points -> (n, 3) force per volume) and
+        slip nodes' unit normals ((nnz, nny, nnx, 3), 0 elsewhere) for later solves."""
+        self._body_force = body_force
+        self.slip_normals = None if slip_normals is None else np.asarray(slip_normals, dtype=float)
+        self._prescribed = None
 
-        body_force: callable (n, 3) points -> (n, 3) force per volume, or None.
-        slip_normals: (nnz, nny, nnx, 3) unit normals at slip nodes, 0 elsewhere."""
+    def _build(self, prescribed):
+        """Numbering, matrix and load for this set of prescribed nodes.
+
+        compact layout (default): only free nodes are unknowns, numbered rank by
+        rank (each rank's own nodes of the DMDA, natural order inside its box);
+        the preallocation is counted exactly on the 27-node stencil.
+        grid layout (-pc_type mg): every node of the DMDA is an unknown, the
+        DMDA preallocates, prescribed rows and columns are zeroed with a scaled
+        identity, so the DM's interpolations give the geometric hierarchy."""
         t0 = time.perf_counter()
-        mu, kappa = hex8.shear_bulk(self.elem_young, self.poisson)
-        if self.mat is not None:
-            self.mat.destroy()
-        self.mat = mat = self.da.createMatrix()
+        self.destroy_system()
+        self.layout = "grid" if PETSc.Options().getString("pc_type", "") == "mg" else "compact"
+        own = self.owned_nodes()
+        pres_own = prescribed[own]
+        self._check_empty_rows(pres_own)
+        nown = pres_own.size
+        free_own = ~pres_own.ravel()
+        if self.layout == "grid":
+            counts = self.mpicomm.allgather(nown)
+            first = sum(counts[:self.mpicomm.rank])
+            row_own = first + np.arange(nown)
+            self.nfree = 3 * int(self.mpicomm.allreduce(int(free_own.sum())))
+        else:
+            nfree_own = int(free_own.sum())
+            counts = self.mpicomm.allgather(nfree_own)
+            first = sum(counts[:self.mpicomm.rank])
+            row_own = np.full(nown, -1, dtype=np.int64)
+            row_own[free_own] = first + np.arange(nfree_own)
+            self.nfree = 3 * sum(counts)
+        self.nrows_local = 3 * (nown if self.layout == "grid" else int(free_own.sum()))
+        self._row_own, self._free_own = row_own, free_own
+        self.row_index = self._ghost_values(row_own)                      # per ghosted node
+        free_index = self._ghost_values(np.where(free_own, row_own, -1))
+        self.elem_rows = self.row_index[self.elem_nodes].astype(PETSc.IntType)   # (ne, 8)
+        self.elem_free = free_index[self.elem_nodes].astype(PETSc.IntType)
+        if self.layout == "grid":
+            mat = self.da.createMatrix()
+        else:
+            d_nnz, o_nnz = self._stencil_counts(prescribed)
+            mat = PETSc.Mat().createAIJ(size=((self.nrows_local, self.nfree), (self.nrows_local, self.nfree)),
+                                        bsize=3, nnz=(np.repeat(3 * d_nnz, 3).astype(PETSc.IntType),
+                                                      np.repeat(3 * o_nnz, 3).astype(PETSc.IntType)),
+                                        comm=self.comm)
         mat.setOption(PETSc.Mat.Option.SYMMETRIC, True)
         mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
-        for start in range(0, self.nlocal_elements, CHUNK):
-            part = slice(start, start + CHUNK)
+        mu, kappa = hex8.shear_bulk(self.elem_young, self.poisson)
+        used = np.flatnonzero(np.any(self.elem_rows >= 0, axis=1))       # elements touching an unknown
+        for start in range(0, len(used), CHUNK):
+            part = used[start:start + CHUNK]
             ke = hex8.element_matrices(self.k_dev, self.k_vol, mu[part], kappa[part])
-            nodes = self.elem_nodes[part]
-            mat.setValuesBlockedLocalRCV(nodes, nodes, ke.reshape(len(nodes), -1), addv=PETSc.InsertMode.ADD_VALUES)
-        self.slip_normals = slip_normals
-        if slip_normals is not None:
-            self._add_slip_penalty(slip_normals)
+            rows = self.elem_rows[part]
+            mat.setValuesBlockedRCV(rows, rows, ke.reshape(len(part), -1), addv=PETSc.InsertMode.ADD_VALUES)
+        if self.slip_normals is not None:
+            self._add_slip_penalty(mat, mu, kappa)
         mat.assemble()
-        self.load = self.da.createGlobalVec()
+        self.scale = self._mean_diagonal(mat)
+        if self.layout == "grid":
+            rows = (3 * row_own[~free_own][:, None] + np.arange(3)).ravel()
+            mat.zeroRowsColumns(rows.astype(PETSc.IntType), diag=self.scale)
+            coords = self.da.getCoordinates()
+        else:
+            coords = mat.createVecRight()
+            coords.setBlockSize(3)
+            points = self.origin + np.stack(np.meshgrid(np.arange(self.xs, self.xe), np.arange(self.ys, self.ye),
+                                                        np.arange(self.zs, self.ze), indexing="ij"),
+                                            axis=-1).transpose(2, 1, 0, 3).reshape(-1, 3) * self.spacing
+            coords.array[:] = points[free_own].ravel()
+        nullspace = PETSc.NullSpace().createRigidBody(coords)
+        mat.setNearNullSpace(nullspace)
+        nullspace.destroy()
+        if self.layout == "compact":
+            coords.destroy()
+        self.mat = mat
+        self.load = mat.createVecRight()
         self.load.set(0.0)
-        if body_force is not None:
-            self._assemble_body_force(body_force)
+        if self._body_force is not None:
+            self._assemble_body_force(self._body_force)
+        self._prescribed = prescribed.copy()
         self.timings["assemble_s"] = time.perf_counter() - t0
         self.timings["elements"] = self.nelements
 
-    def _mean_diagonal(self):
-        diag = self.mat.getDiagonal()
+    def _ghost_values(self, owned):
+        """Integer per owned node (natural order in the box) -> per ghosted local node."""
+        glob = self.da.createGlobalVec()
+        glob.array.reshape(-1, 3)[:, 0] = owned
+        local = self.da.createLocalVec()
+        self.da.globalToLocal(glob, local)
+        out = np.rint(local.array.reshape(-1, 3)[:, 0]).astype(np.int64)
+        glob.destroy()
+        local.destroy()
+        return out
+
+    def _stencil_counts(self, prescribed):
+        """Exact block counts (diagonal part, off-diagonal part) of the owned free rows.
+
+        Nodes n and n + o (o in {-1, 0, 1}^3) couple when an element holds both:
+        along each axis its lower corner is n - 1 or n for o = 0, min(n, n + o) else."""
+        solid = np.pad(self.young_mask, 1)
+        free = np.pad(~prescribed, 1)
+        lo = np.array([self.zs, self.ys, self.xs])
+        hi = np.array([self.ze, self.ye, self.xe])
+        d_cnt = np.zeros(tuple(hi - lo), dtype=np.int64)
+        o_cnt = np.zeros_like(d_cnt)
+        for o in np.ndindex(3, 3, 3):
+            o = np.array(o) - 1
+            coupled = np.zeros(d_cnt.shape, dtype=bool)
+            shifts = [(-1, 0) if od == 0 else (min(0, od),) for od in o]
+            for sz in shifts[0]:
+                for sy in shifts[1]:
+                    for sx in shifts[2]:
+                        s = np.array([sz, sy, sx])
+                        coupled |= solid[tuple(slice(a, b) for a, b in zip(lo + s + 1, hi + s + 1))]
+            neighbour_free = free[tuple(slice(a, b) for a, b in zip(lo + o + 1, hi + o + 1))]
+            inside = np.ones(d_cnt.shape, dtype=bool)
+            for axis in range(3):
+                idx = np.arange(lo[axis], hi[axis]) + o[axis]
+                ok = (idx >= lo[axis]) & (idx < hi[axis])
+                inside &= ok.reshape([-1 if a == axis else 1 for a in range(3)])
+            link = coupled & neighbour_free
+            d_cnt += link & inside
+            o_cnt += link & ~inside
+        rows = ~prescribed[self.owned_nodes()]
+        return d_cnt[rows], o_cnt[rows]
+
+    def _mean_diagonal(self, mat):
+        diag = mat.getDiagonal()
         d = diag.array
         nz = d[d != 0]
         total = self.mpicomm.allreduce(np.array([nz.sum(), len(nz)], dtype=float))
         diag.destroy()
         return total[0] / max(total[1], 1.0)
 
-    def _add_slip_penalty(self, normals):
-        """Penalty P n n^T on each slip node's own block (rows it owns)."""
-        self.mat.assemble()  # flush the element additions: the diagonal is needed for the scale
-        self.penalty = SLIP_PENALTY * self._mean_diagonal()
-        own = normals[self.owned_nodes()]
-        kz, ky, kx = np.nonzero(np.linalg.norm(own, axis=-1) > 0)
-        n = own[kz, ky, kx]
-        ijk = np.stack([kx + self.xs, ky + self.ys, kz + self.zs], axis=1)
-        rows = self.local_index(ijk).astype(PETSc.IntType)[:, None]
+    def _add_slip_penalty(self, mat, mu, kappa):
+        """Penalty P n n^T on each owned free slip node's block; P = SLIP_PENALTY x a
+        typical diagonal entry (8 mean elements around a node)."""
+        diag = np.diag(self.k_dev).mean(), np.diag(self.k_vol).mean()
+        sums = self.mpicomm.allreduce(np.array([(mu * diag[0] + kappa * diag[1]).sum(), len(mu)]))
+        self.penalty = SLIP_PENALTY * 8.0 * sums[0] / max(sums[1], 1.0)
+        own = self.slip_normals[self.owned_nodes()].reshape(-1, 3)
+        at = np.flatnonzero((np.linalg.norm(own, axis=1) > 0) & self._free_own)
+        n = own[at]
+        rows = (self._owned_rows()[at]).astype(PETSc.IntType)[:, None]
         blocks = self.penalty * n[:, :, None] * n[:, None, :]
-        self.mat.setValuesBlockedLocalRCV(rows, rows, blocks.reshape(len(n), 9), addv=PETSc.InsertMode.ADD_VALUES)
+        mat.setValuesBlockedRCV(rows, rows, blocks.reshape(len(n), 9), addv=PETSc.InsertMode.ADD_VALUES)
+
+    def _owned_rows(self):
+        box = self.local_index(np.stack(np.meshgrid(np.arange(self.xs, self.xe), np.arange(self.ys, self.ye),
+                                                    np.arange(self.zs, self.ze), indexing="ij"),
+                                        axis=-1).transpose(2, 1, 0, 3).reshape(-1, 3))
+        return self.row_index[box]
+
+    def _add_element_vectors(self, vec, fe, elements):
+        """vec[free rows] += element vectors fe (n, 24) of the given elements."""
+        rows = self.elem_free[elements]
+        vec.setValuesBlocked(rows.ravel(), fe.reshape(-1), addv=PETSc.InsertMode.ADD_VALUES)
 
     def _assemble_body_force(self, body_force):
         offsets, weights = hex8.load_rule(self.spacing)
-        local = self.da.createLocalVec()
-        local.set(0.0)
-        arr = local.array.reshape(-1, 3)
         for start in range(0, self.nlocal_elements, CHUNK):
-            part = slice(start, start + CHUNK)
+            part = np.arange(start, min(start + CHUNK, self.nlocal_elements))
             corner = self.origin + self.elem_ijk[part] * self.spacing
             points = (corner[:, None, :] + offsets[None]).reshape(-1, 3)
             forces = np.asarray(body_force(points), dtype=float).reshape(len(corner), len(offsets), 3)
-            fe = hex8.element_loads(weights, forces).reshape(-1, 3)
-            nodes = self.elem_nodes[part].ravel()
-            for c in range(3):
-                arr[:, c] += np.bincount(nodes, weights=fe[:, c], minlength=len(arr))
-        self.da.localToGlobal(local, self.load, addv=PETSc.InsertMode.ADD_VALUES)
-        local.destroy()
+            self._add_element_vectors(self.load, hex8.element_loads(weights, forces), part)
+        self.load.assemble()
 
     # ------------------------------------------------------------ solve
 
@@ -181,36 +291,70 @@ class VoxelElasticity:
         prescribed: (nnz, nny, nnx) bool, nodes whose displacement is given;
         values: (nnz, nny, nnx, 3) those displacements (others ignored);
         slip_values: (nnz, nny, nnx, 3) displacement whose normal component the
-        slip nodes take (the assembled slip normals). Nodes touching no element
-        must be prescribed (their rows are empty)."""
+        slip nodes take (the slip normals of set_loads). Nodes touching no
+        element must be prescribed (their rows are empty). Later solves with
+        the same prescribed nodes reuse the matrix and the preconditioner."""
         t0 = time.perf_counter()
-        if self.mat is None:
-            self.assemble()
+        prescribed = np.asarray(prescribed, dtype=bool)
+        if prescribed.shape != self.node_shape:
+            raise InputError(f"prescribed nodes: shape {prescribed.shape}, expected {self.node_shape}")
+        if self.mat is None or not np.array_equal(prescribed, self._prescribed):
+            self._build(prescribed)
         own = self.owned_nodes()
-        pres_own = np.asarray(prescribed, dtype=bool)[own]
-        vals_own = np.asarray(values, dtype=float)[own]
-        rstart = self.mat.getOwnershipRange()[0]
-        rows = (rstart + 3 * np.flatnonzero(pres_own.ravel())[:, None] + np.arange(3)).ravel()
-        self._check_empty_rows(pres_own)
-        x = self.da.createGlobalVec()
+        values = np.where(prescribed[..., None], np.asarray(values, dtype=float), 0.0)
         b = self.load.copy()
-        x.array[:] = np.where(pres_own[..., None], vals_own, 0.0).ravel()
+        self._add_lifting(values, b)
+        barr = b.array.reshape(-1, 3)
+        vals_own = values[own].reshape(-1, 3)
         if slip_values is not None and self.slip_normals is not None:
-            n_own = self.slip_normals[own]
-            normal_part = np.sum(n_own * np.asarray(slip_values, dtype=float)[own], axis=-1, keepdims=True)
-            b.array[:] += (self.penalty * normal_part * n_own).ravel()
-        a = self.mat.copy()
-        scale = self._mean_diagonal()
-        a.zeroRowsColumns(rows.astype(PETSc.IntType), diag=scale, x=x, b=b)
+            n_own = self.slip_normals[own].reshape(-1, 3)
+            normal_part = np.sum(n_own * np.asarray(slip_values, dtype=float)[own].reshape(-1, 3), axis=1)
+            force = self.penalty * normal_part[:, None] * n_own
+            barr += force[self._free_own] if self.layout == "compact" else np.where(self._free_own[:, None], force, 0)
+        if self.layout == "grid":
+            barr[~self._free_own] = self.scale * vals_own[~self._free_own]
         self.timings["bc_s"] = time.perf_counter() - t0
-        self.nfree = 3 * int(self.mpicomm.allreduce(int((~pres_own).sum())))
-        self._solve(a, b, x)
-        a.destroy()
+        x = b.duplicate()
+        self._solve(self.mat, b, x)
+        box = vals_own.copy()
+        xarr = x.array.reshape(-1, 3)
+        box[self._free_own] = xarr[self._free_own] if self.layout == "grid" else xarr
         b.destroy()
-        out = self.gather(x)
         x.destroy()
+        out = self.gather_boxes(box)
         self.timings["solve_total_s"] = time.perf_counter() - t0
         return out
+
+    def _add_lifting(self, values, b):
+        """b -= K_fp g for the prescribed values g, element by element (K keeps no
+        columns of prescribed nodes)."""
+        ghost = values[self.gzs:self.gzs + self.gzm, self.gys:self.gys + self.gym,
+                       self.gxs:self.gxs + self.gxm].reshape(-1, 3)
+        ge = ghost[self.elem_nodes]                                     # (ne, 8, 3)
+        active = np.flatnonzero(np.any(ge != 0.0, axis=(1, 2)) & np.any(self.elem_free >= 0, axis=1))
+        mu, kappa = hex8.shear_bulk(self.elem_young[active], self.poisson)
+        for start in range(0, len(active), CHUNK):
+            part = slice(start, start + CHUNK)
+            ke = hex8.element_matrices(self.k_dev, self.k_vol, mu[part], kappa[part])
+            fe = -np.matmul(ke, ge[active[part]].reshape(-1, 24, 1))
+            self._add_element_vectors(b, fe, active[part])
+        b.assemble()
+
+    def gather_boxes(self, box):
+        """Every rank's owned box (natural order, (n, 3)) -> (nnz, nny, nnx, 3) on every rank."""
+        parts = self.mpicomm.allgather(((self.zs, self.ze, self.ys, self.ye, self.xs, self.xe), box))
+        out = np.empty(self.node_shape + (3,))
+        for (zs, ze, ys, ye, xs, xe), data in parts:
+            out[zs:ze, ys:ye, xs:xe] = data.reshape(ze - zs, ye - ys, xe - xs, 3)
+        return out
+
+    def destroy_system(self):
+        for obj in (self.mat, getattr(self, "load", None)):
+            if obj is not None:
+                obj.destroy()
+        if self.ksp is not None:
+            self.ksp.destroy()
+        self.mat = self.load = self.ksp = None
 
     def _check_empty_rows(self, pres_own):
         touched = np.zeros(self.gxm * self.gym * self.gzm, dtype=bool)
@@ -235,14 +379,12 @@ class VoxelElasticity:
             ksp.getPC().setType("gamg")
             ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
             ksp.setTolerances(rtol=DEFAULT_RTOL, max_it=5000)
-            ksp.setDM(self.da)
-            ksp.setDMActive(False)  # the DM gives -pc_type mg its hierarchy, not the operators
+            if self.layout == "grid":
+                ksp.setDM(self.da)
+                ksp.setDMActive(False)  # the DM gives -pc_type mg its hierarchy, not the operators
             ksp.setFromOptions()
             self.ksp = ksp
         ksp = self.ksp
-        coords = self.da.getCoordinates()
-        nullspace = PETSc.NullSpace().createRigidBody(coords)
-        a.setNearNullSpace(nullspace)
         ksp.setOperators(a)
         ksp.setInitialGuessNonzero(False)
         try:
@@ -256,7 +398,6 @@ class VoxelElasticity:
         reason = ksp.getConvergedReason()
         self.reason = KSP_REASONS.get(reason, str(reason))
         self.iterations = ksp.getIterationNumber()
-        nullspace.destroy()
         if reason < 0:
             raise NumericalError(f"KSP did not converge: {self.reason} after {self.iterations} iterations "
                                  f"(-ksp_type {ksp.getType()} -pc_type {ksp.getPC().getType()})")
@@ -270,14 +411,6 @@ class VoxelElasticity:
         if not np.isfinite(self.residual) or (bnorm > 0 and self.residual > max(10.0 * rtol, 1e-12)):
             raise NumericalError(f"the solve left a true relative residual of {self.residual:.2e} "
                                  f"(-ksp_rtol {rtol:g}): the preconditioner or the system is broken")
-
-    def gather(self, vec):
-        """A global DMDA vector as (nnz, nny, nnx, 3) on every rank (natural order)."""
-        natural = self.da.createNaturalVec()
-        self.da.globalToNatural(vec, natural)
-        parts = self.mpicomm.allgather(natural.array.copy())
-        natural.destroy()
-        return np.concatenate(parts).reshape(*self.node_shape, 3)
 
     def destroy(self):
         for obj in (self.ksp, self.mat, getattr(self, "load", None), self.da):

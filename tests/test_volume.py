@@ -152,7 +152,7 @@ def mms_errors(poisson, full_integration, sizes=(4, 8, 16), comm=None):
         shape = (n, n, n)
         model = VoxelElasticity(np.ones(shape), (1.0 / n,) * 3, poisson=poisson,
                                 full_integration=full_integration, comm=comm)
-        model.assemble(body_force=mms_force(mu, hex8.lame_lambda(mu, kappa)))
+        model.set_loads(body_force=mms_force(mu, hex8.lame_lambda(mu, kappa)))
         with petsc_options(ksp_rtol=1e-10):
             u = model.solve(boundary_nodes(shape), np.zeros(shape_nodes(shape) + (3,)))
         model.destroy()
@@ -265,7 +265,7 @@ def test_slip_prescribes_only_the_normal_component():
     model = VoxelElasticity(np.ones(shape), spacing, poisson=0.3)
     normals = np.zeros(shape_nodes(shape) + (3,))
     normals[0] = [0.0, 0.0, 1.0]
-    model.assemble(slip_normals=normals)
+    model.set_loads(slip_normals=normals)
     prescribed = np.zeros(shape_nodes(shape), dtype=bool)
     prescribed[-1] = True
     values = np.zeros(shape_nodes(shape) + (3,))
@@ -326,4 +326,20 @@ def test_non_convergence_is_reported():
     with petsc_options(pc_type="none", ksp_max_it=3):
         with pytest.raises(NumericalError, match="DIVERGED_MAX_IT"):
             model.solve(prescribed, values)
+    model.destroy()
+
+
+def test_preallocation_is_exact():
+    """Counted on the 27-node stencil of tissue elements, the preallocation is the
+    pattern: no malloc during assembly, no unused slot, on every rank."""
+    young = layered_block()
+    model = VoxelElasticity(young, (1.0, 1.0, 1.0))
+    prescribed = hole_nodes(young)
+    prescribed[0] = True
+    prescribed[:, :, -1] = True
+    model.solve(prescribed, np.zeros(shape_nodes(young.shape) + (3,)))
+    info = model.mat.getInfo()
+    assert info["mallocs"] == 0
+    assert info["nz_unneeded"] == 0
+    assert model.mat.getSize()[0] == model.nfree == 3 * int((~prescribed).sum())
     model.destroy()

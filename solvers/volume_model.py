@@ -1,0 +1,294 @@
+"""The volumetric soft-tissue model of a scene: CT labels + plan -> voxel grid,
+boundary conditions, displacement (DESIGN.md 2.7; docs/surgery.md).
+
+Region of interest. The box around the moving bone (bone voxels whose centre
+lies in a moving segment) and the free skin, grown by `margin_mm` on every
+side and clipped to the CT. The voxel counts are rounded up to a multiple of
+8 so that -pc_type mg can coarsen the grid three times.
+
+Coarsening (CT labels -> voxels of `voxel_mm`). Each coarse voxel takes the CT
+voxels whose centres fall in it (or, along an axis where the CT is coarser
+than the voxel, the CT voxel containing its centre). Volume fractions of air
+(outside and inner), soft tissue and bone decide its kind by plurality, ties
+going to bone, then tissue. A tissue voxel's Young's modulus is the
+volume-fraction mean of its soft-tissue classes' moduli (the stiffness table,
+relative values; `homogeneous` gives every soft class the same modulus).
+
+Boundary conditions. Nodes touching bone move with the rigid transform of the
+segment holding the bone voxel's centre (first moving segment, as the plan's
+order; bone of no moving segment is fixed). Nodes on the region's faces are
+fixed. Nodes touching no tissue element are fixed at zero (they carry no
+stiffness). Tissue not face-connected to an anchored element (one with a face
+on bone or on the region's faces) would float: it is dropped (counted in the
+log). With teeth = "slip", tissue nodes touching teeth voxels take only the
+normal component of the teeth's motion (penalty, solvers/volume.py).
+
+The skin displacement at a surface vertex is the trilinear interpolation of
+the node field inside its voxel, the weights renormalised over nodes that
+carry tissue or bone (a vertex in an air voxel next to the skin is not pulled
+towards the zero of empty nodes).
+"""
+import numpy as np
+from scipy import ndimage
+
+from facepetsc import hex8
+from facepetsc.errors import InputError
+
+from .volume import VoxelElasticity
+
+LABEL_NAMES = ("outside_air", "inner_air", "dark_fat", "bright_fat", "muscle", "skin", "bone")
+SOFT_CLASSES = ("dark_fat", "bright_fat", "muscle", "skin")
+AIR_CLASSES = ("outside_air", "inner_air")
+MG_MULTIPLE = 8
+
+
+class CTFrame:
+    """Index-aligned millimetres q = (ix sx, iy sy, iz sz) and the file's coordinates p = R q + t."""
+
+    def __init__(self, spacing_zyx, affine=None, origin_xyz=None):
+        spacing_zyx = np.asarray(spacing_zyx, dtype=float)
+        if affine is not None:
+            a = np.asarray(affine, dtype=float).reshape(4, 4)
+            cols = a[:3, [2, 1, 0]]                         # index axes x, y, z
+            self.spacing = np.linalg.norm(cols, axis=0)
+            self.rotation = cols / self.spacing
+            self.translation = a[:3, 3].copy()
+        else:
+            self.spacing = spacing_zyx[::-1].copy()
+            self.rotation = np.eye(3)
+            self.translation = np.zeros(3) if origin_xyz is None else np.asarray(origin_xyz, dtype=float)
+
+    @classmethod
+    def from_attrs(cls, attrs):
+        return cls(attrs["spacing_mm"], attrs.get("ct_affine"), attrs.get("origin_mm"))
+
+    def to_grid(self, p):
+        return (np.asarray(p, dtype=float) - self.translation) @ self.rotation
+
+    def from_grid(self, q):
+        return np.asarray(q, dtype=float) @ self.rotation.T + self.translation
+
+
+def membership(n_ct, ct_step, lo, h, n):
+    """(n, n_ct) 0/1: which CT voxels (centres at a * ct_step) each coarse voxel
+    [lo + A h, lo + (A + 1) h) takes; the nearest one where it holds no centre."""
+    centres = np.arange(n_ct) * ct_step
+    coarse = np.floor((centres - lo) / h).astype(np.int64)
+    m = np.zeros((n, n_ct), dtype=np.float32)
+    ok = (coarse >= 0) & (coarse < n)
+    m[coarse[ok], np.flatnonzero(ok)] = 1.0
+    empty = np.flatnonzero(m.sum(axis=1) == 0)
+    nearest = np.clip(np.rint((lo + (empty + 0.5) * h) / ct_step).astype(np.int64), 0, n_ct - 1)
+    m[empty, nearest] = 1.0
+    return m
+
+
+def coarsen(labels, names, frame, lo, h, shape, moduli):
+    """Coarse voxels of the label volume over the box q >= lo, shape (nez, ney, nex).
+
+    Returns (young (nez, ney, nex), bone (bool), label (u1, plurality class)).
+    moduli: Young's modulus per soft class name."""
+    names = [n.decode() if isinstance(n, bytes) else str(n) for n in names]
+    index = {n: i for i, n in enumerate(names)}
+    missing = [n for n in LABEL_NAMES if n not in index]
+    if missing:
+        raise InputError(f"model: /tissue/names lacks the volume classes {missing}")
+    nez, ney, nex = shape
+    mz = membership(labels.shape[0], frame.spacing[2], lo[2], h, nez)
+    my = membership(labels.shape[1], frame.spacing[1], lo[1], h, ney)
+    mx = membership(labels.shape[2], frame.spacing[0], lo[0], h, nex)
+    # crop the CT to the voxels the box takes
+    zi, yi, xi = (np.flatnonzero(m.any(axis=0)) for m in (mz, my, mx))
+    crop = labels[zi[0]:zi[-1] + 1, yi[0]:yi[-1] + 1, xi[0]:xi[-1] + 1]
+    mz, my, mx = mz[:, zi[0]:zi[-1] + 1], my[:, yi[0]:yi[-1] + 1], mx[:, xi[0]:xi[-1] + 1]
+    counts = np.zeros((len(LABEL_NAMES), nez, ney, nex), dtype=np.float32)
+    for c, name in enumerate(LABEL_NAMES):
+        onehot = (crop == index[name]).astype(np.float32)
+        counts[c] = np.einsum("Zz,zyx->Zyx", mz, np.einsum("Yy,zyx->zYx", my, np.einsum("Xx,zyx->zyX", mx, onehot)))
+    total = counts.sum(axis=0)
+    air = sum(counts[LABEL_NAMES.index(n)] for n in AIR_CLASSES)
+    soft_idx = [LABEL_NAMES.index(n) for n in SOFT_CLASSES]
+    soft = counts[soft_idx].sum(axis=0)
+    bone_count = counts[LABEL_NAMES.index("bone")]
+    bone = (bone_count >= soft) & (bone_count >= air) & (total > 0)
+    tissue = ~bone & (soft >= air) & (soft > 0)
+    e_soft = np.array([moduli[n] for n in SOFT_CLASSES], dtype=float)
+    young = np.where(tissue, np.tensordot(e_soft, counts[soft_idx], axes=1) / np.maximum(soft, 1e-30), 0.0)
+    label = np.argmax(counts, axis=0).astype(np.uint8)
+    label[bone] = LABEL_NAMES.index("bone")
+    soft_major = np.array(soft_idx)[np.argmax(counts[soft_idx], axis=0)]
+    label[tissue] = soft_major[tissue]
+    label[~bone & ~tissue] = np.where(counts[0] >= counts[1], 0, 1)[~bone & ~tissue]
+    return young, bone, label
+
+
+def voxels_to_nodes(values, reduce=np.logical_or):
+    """Per node, the reduction over the (up to 8) voxels around it: (nez+1, ney+1, nex+1)."""
+    nez, ney, nex = values.shape
+    out = None
+    for a in hex8.CORNERS:
+        padded = np.zeros((nez + 1, ney + 1, nex + 1), dtype=values.dtype)
+        padded[a[2]:a[2] + nez, a[1]:a[1] + ney, a[0]:a[0] + nex] = values
+        out = padded if out is None else reduce(out, padded)
+    return out
+
+
+def anchored_tissue(tissue, bone):
+    """Tissue voxels face-connected to an element with a face on bone or on the box's faces."""
+    padded_bone = np.pad(bone, 1, constant_values=True)   # outside the box counts as anchored
+    anchor = np.zeros_like(tissue)
+    inner = (slice(1, -1),) * 3
+    for axis in range(3):
+        for shift in (-1, 1):
+            anchor |= np.roll(padded_bone, shift, axis=axis)[inner]
+    anchor &= tissue
+    components, _ = ndimage.label(tissue)
+    keep = np.unique(components[anchor])
+    keep = keep[keep > 0]
+    return np.isin(components, keep) & tissue
+
+
+class VolumeScene:
+    """The voxel model of a plan on a model's label volume, identical on every rank."""
+
+    def __init__(self, labels, names, frame, plan, skin, free_vertex, voxel_mm=2.0, poisson=0.45,
+                 margin_mm=20.0, moduli=None, teeth=None, comm=None):
+        if not voxel_mm > 0:
+            raise InputError(f"--voxel-mm must be > 0, got {voxel_mm}")
+        if voxel_mm < frame.spacing.min() - 1e-9:
+            raise InputError(f"--voxel-mm {voxel_mm:g} is smaller than the CT's voxels "
+                             f"({', '.join(f'{s:g}' for s in frame.spacing)} mm)")
+        if margin_mm < 0:
+            raise InputError("--margin-mm must be >= 0")
+        self.plan, self.frame, self.h = plan, frame, float(voxel_mm)
+        self.skin = np.asarray(skin, dtype=float)
+        names = [n.decode() if isinstance(n, bytes) else str(n) for n in names]
+        self.moduli = dict(moduli) if moduli is not None else {n: 1.0 for n in SOFT_CLASSES}
+        self.lo, shape = self._region(labels, names, np.asarray(free_vertex, dtype=bool), margin_mm)
+        self.young, self.bone, self.label = coarsen(labels, names, frame, self.lo, self.h, shape, self.moduli)
+        tissue = self.young > 0
+        kept = anchored_tissue(tissue, self.bone)
+        self.dropped = int(tissue.sum() - kept.sum())
+        self.young = np.where(kept, self.young, 0.0)
+        if not kept.any():
+            raise InputError("the region of interest holds no soft tissue attached to bone")
+        self._boundary_conditions(plan)
+        self.solver = VoxelElasticity(self.young, (self.h,) * 3, self.lo, poisson=poisson, comm=comm)
+
+    def _segment_of(self, points):
+        """Index of the first moving segment containing each point, -1 for none."""
+        seg = np.full(len(points), -1, dtype=np.int64)
+        for s, segment in enumerate(self.plan.segments):
+            if segment.moves():
+                seg[(seg < 0) & segment.contains(points)] = s
+        return seg
+
+    def _region(self, labels, names, free_vertex, margin):
+        frame = self.frame
+        bone_ijk = np.argwhere(labels == names.index("bone"))          # (n, 3) z y x
+        q_bone = bone_ijk[:, ::-1] * frame.spacing
+        moving = self._segment_of(frame.from_grid(q_bone)) >= 0
+        pts = [q_bone[moving]]
+        if free_vertex.any():
+            pts.append(frame.to_grid(self.skin[free_vertex]))
+        pts = np.concatenate(pts)
+        if len(pts) == 0:
+            raise InputError("the plan moves no bone and frees no skin: no region of interest")
+        ct_lo = -0.5 * frame.spacing
+        ct_hi = (np.array(labels.shape[::-1]) - 0.5) * frame.spacing
+        lo = np.maximum(pts.min(axis=0) - margin, ct_lo)
+        hi = np.minimum(pts.max(axis=0) + margin, ct_hi)
+        n = np.maximum(np.ceil((hi - lo) / self.h - 1e-9).astype(int), 1)
+        n = MG_MULTIPLE * np.ceil(n / MG_MULTIPLE).astype(int)
+        return lo, (int(n[2]), int(n[1]), int(n[0]))
+
+    def node_points(self):
+        """Grid-frame coordinates of all nodes (nnz, nny, nnx, 3)."""
+        nz, ny, nx = (n + 1 for n in self.young.shape)
+        k, j, i = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
+        return self.lo + np.stack([i, j, k], axis=-1) * self.h
+
+    def _boundary_conditions(self, plan):
+        nez, ney, nex = self.young.shape
+        k, j, i = np.nonzero(self.bone)
+        centres = self.lo + (np.stack([i, j, k], axis=1) + 0.5) * self.h
+        seg = np.full(self.young.shape, -1, dtype=np.int64)
+        seg[k, j, i] = self._segment_of(self.frame.from_grid(centres))
+        self.bone_node = voxels_to_nodes(self.bone)
+        self.node_segment = voxels_to_nodes(seg + 1, np.maximum) - 1     # -1 fixed bone (or no bone)
+        self.tissue_node = voxels_to_nodes(self.young > 0)
+        face = np.zeros(self.tissue_node.shape, dtype=bool)
+        face[[0, -1]] = True
+        face[:, [0, -1]] = True
+        face[:, :, [0, -1]] = True
+        self.prescribed = self.bone_node | face | ~self.tissue_node
+        self.nfree_nodes = int((~self.prescribed).sum())
+
+    def prescribed_values(self, fraction=1.0):
+        """(nnz, nny, nnx, 3) grid-frame displacement of the bone nodes at `fraction` of the plan."""
+        values = np.zeros(self.tissue_node.shape + (3,))
+        q = self.node_points()
+        for s, segment in enumerate(self.plan.segments):
+            at = self.node_segment == s
+            if at.any():
+                p = self.frame.from_grid(q[at])
+                values[at] = (segment.transform(p, fraction) - p) @ self.frame.rotation
+        return values
+
+    def solve(self, fraction=1.0):
+        """Node displacement (grid frame) and skin displacement (file frame) at `fraction`."""
+        u = self.solver.solve(self.prescribed, self.prescribed_values(fraction))
+        return u, self.skin_displacement(u)
+
+    def skin_displacement(self, u):
+        """(nv, 3) in the file's coordinates; 0 outside the region."""
+        g = (self.frame.to_grid(self.skin) - self.lo) / self.h
+        shape = np.array(self.young.shape[::-1])                     # nex, ney, nez
+        inside = np.all((g >= 0) & (g <= shape), axis=1)
+        cell = np.clip(np.floor(g).astype(np.int64), 0, shape - 1)
+        local = np.clip(g - cell, 0.0, 1.0)
+        w = hex8.interpolation_weights(local)                         # (nv, 8)
+        corners = cell[:, None, :] + hex8.CORNERS                     # (nv, 8, 3) x y z
+        zc, yc, xc = corners[..., 2], corners[..., 1], corners[..., 0]
+        carries = self.tissue_node[zc, yc, xc] | self.bone_node[zc, yc, xc]
+        w = np.where(carries, w, 0.0)
+        total = w.sum(axis=1, keepdims=True)
+        w = np.divide(w, total, out=np.zeros_like(w), where=total > 0)
+        out = np.einsum("na,nac->nc", w, u[zc, yc, xc]) @ self.frame.rotation.T
+        out[~inside] = 0.0
+        self.skin_inside = inside & (total[:, 0] > 0)
+        return out
+
+    def destroy(self):
+        self.solver.destroy()
+
+
+def surface_free_vertices(model, plan):
+    """The skin the surface model frees for this plan (the same rule as Scene):
+    map mode: the painted texture; auto: skin whose springs reach moving bone,
+    plus the plan's margin."""
+    from scipy.spatial import cKDTree
+
+    from facepetsc import texture
+
+    from .maps import read_map
+    skin = np.asarray(model["skin/vertices"], dtype=float)
+    b = plan.boundary
+    if b["mode"] == "map":
+        return texture.free_from_rgb(read_map(plan.resolve(b["map"]), "boundary map"),
+                                     np.asarray(model["mesh/uv"], dtype=float))
+    skull = np.asarray(model["skull/vertices"], dtype=float)
+    hit = np.asarray(model.get("skull/hit", np.ones(len(skull))), dtype=bool)
+    member = np.full(len(skull), -1, dtype=np.int64)
+    for s, seg in enumerate(plan.segments):
+        member[seg.contains(skull) & hit & (member < 0)] = s
+    moving = np.isin(member, [s for s, seg in enumerate(plan.segments) if seg.moves()])
+    si = np.asarray(model["springs/skin_vertex"], dtype=np.int64)
+    sj = np.asarray(model["springs/skull_vertex"], dtype=np.int64)
+    sc = np.asarray(model["springs/stiffness"], dtype=float)
+    reach = np.zeros(len(skin), dtype=bool)
+    reach[si[moving[sj] & (sc > 0)]] = True
+    if not reach.any():
+        return reach
+    dist, _ = cKDTree(skin[reach]).query(skin, distance_upper_bound=b["margin_mm"] + 1e-9)
+    return np.isfinite(dist)
