@@ -152,7 +152,7 @@ class VolumeScene:
     """The voxel model of a plan on a model's label volume, identical on every rank."""
 
     def __init__(self, labels, names, frame, plan, skin, free_vertex, voxel_mm=2.0, poisson=0.45,
-                 margin_mm=20.0, moduli=None, teeth=None, comm=None):
+                 margin_mm=20.0, moduli=None, teeth="bonded", teeth_points=None, comm=None):
         if not voxel_mm > 0:
             raise InputError(f"--voxel-mm must be > 0, got {voxel_mm}")
         if voxel_mm < frame.spacing.min() - 1e-9:
@@ -173,7 +173,16 @@ class VolumeScene:
         if not kept.any():
             raise InputError("the region of interest holds no soft tissue attached to bone")
         self._boundary_conditions(plan)
+        self.teeth = teeth
+        self.slip_normals = None
+        if teeth == "slip":
+            if teeth_points is None or len(teeth_points) == 0:
+                raise InputError("--teeth slip needs the teeth: the model has no /bone/teeth flags")
+            self._slip_nodes(frame.to_grid(teeth_points))
+        elif teeth != "bonded":
+            raise InputError(f"--teeth must be 'bonded' or 'slip', got {teeth!r}")
         self.solver = VoxelElasticity(self.young, (self.h,) * 3, self.lo, poisson=poisson, comm=comm)
+        self.solver.set_loads(slip_normals=self.slip_normals)
 
     def _segment_of(self, points):
         """Index of the first moving segment containing each point, -1 for none."""
@@ -224,6 +233,32 @@ class VolumeScene:
         self.prescribed = self.bone_node | face | ~self.tissue_node
         self.nfree_nodes = int((~self.prescribed).sum())
 
+    def _slip_nodes(self, teeth_q):
+        """Tissue nodes on teeth voxels slide: only their normal motion is prescribed.
+
+        Teeth voxels: bone voxels holding a teeth-flagged bone-surface vertex or
+        within one voxel of one. The normal is the gradient of the bone fraction
+        at the node (pointing out of the bone)."""
+        cells = np.floor((teeth_q - self.lo) / self.h).astype(np.int64)
+        shape = np.array(self.young.shape[::-1])
+        cells = cells[np.all((cells >= 0) & (cells < shape), axis=1)]
+        marks = np.zeros(self.young.shape, dtype=bool)
+        marks[cells[:, 2], cells[:, 1], cells[:, 0]] = True
+        teeth = ndimage.binary_dilation(marks, iterations=1) & self.bone
+        other_bone = self.bone & ~teeth
+        slip = voxels_to_nodes(teeth) & ~voxels_to_nodes(other_bone) & self.tissue_node
+        face = self.prescribed & ~self.bone_node          # region faces and empty nodes stay fixed
+        slip &= ~face
+        fraction = voxels_to_nodes(self.bone.astype(float), np.add) / 8.0
+        grad = np.stack(np.gradient(ndimage.gaussian_filter(fraction, 1.0)), axis=-1)[..., ::-1]  # x y z
+        norm = np.linalg.norm(grad, axis=-1, keepdims=True)
+        normals = np.where(slip[..., None] & (norm > 0), -grad / np.maximum(norm, 1e-30), 0.0)
+        slip &= norm[..., 0] > 0
+        self.slip_node = slip
+        self.prescribed = self.prescribed & ~slip
+        self.slip_normals = normals
+        self.nfree_nodes = int((~self.prescribed).sum())
+
     def prescribed_values(self, fraction=1.0):
         """(nnz, nny, nnx, 3) grid-frame displacement of the bone nodes at `fraction` of the plan."""
         values = np.zeros(self.tissue_node.shape + (3,))
@@ -237,7 +272,8 @@ class VolumeScene:
 
     def solve(self, fraction=1.0):
         """Node displacement (grid frame) and skin displacement (file frame) at `fraction`."""
-        u = self.solver.solve(self.prescribed, self.prescribed_values(fraction))
+        values = self.prescribed_values(fraction)
+        u = self.solver.solve(self.prescribed, values, slip_values=values if self.teeth == "slip" else None)
         return u, self.skin_displacement(u)
 
     def skin_displacement(self, u):

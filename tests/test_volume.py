@@ -11,7 +11,7 @@ from petsc4py import PETSc
 
 from facepetsc import hex8
 from facepetsc.errors import InputError, NumericalError
-from solvers.volume import VoxelElasticity
+from facepetsc.solvers.volume import VoxelElasticity
 
 
 @contextlib.contextmanager
