@@ -26,7 +26,12 @@ setup(
     install_requires=[
         "pymetis",
         "opencv-python-headless<4.11",
-        "pydicom>=2.3",
+        "pydicom>=3.0",
+        "pyjpegls<1.5",
+        "pylibjpeg",
+        "pylibjpeg-libjpeg<2.3",
+        "pylibjpeg-openjpeg<2.4",
+        "SimpleITK>=2.2",
         "pyvista>=0.43",
         "vtk>=9.2",
         "matplotlib>=3.6",
