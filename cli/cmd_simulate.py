@@ -7,6 +7,14 @@ import argparse
 def cmd_simulate(args: argparse.Namespace) -> int:
     # imported here, not at the top: the solvers import petsc4py.PETSc, which must
     # come after facepetsc.cli.init_petsc has handed PETSc the command line's options
+    if args.model_kind == "volume":
+        if args.resume or args.max_steps is not None:
+            from facepetsc.errors import InputError
+            raise InputError("--resume and --max-steps are for the surface model; a volume run is one job")
+        from facepetsc.solvers.simulate_volume import run_volume_simulation
+        run_volume_simulation(args.model, args.plan, args.out, voxel_mm=args.voxel_mm, poisson=args.poisson,
+                              margin_mm=args.margin_mm, teeth=args.teeth, moduli=args.moduli, quiet=False)
+        return 0
     from facepetsc.solvers.simulate import run_simulation
     run_simulation(args.model, args.plan, args.out, resume=args.resume, quiet=False, max_steps=args.max_steps)
     return 0
@@ -20,4 +28,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its last finished step")
     p.add_argument("--max-steps", type=int, default=None,
                    help="stop after this many steps (a batch-queue time slice); continue later with --resume")
+    v = p.add_argument_group("volumetric reference (--model volume; docs/surgery.md)")
+    v.add_argument("--model", dest="model_kind", choices=("surface", "volume"), default="surface",
+                   help="surface: the C1 skin model (default); volume: linear elasticity on the CT's voxels")
+    v.add_argument("--voxel-mm", type=float, default=2.0, help="voxel size of the hexahedra (default 2)")
+    v.add_argument("--poisson", type=float, default=0.45, help="Poisson ratio of all soft tissue (default 0.45)")
+    v.add_argument("--margin-mm", type=float, default=None,
+                   help="region of interest: margin around the moving bone and free skin (default: the plan's "
+                        "boundary.margin_mm)")
+    v.add_argument("--teeth", choices=("bonded", "slip"), default="bonded",
+                   help="tissue on teeth: bonded (moves with them) or slip (normal motion only)")
+    v.add_argument("--moduli", choices=("table", "homogeneous"), default="table",
+                   help="Young's moduli: the model's stiffness table (seed Table 1) or one for all soft tissue")
     p.set_defaults(func=cmd_simulate, collective=True)

@@ -41,6 +41,7 @@ MODEL_DATASETS = {
     "tissue/names": ("1", "tissue class names"),
     "tissue/stiffness": ("relative", "spring stiffness per tissue class"),
     "tissue/thresholds": ("HU", "upper intensity bound of each class but the last"),
+    "tissue/labels": ("1", "tissue class per CT voxel (z, y, x): index into tissue/names"),
 }
 MODEL_REQUIRED = ["mesh/uv", "mesh/triangles", "skin/vertices", "skull/vertices",
                   "springs/skin_vertex", "springs/skull_vertex", "springs/stiffness"]
@@ -88,8 +89,11 @@ def _json_default(obj):
 
 
 def write_dataset(h5: h5py.Group, name: str, data: Any, units: str | None = None,
-                  description: str | None = None, table: dict = MODEL_DATASETS, **attrs: Any) -> h5py.Dataset:
-    """Create dataset `name` with its units and description attributes."""
+                  description: str | None = None, table: dict = MODEL_DATASETS, data_options: dict | None = None,
+                  **attrs: Any) -> h5py.Dataset:
+    """Create dataset `name` with its units and description attributes.
+
+    data_options: extra h5py create_dataset arguments (compression, chunks)."""
     if name in table:
         units = units if units is not None else table[name][0]
         description = description if description is not None else table[name][1]
@@ -99,7 +103,7 @@ def write_dataset(h5: h5py.Group, name: str, data: Any, units: str | None = None
     if data.dtype.kind == "U":
         dset = h5.create_dataset(name, data=data.astype(object), dtype=h5py.string_dtype())
     else:
-        dset = h5.create_dataset(name, data=data)
+        dset = h5.create_dataset(name, data=data, **(data_options or {}))
     dset.attrs["units"] = units
     dset.attrs["description"] = description
     for key, value in attrs.items():

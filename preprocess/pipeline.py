@@ -122,8 +122,8 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
         "mesh/uv": uv, "mesh/triangles": tris.astype(np.int64), "skin/vertices": skin_v, "skin/normals": normals,
 "skull/vertices": skull_v, "skull/hit": hit.astype(np.uint8),
         "range/theta": theta, "range/z": z, "range/skin": skin_r,
-        "tissue/names": np.array(tissue.NAMES),
-        "tissue/stiffness": np.array([table[n] for n in tissue.NAMES], float),
+        "tissue/names": np.array(tissue.LABEL_NAMES),
+        "tissue/stiffness": tissue.label_stiffness(table),
         "tissue/thresholds": thresholds,
     }
     for key, val in spr.items():
@@ -135,7 +135,8 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
             "params": used, "spikes_replaced": int(spikes.sum()), "holes_kept": int(holes.sum()),
             "streak_replaced": streaks,
             "metal_rows": mrows, "skin_raw": skin_raw, "rows": rows,
-            "mask": mask, "misses": int((~hit).sum()), "skull_range": skull_r}
+            "mask": mask, "misses": int((~hit).sum()), "skull_range": skull_r,
+            "labels": tissue.label_volume(hu, thresholds)}
     return model, info
 
 
@@ -161,4 +162,9 @@ def write_model(path: str | os.PathLike, model: dict[str, Any], info: dict[str, 
             for key in ("deviation_rms_mm", "deviation_max_mm", "min_angle_deg", "target"):
                 m.attrs[key] = info["mesh"][key]
             h5["skull"].attrs["misses"] = info["misses"]
+            if "labels" in info:
+                labels = info["labels"]
+                write_dataset(h5, "tissue/labels", labels, data_options={
+                    "compression": "gzip", "compression_opts": 4, "shuffle": True,
+                    "chunks": tuple(min(n, 64) for n in labels.shape)})
     info["times"]["write"] = time.perf_counter() - t

@@ -8,10 +8,14 @@ EM to the histogram of the soft-tissue voxels, with the thresholds where the
 weighted densities of neighbouring components cross.
 """
 import numpy as np
+from scipy import ndimage
 
 from facepetsc.errors import InputError
 
 NAMES = ["air", "dark_fat", "bright_fat", "muscle", "skin", "bone"]
+# the label volume's classes (model.h5 /tissue/labels, /tissue/names): air split into
+# the air around the head (connected to the scan's border) and enclosed air
+LABEL_NAMES = ["outside_air", "inner_air", "dark_fat", "bright_fat", "muscle", "skin", "bone"]
 # seed Table 1 (relative); air: no tissue (left out of the line integral), bone: spring end (rigid)
 DEFAULT_STIFFNESS = {"air": 0.0, "dark_fat": 10.0, "bright_fat": 20.0, "muscle": 100.0, "skin": 200.0,
                      "bone": np.inf}
@@ -105,6 +109,24 @@ def histogram_thresholds(hu, body_mask=None, air_threshold=-400.0, bone_threshol
     if np.any(np.diff(t) <= 0):
         raise TissueError(f"tissue: histogram thresholds not increasing ({t}); give --thresholds")
     return t, {"gmm_weights": pi, "gmm_means": mu, "gmm_sigmas": sig}
+
+
+def label_volume(hu, thresholds):
+    """Tissue class per voxel (uint8, index into LABEL_NAMES) by the intensity thresholds.
+
+    Air is outside air where it connects to the scan's border (26-connected
+    flood through air, as binary_fill_holes does), inner air where enclosed."""
+    cls = np.searchsorted(np.asarray(thresholds, float), hu, side="right")   # 0 air .. 5 bone
+    air = cls == 0
+    labels = (cls + 1).astype(np.uint8)
+    labels[air] = LABEL_NAMES.index("outside_air")
+    labels[air & ndimage.binary_fill_holes(~air)] = LABEL_NAMES.index("inner_air")
+    return labels
+
+
+def label_stiffness(table):
+    """The stiffness table over LABEL_NAMES (both airs: 0)."""
+    return np.array([0.0 if name.endswith("air") else table[name] for name in LABEL_NAMES], float)
 
 
 def inverse_stiffness(table):
