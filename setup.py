@@ -35,6 +35,7 @@ setup(
         "pyvista>=0.43",
         "vtk>=9.2",
         "matplotlib>=3.6",
+        "trimesh>=4,<5",
         "tomli>=1.1; python_version < '3.11'",
     ],
     extras_require={

@@ -15,13 +15,14 @@ import petsc4py
 from facepetsc import __version__, log
 from facepetsc.errors import FacepetscError
 
-from . import cmd_bench, cmd_outputs, cmd_preprocess, cmd_simulate
+from . import cmd_bench, cmd_outputs, cmd_preprocess, cmd_reports, cmd_simulate
 
 # in the order of the pipeline; each has register(subparsers)
 COMMAND_MODULES = (
     cmd_preprocess,   # preprocess, phantom
     cmd_simulate,     # simulate
     cmd_outputs,      # render, export, inspect
+    cmd_reports,      # landmarks, compare, report
     cmd_bench,        # bench plate|system|preprocess|surgery
 )
 

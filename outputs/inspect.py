@@ -19,6 +19,8 @@ from facepetsc.errors import InputError
 from facepetsc.results import ResultFile
 from facepetsc.schema import RESULT_FORMAT, open_h5
 
+from .landmarks import result_landmarks, text_table
+
 
 def _fmt_value(v, width=100):
     if isinstance(v, bytes):
@@ -230,4 +232,13 @@ def result_summary(path: str | os.PathLike) -> list[str]:
     for r in rows:
         lines.append("  " + "  ".join(c.rjust(w) for c, w in zip(r, widths)))
     lines.append(f"  total: assemble {total_a:.3g} s, solve {total_s:.3g} s")
-    return lines
+    return lines + landmark_summary(path)
+
+
+def landmark_summary(path: str | os.PathLike) -> list[str]:
+    """The landmark table of the last step (outputs/landmarks.py), or why there is none."""
+    try:
+        rows, info = result_landmarks(path)
+    except InputError as exc:
+        return [f"landmarks: not available ({exc})"]
+    return text_table(rows, info).splitlines()

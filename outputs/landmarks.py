@@ -1,0 +1,545 @@
+"""Soft-tissue landmarks on the skin's mid-sagittal profile and their movement.
+
+Everything is measured in the anatomical frame of the file (root attributes
+`anterior`, `superior`; lateral = anterior x superior), in mm:
+
+- mid-sagittal plane: through the nose tip, normal to the lateral direction
+  (the tip: the top of a quadratic fitted to the skin within 8 mm of the most
+  anterior vertex, or that vertex when the fit is poor);
+- profile: the plane's cut through the skin, reduced to its anterior envelope
+  a(h) (for each height h the most anterior cut point), sampled every 0.1 mm;
+- below the subnasale the profile is measured against the chord from the
+  subnasale to the end of the profile (so a receding face still shows its
+  prominences); its local maxima and minima with a prominence of at least
+  0.5 mm (profile smoothed over 0.5 mm) name the landmarks in order.
+
+- pronasale: the profile point at the nose tip's height;
+- subnasale: the first point below the pronasale where the profile, having
+  run back faster than 45 degrees (the columella), turns steeper than 45
+  degrees (the lip);
+- labrale superius: the first prominence below the subnasale;
+- stomion: the deepest point between the two lip prominences;
+- labrale inferius: the second prominence (undefined when there are only
+  two: the lips are not resolved);
+- soft-tissue B point: the deepest point between the last lip and the chin;
+- soft-tissue pogonion: the chin, the third prominence (the second when the
+  lips are not resolved); undefined at the end of the profile (the chin
+  continues outside the mesh);
+- soft-tissue menton: the lowest profile point below the pogonion in front
+  of the coronal plane through B'; undefined when the mesh stops before the
+  chin turns under.
+
+Bone landmarks (when the result holds the bone surface, `hard_landmarks`)
+come from the bone's profile in the same plane, in height windows set by the
+soft-tissue landmarks. Without a bone surface the bone movement under a
+landmark is that of the skull attachment points of the same vertices.
+
+A landmark is a material point: found on the skin before surgery, its
+position after is the same combination of the same vertices on the moved
+skin. Its bone counterpart moves with the bone (HARD_COUNTERPART);
+the ratio is soft over hard movement along the face direction (anterior),
+undefined when the bone moved less than `MIN_BONE_MOVE_MM`.
+"""
+import csv
+import io
+import json
+import os
+
+import numpy as np
+
+from facepetsc.errors import InputError
+from facepetsc.results import ResultFile, step_name
+
+SOFT_LANDMARKS = ("pronasale", "subnasale", "labrale_superius", "stomion", "labrale_inferius",
+                  "soft_b_point", "soft_pogonion", "soft_menton")
+LABELS = {"pronasale": "pronasale (Prn)", "subnasale": "subnasale (Sn)",
+          "labrale_superius": "labrale superius (Ls)", "stomion": "stomion (Sto)",
+          "labrale_inferius": "labrale inferius (Li)", "soft_b_point": "soft-tissue B point (B')",
+          "soft_pogonion": "soft-tissue pogonion (Pog')", "soft_menton": "soft-tissue menton (Me')",
+          "a_point": "A point", "upper_incisor": "upper incisor", "lower_incisor": "lower incisor",
+          "b_point": "B point", "pogonion": "pogonion", "menton": "menton"}
+# the bone landmark each soft-tissue landmark is compared with (None: no ratio)
+HARD_COUNTERPART = {"pronasale": None, "subnasale": "a_point", "labrale_superius": "upper_incisor",
+                    "stomion": None, "labrale_inferius": "lower_incisor", "soft_b_point": "b_point",
+                    "soft_pogonion": "pogonion", "soft_menton": "menton"}
+DEFAULT_ANTERIOR = (0.0, -1.0, 0.0)
+DEFAULT_SUPERIOR = (0.0, 0.0, -1.0)
+SAMPLE_MM = 0.1
+MIN_PROMINENCE_MM = 0.5
+SMOOTH_MM = 0.5
+MIN_BONE_MOVE_MM = 0.1
+UNDEFINED = "undefined"
+
+
+# ---------------------------------------------------------------- frame
+
+def anatomical_frame(attrs):
+    """(anterior, superior, lateral) unit vectors from a file's root attributes
+    (the npz convention when they are absent, CONTRACTS item 1)."""
+    ant = np.asarray(attrs.get("anterior", DEFAULT_ANTERIOR), dtype=float).ravel()
+    sup = np.asarray(attrs.get("superior", DEFAULT_SUPERIOR), dtype=float).ravel()
+    if ant.shape != (3,) or sup.shape != (3,) or not np.all(np.isfinite(ant)) or not np.all(np.isfinite(sup)):
+        raise InputError("root attributes anterior/superior must be finite 3-vectors")
+    ant = ant / np.linalg.norm(ant)
+    sup = sup - (sup @ ant) * ant
+    if np.linalg.norm(sup) < 1e-6:
+        raise InputError("root attributes anterior and superior are parallel")
+    sup = sup / np.linalg.norm(sup)
+    return ant, sup, np.cross(ant, sup)
+
+
+# ---------------------------------------------------------------- profile
+
+class Profile:
+    """The anterior envelope of a plane cut through a triangle mesh.
+
+    h (n,) heights (superior coordinate, descending: index 0 is the top),
+    a (n,) anterior coordinate, and for each sample the mesh vertices and
+    weights that reproduce it (verts, weights (n, 4)): point = weights @
+    vertices[verts], on any deformed copy of the mesh too."""
+
+    def __init__(self, h, a, verts, weights, frame, origin):
+        self.h, self.a, self.verts, self.weights = h, a, verts, weights
+        self.frame, self.origin = frame, origin
+
+    def __len__(self):
+        return len(self.h)
+
+    def points(self, vertices, index=None):
+        """World positions of the samples (or of `index`) on `vertices`."""
+        sel = slice(None) if index is None else index
+        return np.einsum("...k,...kj->...j", self.weights[sel], np.asarray(vertices)[self.verts[sel]])
+
+
+def plane_cut(vertices, triangles, normal, offset):
+    """Segments of the cut of a mesh by the plane normal . x = offset.
+
+    Returns (ends (ns, 2, 2) vertex pairs of the crossed edges, w (ns, 2)
+    weight of the second vertex of each pair)."""
+    d = vertices @ normal - offset
+    d = np.where(np.abs(d) < 1e-9, 1e-9, d)        # no vertex exactly on the plane
+    dt = d[triangles]                                # (nt, 3)
+    pos = dt > 0
+    crossed = pos.any(axis=1) & ~pos.all(axis=1)
+    tri, dt = triangles[crossed], dt[crossed]
+    edges = np.array([[0, 1], [1, 2], [2, 0]])
+    ends, weights = [], []
+    e_cross = (dt[:, edges[:, 0]] > 0) != (dt[:, edges[:, 1]] > 0)     # (nc, 3): exactly two per row
+    order = np.argsort(~e_cross, axis=1, kind="stable")[:, :2]          # the two crossed edges
+    for k in range(2):
+        e = edges[order[:, k]]                                          # (nc, 2)
+        i = np.take_along_axis(tri, e[:, :1], 1)[:, 0]
+        j = np.take_along_axis(tri, e[:, 1:], 1)[:, 0]
+        di, dj = d[i], d[j]
+        ends.append(np.stack([i, j], axis=1))
+        weights.append(di / (di - dj))
+    return np.stack(ends, axis=1), np.stack(weights, axis=1)
+
+
+def nose_tip(vertices, frame, radii=(3.0, 5.0, 8.0), max_rms=0.15):
+    """(lateral, height) of the most anterior point of the skin: the top of a
+    quadratic a(l, h) fitted to the vertices near the most anterior vertex
+    (the smallest radius holding 10 vertices whose fit has an RMS residual
+    <= max_rms mm, is concave and tops out within the radius), else that
+    vertex itself (a sharp or coarsely meshed tip)."""
+    ant, sup, lat = frame
+    a, h, l = vertices @ ant, vertices @ sup, vertices @ lat
+    top = int(np.argmax(a))
+    dist = np.linalg.norm(vertices - vertices[top], axis=1)
+    for radius in radii:
+        near = dist <= radius
+        if near.sum() < 10:
+            continue
+        dl, dh = l[near] - l[top], h[near] - h[top]
+        basis = np.column_stack([np.ones_like(dl), dl, dh, dl * dl, dl * dh, dh * dh])
+        c, *_ = np.linalg.lstsq(basis, a[near], rcond=None)
+        rms = np.sqrt(np.mean((basis @ c - a[near]) ** 2))
+        hess = np.array([[2 * c[3], c[4]], [c[4], 2 * c[5]]])
+        if rms <= max_rms and np.all(np.linalg.eigvalsh(hess) < 0):
+            x = np.linalg.solve(hess, -c[1:3])
+            if np.linalg.norm(x) <= radius:
+                return float(l[top] + x[0]), float(h[top] + x[1])
+    return float(l[top]), float(h[top])
+
+
+def mid_sagittal_profile(vertices, triangles, frame, lateral_origin=None, sample=SAMPLE_MM):
+    """The Profile of the skin in the mid-sagittal plane (through the nose
+    tip, `nose_tip`, unless `lateral_origin` is given)."""
+    ant, sup, lat = frame
+    vertices = np.asarray(vertices, dtype=float)
+    tip_h = None
+    if lateral_origin is None:
+        lateral_origin, tip_h = nose_tip(vertices, frame)
+    ends, w = plane_cut(vertices, np.asarray(triangles), lat, lateral_origin)
+    if len(ends) == 0:
+        raise InputError("the mid-sagittal plane does not cut the skin mesh")
+    p = vertices[ends[..., 0]] * (1 - w[..., None]) + vertices[ends[..., 1]] * w[..., None]   # (ns, 2, 3)
+    hs, as_ = p @ sup, p @ ant                                                             # (ns, 2)
+    grid = np.arange(hs.max(), hs.min(), -sample)
+    lo, hi = hs.min(axis=1), hs.max(axis=1)
+    best_a = np.full(len(grid), -np.inf)
+    best_s = np.full(len(grid), -1)
+    best_t = np.zeros(len(grid))
+    for start in range(0, len(grid), 512):        # blocks of samples x all segments
+        g = grid[start:start + 512]
+        inside = (g[None, :] >= lo[:, None]) & (g[None, :] <= hi[:, None])
+        dh = hs[:, 1] - hs[:, 0]
+        t = np.where(np.abs(dh)[:, None] > 1e-12, (g[None, :] - hs[:, :1]) / np.where(dh == 0, 1, dh)[:, None], 0.5)
+        av = as_[:, :1] + t * (as_[:, 1] - as_[:, 0])[:, None]
+        av = np.where(inside, av, -np.inf)
+        s = np.argmax(av, axis=0)
+        best_s[start:start + 512] = s
+        best_a[start:start + 512] = av[s, np.arange(len(g))]
+        best_t[start:start + 512] = t[s, np.arange(len(g))]
+    ok = np.isfinite(best_a)
+    # the run of samples around the nose tip without a gap
+    tip = int(np.argmax(np.where(ok, best_a, -np.inf)))
+    gaps = np.flatnonzero(~ok)
+    first = gaps[gaps < tip].max() + 1 if np.any(gaps < tip) else 0
+    last = gaps[gaps > tip].min() - 1 if np.any(gaps > tip) else len(grid) - 1
+    sel = slice(first, last + 1)
+    s, t = best_s[sel], best_t[sel][:, None]
+    e = ends[s]                                          # (n, 2, 2)
+    we = w[s]                                            # (n, 2)
+    verts = e.reshape(-1, 4)
+    weights = np.concatenate([(1 - t) * (1 - we[:, :1]), (1 - t) * we[:, :1],
+                              t * (1 - we[:, 1:]), t * we[:, 1:]], axis=1)
+    prof = Profile(grid[sel], best_a[sel], verts, weights, frame, lateral_origin)
+    prof.tip_h = tip_h
+    return prof
+
+
+# ---------------------------------------------------------------- landmarks on a profile
+
+def _extrema(d, prominence):
+    """Indices of the local maxima and minima of d (prominence >= `prominence`)."""
+    from scipy.signal import find_peaks
+    maxima, _ = find_peaks(d, prominence=prominence)
+    minima, _ = find_peaks(-d, prominence=prominence)
+    return maxima, minima
+
+
+def soft_landmarks(profile, prominence=MIN_PROMINENCE_MM, smooth=SMOOTH_MM):
+    """{name: (sample index, None) or (None, reason)} on a Profile (definitions
+    in the module docstring)."""
+    from scipy.ndimage import gaussian_filter1d
+    h, a = profile.h, profile.a
+    n = len(h)
+    out = {name: (None, "not found") for name in SOFT_LANDMARKS}
+    edge = int(round(1.0 / SAMPLE_MM))           # 1 mm from the end of the profile
+
+    def undefined(first, reason):
+        for nm in SOFT_LANDMARKS[SOFT_LANDMARKS.index(first):]:
+            out[nm] = (None, reason)
+        return out
+
+    tip = int(np.argmax(a))
+    if getattr(profile, "tip_h", None) is not None and abs(profile.tip_h - h[tip]) <= 8.0:
+        tip = int(np.argmin(np.abs(h - profile.tip_h)))
+    out["pronasale"] = (tip, None)
+    a_s = gaussian_filter1d(a, smooth / SAMPLE_MM, mode="nearest")
+    # slope da/d(depth below): the columella runs backwards faster than 45 degrees
+    slope = np.gradient(a_s, -h)
+    after = np.flatnonzero(slope[tip:] > -1.0)
+    steep = np.flatnonzero(slope[tip:] <= -1.0)
+    if steep.size == 0:
+        return undefined("subnasale", "no columella below the nose tip")
+    after = after[after > steep[0]]
+    if after.size == 0 or tip + after[0] >= n - edge:
+        return undefined("subnasale", "the profile ends (edge of the mesh) below the nose")
+    sn = tip + int(after[0])
+    out["subnasale"] = (sn, None)
+    # below Sn: the profile relative to the chord from Sn to the end of the profile
+    x = -h[sn:]
+    trend = a[sn] + (a[-1] - a[sn]) * (x - x[0]) / max(x[-1] - x[0], 1e-9)
+    d_raw = a[sn:] - trend
+    d = a_s[sn:] - trend
+    maxima, minima = _extrema(d, prominence)
+    window = int(round(2.0 / SAMPLE_MM))
+
+    def refine(k, sign):
+        lo, hi = max(k - window, 0), min(k + window + 1, len(d))
+        return sn + lo + int(np.argmax(sign * d_raw[lo:hi]))
+
+    if maxima.size == 0:
+        return undefined("labrale_superius", "no prominence below the subnasale")
+    if maxima.size == 1:
+        out["labrale_superius"] = (refine(maxima[0], 1), None)
+        return undefined("stomion", "only one prominence below the subnasale (lips and chin not resolved)")
+    if maxima.size == 2:
+        lip, chin = maxima
+        out["labrale_superius"] = (refine(lip, 1), None)
+        out["stomion"] = (None, "the lips are not resolved as two prominences")
+        out["labrale_inferius"] = (None, "the lips are not resolved as two prominences")
+    else:
+        lip, lower, chin = maxima[0], maxima[1], maxima[2 + int(np.argmax(d[maxima[2:]]))]
+        out["labrale_superius"] = (refine(lip, 1), None)
+        out["labrale_inferius"] = (refine(lower, 1), None)
+        between = minima[(minima > lip) & (minima < lower)]
+        out["stomion"] = ((refine(between[np.argmin(d[between])], -1), None) if between.size
+                          else (None, "no concavity between the lips"))
+        lip = lower
+    between = minima[(minima > lip) & (minima < chin)]
+    if between.size == 0:
+        return undefined("soft_b_point", "no concavity between the lower lip and the chin")
+    out["soft_b_point"] = (refine(between[np.argmin(d[between])], -1), None)
+    pog = refine(chin, 1)
+    if pog >= n - edge:
+        return undefined("soft_pogonion", "the profile ends (edge of the mesh) at the chin")
+    out["soft_pogonion"] = (pog, None)
+    # menton: the lowest point below Pog' still in front of the coronal plane through B'
+    bp = out["soft_b_point"][0]
+    behind = np.flatnonzero(a[pog:] < a[bp])
+    if behind.size == 0 or pog + behind[0] - 1 >= n - edge:
+        out["soft_menton"] = (None, "the mesh stops before the chin turns under")
+    elif behind[0] - 1 < edge:
+        out["soft_menton"] = (None, "the profile recedes from the pogonion without a chin underside")
+    else:
+        out["soft_menton"] = (pog + int(behind[0]) - 1, None)
+    return out
+
+
+# ---------------------------------------------------------------- bone landmarks
+
+HARD_LANDMARKS = ("a_point", "upper_incisor", "lower_incisor", "b_point", "pogonion", "menton")
+
+
+def _window(prof, top, bottom):
+    """Sample indices of a Profile with bottom <= h <= top."""
+    return np.flatnonzero((prof.h <= top) & (prof.h >= bottom))
+
+
+def hard_landmarks(bone_vertices, bone_triangles, segment, frame, lateral_origin, soft_heights):
+    """{name: (Profile, sample index) or (None, reason)} on the bone surface.
+
+    The bone is split into the lower jaw (the segment holding the bone nearest
+    below the stomion height, in front) and the rest; each part's anterior
+    envelope in the mid-sagittal plane gives, with height windows from the
+    soft-tissue landmarks (soft_heights: name -> h or None):
+    upper incisor = most anterior upper bone between the subnasale and 5 mm
+    below the stomion; A point = deepest upper bone between the subnasale and
+    the upper incisor; lower incisor = most anterior lower bone between B'
+    and 5 mm above the stomion; pogonion = most anterior lower bone more than
+    3 mm below B'; B point = deepest lower bone between lower incisor and
+    pogonion; menton = lowest lower bone less than 15 mm behind the pogonion."""
+    ant, sup, lat = frame
+    out = {name: (None, "no bone surface") for name in HARD_LANDMARKS}
+    sn, sto, bp = (soft_heights.get(k) for k in ("subnasale", "stomion", "soft_b_point"))
+    if sn is None or bp is None:
+        for name in HARD_LANDMARKS:
+            out[name] = (None, "needs the subnasale and soft-tissue B point")
+        return out
+    sto = sto if sto is not None else 0.5 * (sn + bp)
+    h = bone_vertices @ sup
+    a = bone_vertices @ ant
+    seg = np.full(len(bone_vertices), -1) if segment is None else np.asarray(segment)
+    near = np.abs(bone_vertices @ lat - lateral_origin) < 10.0
+    low = near & (h < sto) & (h > bp - 20.0)
+    lower_seg = seg[low][np.argmax(a[low])] if low.any() and segment is not None else None
+    if lower_seg is None:
+        parts = {"upper": np.ones(len(h), bool), "lower": np.ones(len(h), bool)}
+    else:
+        parts = {"upper": seg != lower_seg, "lower": seg == lower_seg}
+    prof = {}
+    for key, mask in parts.items():
+        tri = bone_triangles[mask[bone_triangles].all(axis=1)]
+        try:
+            prof[key] = mid_sagittal_profile(bone_vertices, tri, frame, lateral_origin) if len(tri) else None
+        except InputError:
+            prof[key] = None
+    up, lo = prof["upper"], prof["lower"]
+    if up is not None:
+        w = _window(up, sn, sto - 5.0)
+        if w.size:
+            u1 = w[np.argmax(up.a[w])]
+            out["upper_incisor"] = (up, int(u1))
+            w = _window(up, sn, up.h[u1])
+            out["a_point"] = (up, int(w[np.argmin(up.a[w])]))
+        else:
+            out["upper_incisor"] = out["a_point"] = (None, "no bone between the subnasale and the stomion")
+    if lo is not None:
+        w = _window(lo, sto + 5.0, bp)
+        wp = _window(lo, bp - 3.0, -np.inf)
+        if w.size and wp.size:
+            l1 = w[np.argmax(lo.a[w])]
+            pog = wp[np.argmax(lo.a[wp])]
+            out["lower_incisor"], out["pogonion"] = (lo, int(l1)), (lo, int(pog))
+            wb = _window(lo, lo.h[l1], lo.h[pog])
+            out["b_point"] = (lo, int(wb[np.argmin(lo.a[wb])]))
+            below = np.flatnonzero((lo.h < lo.h[pog]) & (lo.a >= lo.a[pog] - 15.0))
+            out["menton"] = ((lo, int(below[np.argmin(lo.h[below])])) if below.size
+                             else (None, "no bone below the pogonion"))
+        else:
+            for name in ("lower_incisor", "b_point", "pogonion", "menton"):
+                out[name] = (None, "no lower-jaw bone in the mid-sagittal plane")
+    return out
+
+
+def moved_bone(vertices, segment, transforms):
+    """Bone vertices after the step: transform @ vertex for the moving segments."""
+    moved = np.array(vertices, dtype=float)
+    if segment is None or transforms is None:
+        return moved
+    if isinstance(transforms, (str, bytes)):
+        transforms = json.loads(transforms)
+    T = np.asarray(transforms, float).reshape(-1, 4, 4)
+    seg = np.asarray(segment)
+    for s in np.unique(seg[seg >= 0]):
+        m = seg == s
+        moved[m] = vertices[m] @ T[s, :3, :3].T + T[s, :3, 3]
+    return moved
+
+
+# ---------------------------------------------------------------- movements
+
+def movement_rows(skin_before, skin_after, triangles, frame, bone=None, attach=None):
+    """One dict per soft-tissue landmark (with its bone counterpart) holding
+    the positions before/after, the movement (x, y, z, anterior, superior,
+    lateral, |d|) and the soft/hard ratio along the face direction.
+
+    bone: optional dict vertices, triangles, segment (or None), moved (the
+    bone after the step); attach: optional (before, after) (nv, 3) skull
+    attachment points, used for the bone movement under a landmark when
+    there is no bone surface."""
+    ant, sup, lat = frame
+    prof = mid_sagittal_profile(skin_before, triangles, frame)
+    found = soft_landmarks(prof)
+    hard = {}
+    if bone is not None:
+        heights = {k: (float(prof.h[i]) if i is not None else None) for k, (i, _) in found.items()}
+        hard = hard_landmarks(bone["vertices"], bone["triangles"], bone.get("segment"), frame,
+                              prof.origin, heights)
+    rows = []
+    for name in SOFT_LANDMARKS:
+        idx, reason = found[name]
+        row = {"landmark": name, "label": LABELS[name], "status": "ok" if idx is not None else reason}
+        if idx is not None:
+            p0, p1 = prof.points(skin_before, idx), prof.points(skin_after, idx)
+            row.update(_move_fields("", p0, p1, frame))
+            counterpart = HARD_COUNTERPART[name]
+            h0 = h1 = None
+            if counterpart is not None and bone is not None:
+                bprof, bidx = hard[counterpart]
+                if bprof is not None:
+                    h0, h1 = bprof.points(bone["vertices"], bidx), bprof.points(bone["moved"], bidx)
+                    row["bone_source"] = counterpart
+                else:
+                    row["bone_source"] = f"{counterpart}: {bidx}"
+            elif counterpart is not None and attach is not None:
+                h0, h1 = prof.points(attach[0], idx), prof.points(attach[1], idx)
+                row["bone_source"] = "attachment"
+            if h0 is not None:
+                row.update(_move_fields("bone_", h0, h1, frame))
+                hard_move = float((h1 - h0) @ ant)
+                row["ratio"] = (row["d_anterior"] / hard_move if abs(hard_move) >= MIN_BONE_MOVE_MM
+                                else None)
+        rows.append(row)
+    return rows, prof, found
+
+
+def _move_fields(prefix, p0, p1, frame):
+    ant, sup, lat = frame
+    d = p1 - p0
+    out = {}
+    for k, axis in enumerate("xyz"):
+        out[f"{prefix}before_{axis}"] = float(p0[k])
+        out[f"{prefix}after_{axis}"] = float(p1[k])
+    for k, axis in enumerate("xyz"):
+        out[f"{prefix}d_{axis}"] = float(d[k])
+    out[f"{prefix}d_anterior"] = float(d @ ant)
+    out[f"{prefix}d_superior"] = float(d @ sup)
+    out[f"{prefix}d_lateral"] = float(d @ lat)
+    out[f"{prefix}d_norm"] = float(np.linalg.norm(d))
+    return out
+
+
+# ---------------------------------------------------------------- reading a result
+
+def result_landmarks(path, step=None):
+    """(rows, info) for one step of a result file (default the last)."""
+    with ResultFile(path) as res:
+        st = res.step(step)
+        frame = anatomical_frame(res.attrs)
+        before, tri = res.initial_skin, res.triangles
+        attach = None
+        g = res.h5[step_name(st["step"])]
+        if "initial/skull" in res.h5 and "skull" in g:
+            attach = (res.h5["initial/skull"][()].astype(float), g["skull"][()].astype(float))
+        bone = None
+        if "bone/vertices" in res.h5 and "bone/triangles" in res.h5:
+            bv = res.h5["bone/vertices"][()].astype(float)
+            seg = res.h5["bone/segment"][()] if "bone/segment" in res.h5 else None
+            transforms = (g["segment_transforms"][()] if "segment_transforms" in g
+                          else g.attrs.get("segment_transforms"))
+            bone = {"vertices": bv, "triangles": res.h5["bone/triangles"][()].astype(np.int64),
+                    "segment": seg, "moved": moved_bone(bv, seg, transforms)}
+    rows, prof, found = movement_rows(before, st["skin"], tri, frame, bone=bone, attach=attach)
+    info = {"path": os.fspath(path), "step": st["step"], "fraction": st["fraction"], "frame": frame,
+            "bone_source": "bone surface" if bone else ("attachment points" if attach else "none"),
+            "profile": prof, "found": found}
+    return rows, info
+
+
+# ---------------------------------------------------------------- tables
+
+CSV_COLUMNS = (["landmark", "status"]
+               + [f"before_{a}" for a in "xyz"] + [f"after_{a}" for a in "xyz"]
+               + [f"d_{a}" for a in "xyz"] + ["d_anterior", "d_superior", "d_lateral", "d_norm"]
+               + ["bone_source", "bone_d_anterior", "bone_d_superior", "bone_d_norm", "ratio"])
+
+
+def fmt(value, digits=2):
+    """The one text form of a table cell (CSV, inspect and report agree)."""
+    if value is None:
+        return UNDEFINED
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def table_cells(rows):
+    """Rows of strings over CSV_COLUMNS; missing values are 'undefined'."""
+    out = []
+    for row in rows:
+        cells = []
+        for col in CSV_COLUMNS:
+            if col in ("landmark", "status", "bone_source"):
+                cells.append(str(row.get(col, "")))
+            elif col == "ratio":
+                cells.append(fmt(row.get("ratio")) if "ratio" in row else "")
+            else:
+                cells.append(fmt(row[col]) if col in row else "")
+        out.append(cells)
+    return out
+
+
+def csv_text(rows):
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(CSV_COLUMNS)
+    writer.writerows(table_cells(rows))
+    return buf.getvalue()
+
+
+def text_table(rows, info=None):
+    """The table `facepetsc inspect` and `facepetsc landmarks` print."""
+    lines = []
+    if info is not None:
+        lines.append(f"landmarks (step {info['step']}; mm; anterior = the face direction; "
+                     f"bone movement from {info['bone_source']}):")
+    head = f"  {'landmark':<28}{'d_ant':>8}{'d_sup':>8}{'d_lat':>8}{'|d|':>8}{'bone_ant':>10}{'ratio':>10}  note"
+    lines.append(head)
+    for row in rows:
+        if row["status"] != "ok":
+            lines.append(f"  {row['label']:<28}{'':>8}{'':>8}{'':>8}{'':>8}{'':>10}{'':>10}  {row['status']}")
+            continue
+        bone = fmt(row["bone_d_anterior"]) if "bone_d_anterior" in row else ""
+        ratio = fmt(row.get("ratio")) if "bone_d_anterior" in row else ""
+        note = ""
+        if "bone_d_anterior" in row and row.get("ratio") is None:
+            note = f"ratio undefined: bone moved < {MIN_BONE_MOVE_MM:g} mm"
+        elif HARD_COUNTERPART[row["landmark"]] is None:
+            note = "no bone counterpart"
+        lines.append(f"  {row['label']:<28}{row['d_anterior']:8.2f}{row['d_superior']:8.2f}"
+                     f"{row['d_lateral']:8.2f}{row['d_norm']:8.2f}{bone:>10}{ratio:>10}  {note}")
+    return "\n".join(lines)

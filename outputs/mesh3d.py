@@ -1,0 +1,124 @@
+"""`facepetsc export --format glb|vtp`: skin and bone, before and after, with fields.
+
+Each surface is one file (`<prefix>_skin_before.vtp`, `_skin_after`,
+`_bone_before`, `_bone_after`), vertices in mm in the result's coordinates
+(root attribute `coordinate_frame`: "LPS" patient coordinates or
+"CT-index-mm"). Point fields:
+
+- skin: `displacement_mm` (vector), `signed_distance_mm` (of the after skin
+  from the before skin, positive = outward/forward), `free` (1 = non-rigid);
+- bone: `displacement_mm`, `segment` (plan segment index, -1 fixed).
+
+VTP (VTK XML PolyData) carries the coordinate frame and the step as field
+data. glTF binary (.glb) carries the fields as custom vertex attributes
+(`_DISPLACEMENT_MM` …, glTF's convention for application data); its node
+transform turns mm in the file's frame into glTF's viewer frame (metres,
++Y superior, +Z anterior), so a glTF viewer shows the face upright, facing
+you, while the vertex data stay the result's own numbers.
+"""
+import os
+
+import numpy as np
+
+from facepetsc.errors import InputError
+from facepetsc.log import get_logger
+from facepetsc.results import ResultFile, step_name
+from facepetsc.schema import atomic_path
+
+from .landmarks import anatomical_frame, moved_bone
+from .views import polydata, signed_distance
+
+log = get_logger(__name__)
+
+FORMATS_3D = ("glb", "vtp")
+
+
+def surfaces(path, step=None):
+    """{name: (points, triangles, {field: values})} of one step, plus info."""
+    with ResultFile(path) as res:
+        st = res.step(step)
+        g = res.h5[step_name(st["step"])]
+        frame = anatomical_frame(res.attrs)
+        before, tri, disp = res.initial_skin, res.triangles, st["displacement"]
+        free = res.free
+        cframe = res.attrs.get("coordinate_frame", "CT-index-mm")
+        cframe = cframe.decode() if isinstance(cframe, bytes) else str(cframe)
+        bone = None
+        if "bone/vertices" in res.h5 and "bone/triangles" in res.h5:
+            bv = res.h5["bone/vertices"][()].astype(float)
+            seg = res.h5["bone/segment"][()].astype(np.int64) if "bone/segment" in res.h5 else None
+            transforms = (g["segment_transforms"][()] if "segment_transforms" in g
+                          else g.attrs.get("segment_transforms"))
+            bone = (bv, res.h5["bone/triangles"][()].astype(np.int64), seg, moved_bone(bv, seg, transforms))
+    after = before + disp
+    sd = signed_distance(before, tri, after)
+    skin_fields = {"displacement_mm": disp, "signed_distance_mm": sd,
+                   "free": (free if free is not None else np.ones(len(before), bool)).astype(np.uint8)}
+    out = {"skin_before": (before, tri, skin_fields), "skin_after": (after, tri, skin_fields)}
+    if bone is not None:
+        bv, bt, seg, moved = bone
+        fields = {"displacement_mm": moved - bv,
+                  "segment": seg if seg is not None else np.full(len(bv), -1, np.int64)}
+        out["bone_before"] = (bv, bt, fields)
+        out["bone_after"] = (moved, bt, fields)
+    info = {"step": st["step"], "frame": frame, "coordinate_frame": cframe, "bone": bone is not None}
+    return out, info
+
+
+def gltf_transform(frame):
+    """4x4: mm in the file's frame -> glTF metres, +X lateral, +Y superior, +Z anterior."""
+    ant, sup, lat = frame
+    T = np.eye(4)
+    T[:3, :3] = 0.001 * np.stack([lat, sup, ant])
+    return T
+
+
+def _write_vtp(target, points, triangles, fields, info):
+    mesh = polydata(points, triangles, **fields)
+    mesh.field_data["coordinate_frame"] = np.array([info["coordinate_frame"]])
+    mesh.field_data["step"] = np.array([info["step"]])
+    with atomic_path(target) as tmp:
+        mesh.save(tmp + ".vtp", binary=True)
+        os.replace(tmp + ".vtp", tmp)
+
+
+def _write_glb(target, points, triangles, fields, info):
+    import trimesh
+    attrs = {}
+    for name, values in fields.items():
+        attrs[name.upper()] = np.ascontiguousarray(np.asarray(values, dtype=np.float32))
+    mesh = trimesh.Trimesh(np.asarray(points, float), np.asarray(triangles), process=False,
+                           vertex_attributes=attrs)
+    scene = trimesh.Scene()
+    scene.add_geometry(mesh, node_name=os.path.splitext(os.path.basename(target))[0],
+                       transform=gltf_transform(info["frame"]))
+    data = scene.export(file_type="glb")
+    from facepetsc.schema import atomic_write_bytes
+    atomic_write_bytes(target, data)
+
+
+def export_3d(path, fmt, step=None, out=None, bone=True):
+    """Write skin (and bone) before/after as glb or vtp; returns {key: path}."""
+    fmt = str(fmt).lower()
+    if fmt not in FORMATS_3D:
+        raise InputError(f"--format {fmt!r}: choose one of {', '.join(FORMATS_3D)}")
+    meshes, info = surfaces(path, step)
+    if bone and not info["bone"]:
+        log.info("%s holds no bone surface: skin only", path)
+    stem = os.path.splitext(os.path.basename(os.fspath(path)))[0]
+    if out is None:
+        prefix = os.path.splitext(os.fspath(path))[0]
+    elif os.path.isdir(out) or str(out).endswith(os.sep):
+        prefix = os.path.join(out, stem)
+    else:
+        prefix = os.fspath(out)
+    writer = _write_vtp if fmt == "vtp" else _write_glb
+    paths = {}
+    for key, (pts, tri, fields) in meshes.items():
+        if key.startswith("bone") and not bone:
+            continue
+        target = f"{prefix}_{key}.{fmt}"
+        writer(target, pts, tri, fields, info)
+        log.info("wrote %s (%d vertices, %d triangles)", target, len(pts), len(tri))
+        paths[key] = target
+    return paths

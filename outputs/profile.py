@@ -1,0 +1,113 @@
+"""The mid-sagittal profile before and after, with the landmarks' movements
+and, where the model holds the CT's tissue labels, the body outline of the
+scan in the same plane (it shows the chin-throat contour below the mesh).
+
+Axes: anterior to the right, superior up (the file's anatomical frame), mm.
+"""
+import os
+
+import numpy as np
+
+from facepetsc.schema import open_h5
+
+from . import landmarks as lm
+
+SHORT = {"pronasale": "Prn", "subnasale": "Sn", "labrale_superius": "Ls", "stomion": "Sto",
+         "labrale_inferius": "Li", "soft_b_point": "B'", "soft_pogonion": "Pog'", "soft_menton": "Me'"}
+
+
+def ct_outline(model_path, frame, lateral_origin, a_range, h_range, step_mm=1.0):
+    """(A, H, mask) of the scanned body (tissue label > 0) on a grid in the
+    mid-sagittal plane, or None with the reason when the model has no labels."""
+    if not model_path or not os.path.exists(model_path):
+        return None, "the model file is not at hand"
+    ant, sup, lat = frame
+    with open_h5(model_path) as h5:
+        if "tissue/labels" not in h5:
+            return None, "the model holds no tissue labels (CT outline not available)"
+        labels = h5["tissue/labels"]
+        shape = labels.shape
+        if "ct_affine" in h5.attrs:
+            affine = np.asarray(h5.attrs["ct_affine"], float).reshape(4, 4)
+        else:
+            sz, sy, sx = np.asarray(h5.attrs.get("spacing_mm", (1.0, 1.0, 1.0)), float)
+            ox, oy, oz = np.asarray(h5.attrs.get("origin_mm", (0.0, 0.0, 0.0)), float)
+            # index (z, y, x) -> (x, y, z) mm
+            affine = np.array([[0, 0, sx, ox], [0, sy, 0, oy], [sz, 0, 0, oz], [0, 0, 0, 1.0]])
+        A, H = np.meshgrid(np.arange(a_range[0], a_range[1], step_mm), np.arange(h_range[0], h_range[1], step_mm))
+        world = A[..., None] * ant + H[..., None] * sup + lateral_origin * lat
+        idx = np.rint((np.c_[world.reshape(-1, 3), np.ones(world.size // 3)] @ np.linalg.inv(affine).T)[:, :3])
+        idx = idx.astype(np.int64)
+        inside = np.all((idx >= 0) & (idx < np.array(shape)), axis=1)
+        mask = np.zeros(len(idx), bool)
+        if inside.any():
+            # read the bounding box of the plane's voxels, then pick (h5py reads boxes fast)
+            lo, hi = idx[inside].min(axis=0), idx[inside].max(axis=0) + 1
+            box = labels[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+            k = idx[inside] - lo
+            mask[inside] = box[k[:, 0], k[:, 1], k[:, 2]] > 0
+    return (A, H, mask.reshape(A.shape)), None
+
+
+def draw_profile(ax, rows, info, skin_after, model_path=None):
+    """The profile plot into a matplotlib axes; returns a note on the CT outline."""
+    prof = info["profile"]
+    ant, sup, lat = info["frame"]
+    after = prof.points(skin_after)
+    pad = 25.0
+    a_range = (prof.a.min() - 60.0, prof.a.max() + pad)
+    h_range = (prof.h.min() - 60.0, prof.h.max() + pad)
+    outline, note = ct_outline(model_path, info["frame"], prof.origin, a_range, h_range)
+    if outline is not None:
+        A, H, mask = outline
+        if mask.any() and not mask.all():
+            ax.contour(A, H, mask.astype(float), levels=[0.5], colors="0.55", linewidths=1.0)
+            ax.plot([], [], color="0.55", lw=1.0, label="body outline in the CT")
+            note = None
+        else:
+            note = "the CT outline does not cross this plane"
+    ax.plot(prof.a, prof.h, color="#1f4fbf", lw=1.6, label="skin before")
+    ax.plot(after @ ant, after @ sup, color="#c0392b", lw=1.6, label="skin after")
+    ax.axhline(prof.h.min(), color="0.3", lw=0.8, ls=":")
+    ax.text(prof.a.min() - 55.0, prof.h.min() - 1.0, "mesh ends", fontsize=8, va="top", color="0.3")
+    for row in rows:
+        if row["status"] != "ok":
+            continue
+        p0 = np.array([row[f"before_{k}"] for k in "xyz"])
+        p1 = np.array([row[f"after_{k}"] for k in "xyz"])
+        ax.plot(p0 @ ant, p0 @ sup, "o", color="#1f4fbf", ms=4)
+        if row["d_norm"] > 0.05:
+            ax.annotate("", xy=(p1 @ ant, p1 @ sup), xytext=(p0 @ ant, p0 @ sup),
+                        arrowprops=dict(arrowstyle="->", color="#c0392b", lw=1.2))
+        ax.text(max(p0 @ ant, p1 @ ant) + 3.0, p0 @ sup, f"{SHORT[row['landmark']]} {row['d_anterior']:+.1f}",
+                fontsize=8, va="center")
+    ax.set_xlim(*a_range)
+    ax.set_ylim(*h_range)
+    ax.set_aspect("equal")
+    ax.set_xlabel("anterior (mm)")
+    ax.set_ylabel("superior (mm)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    return note
+
+
+def profile_picture(path, out, step=None, size=(700, 900)):
+    """PNG of the profile of one step of a result; returns the note on the CT outline (or None)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from facepetsc.results import ResultFile
+
+    from .views import save_figure
+    rows, info = lm.result_landmarks(path, step)
+    with ResultFile(path) as res:
+        after = res.step(info["step"])["skin"]
+        model_path = res.attrs.get("model_path")
+    model_path = model_path.decode() if isinstance(model_path, bytes) else model_path
+    fig, ax = plt.subplots(figsize=(size[0] / 100, size[1] / 100), dpi=100)
+    note = draw_profile(ax, rows, info, after, model_path)
+    ax.set_title(f"mid-sagittal profile, step {info['step']}" + (f"\n({note})" if note else ""), fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, out)
+    return note
