@@ -4,7 +4,10 @@
 u = R (theta - theta_seam), v = z, with R the reference radius and
 theta_seam the angle of the cut opposite the face; the axis is parallel to z
 through axis_xy. Preprocess builds the mesh with it, the solvers' surface
-initialisations evaluate S(u, v) with it.
+initialisations evaluate S(u, v) with it. These live in preprocess's internal
+frame; `/range` attribute `to_model_frame` (4x4) maps them to the model's
+coordinate frame (LPS for DICOM/NIfTI/NRRD inputs; identity, or absent, for
+.npz/.h5), and CylinderSurface returns points and derivatives through it.
 """
 from __future__ import annotations
 
@@ -32,7 +35,7 @@ def cylinder_points(axis_xy, r, theta, z) -> np.ndarray:
 
 
 class CylinderSurface:
-    """The extracted skin as a function of (u, v), from the range map r(theta, z)."""
+    """The extracted skin as a function of (u, v), from the range map r(theta, z), in the model's frame."""
 
     def __init__(self, model: Mapping[str, Any]):
         ra = model["range_attrs"]
@@ -44,6 +47,10 @@ class CylinderSurface:
         self.radius = float(ra["reference_radius"])
         self.seam = float(ra["theta_seam"])
         self.axis_xy = np.asarray(ra["axis_xy"], dtype=float)
+        frame = ra.get("to_model_frame")
+        self.to_frame = np.eye(4) if frame is None else np.asarray(frame, dtype=float).reshape(4, 4)
+        # the cylinder axis (the direction v grows in) in the model's frame
+        self.axis = self.to_frame[:3, :3] @ np.array([0.0, 0.0, 1.0])
         self.r = r
         self.dtheta = float(np.mean(np.diff(self.theta)))
         self.dz = float(np.mean(np.diff(self.z))) if len(self.z) > 1 else 1.0
@@ -77,4 +84,5 @@ class CylinderSurface:
         p = cylinder_points(self.axis_xy, r, th, z)
         du = np.stack([rt * c - r * s, rt * s + r * c, np.zeros_like(r)], axis=1) / self.radius
         dv = np.stack([rz * c, rz * s, np.ones_like(r)], axis=1)
-        return p, du, dv
+        lin = self.to_frame[:3, :3]
+        return p @ lin.T + self.to_frame[:3, 3], du @ lin.T, dv @ lin.T

@@ -28,7 +28,7 @@ FORMAT_VERSION = 1
 MODEL_DATASETS = {
     "mesh/uv": ("mm", "parameter coordinates (u = R*theta, v = z) of the skin vertices"),
     "mesh/triangles": ("1", "vertex indices, counter-clockwise in (u, v)"),
-    "skin/vertices": ("mm", "skin points x_s in CT coordinates (x, y, z)"),
+    "skin/vertices": ("mm", "skin points x_s in the file's coordinate frame (x, y, z)"),
     "skin/normals": ("1", "outward unit vertex normals"),
     "skull/vertices": ("mm", "attachment points x_b along the inward normal"),
     "skull/hit": ("1", "1 where the inward normal met bone, 0 for a miss"),
@@ -42,7 +42,13 @@ MODEL_DATASETS = {
     "tissue/stiffness": ("relative", "spring stiffness per tissue class"),
     "tissue/thresholds": ("HU", "upper intensity bound of each class but the last"),
     "tissue/labels": ("1", "tissue class per CT voxel (z, y, x): index into tissue/names"),
+    "labels/volume": ("1", "the --labels map on the CT grid (z, y, x; ct_affine): 0 none, N > 0 label N"),
+    "skull/label": ("1", "label of the labelled voxel nearest each attachment point (0: none within reach)"),
 }
+# Datasets holding positions and directions: written in the file's coordinate frame (root attribute
+# coordinate_frame; docs/schema.md), mapped there from preprocess's internal frame on writing.
+MODEL_POSITIONS = ("skin/vertices", "skull/vertices", "bone/vertices")
+MODEL_DIRECTIONS = ("skin/normals", "bone/normals")
 MODEL_REQUIRED = ["mesh/uv", "mesh/triangles", "skin/vertices", "skull/vertices",
                   "springs/skin_vertex", "springs/skull_vertex", "springs/stiffness"]
 

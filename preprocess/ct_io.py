@@ -1,20 +1,29 @@
-"""CT volume readers: DICOM series (pydicom), .npz and HDF5 volumes.
+"""CT volume readers: DICOM (series or multi-frame), NIfTI/NRRD, .npz and HDF5 volumes.
 
 Every reader returns a :class:`Volume` whose ``data`` is float32 in Hounsfield
-units (raw values + intensity offset), axis order (z, y, x), spacing in mm.
-Bad input raises :class:`VolumeError` (an InputError: one clear CLI line).
+units (raw values + intensity offset), in the pipeline's internal frame
+(preprocess/orientation.py: axes (z, y, x), z from the head towards the neck,
+small y the face), spacing in mm, and its ``geometry``: where that array sits
+in the frame the model's positions are written in. DICOM, NIfTI and NRRD are
+placed from their own geometry (LPS patient coordinates; reoriented by flips
+and transposes only); .npz and .h5 volumes keep their documented convention
+(already the internal frame; positions are index x spacing, "CT-index-mm").
+Bad input raises an InputError (one clear CLI line).
 """
-import hashlib
 import os
 from dataclasses import dataclass, field
 
 import h5py
 import numpy as np
-import pydicom
-from pydicom.errors import InvalidDicomError
 
 from facepetsc.errors import InputError
 from facepetsc.schema import sha256_file
+
+from .dicom import read_dicom
+from .formats import EXTENSIONS as ITK_EXTENSIONS
+from .formats import is_itk_volume, read_itk_volume
+from .labels import check_labels
+from .orientation import InternalGeometry, describe, index_mm_geometry, to_internal
 
 
 class VolumeError(InputError):
@@ -28,36 +37,47 @@ KNOWN_OFFSETS = {
     "90b47d0d46774415cd2d060b462a232e95a8ad6e568a1b2e8f01f23bfe814c7d":
         (-1024.0, "shipped cthead.npz (University of North Carolina), raw = HU + 1024 roughly"),
 }
+# NIfTI/NRRD carry no modality: data whose darkest percent is above this is not HU (no air around the head)
+NOT_HU_BELOW = -500.0
 
 
 @dataclass
 class Volume:
-    data: np.ndarray            # (z, y, x) float32, HU
+    data: np.ndarray            # (z, y, x) float32, HU, internal frame
     spacing: np.ndarray         # (z, y, x) mm
     source: str
     sha256: str
     intensity_offset: float
-    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))  # (z, y, x) mm
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))  # (z, y, x) mm, npz/h5 only
     note: str = ""
+    geometry: InternalGeometry = None       # default: CT-index-mm from spacing and origin
+    source_affine: np.ndarray = None        # index -> LPS of the array as stored in the file (LPS inputs)
+
+    def __post_init__(self):
+        if self.geometry is None:
+            self.geometry = index_mm_geometry(self.spacing, self.origin)
 
     @property
     def shape(self):
         return self.data.shape
 
 
-def read_volume(path, intensity_offset=None, slice_tol=0.01):
-    """Read a DICOM directory, a .npz or an HDF5 volume (see module doc)."""
+def read_volume(path, intensity_offset=None, slice_tol=0.01, series=None, modalities=("CT",)):
+    """Read a DICOM directory, a NIfTI/NRRD file, a .npz or an HDF5 volume (see module doc)."""
     path = os.fspath(path)
     if not os.path.exists(path):
         raise VolumeError(f"{path}: no such file or directory")
     if os.path.isdir(path):
-        return read_dicom_series(path, intensity_offset=intensity_offset, slice_tol=slice_tol)
+        return read_dicom_series(path, intensity_offset, slice_tol, series, modalities)
     low = path.lower()
+    if is_itk_volume(path):
+        return read_itk(path, intensity_offset)
     if low.endswith(".npz"):
         return read_npz(path, intensity_offset)
     if low.endswith((".h5", ".hdf5")):
         return read_h5(path, intensity_offset)
-    raise VolumeError(f"{path}: unknown input type (expected a DICOM directory, .npz, .h5 or .hdf5)")
+    raise VolumeError(f"{path}: unknown input type (expected a DICOM directory, "
+                      f"{', '.join(ITK_EXTENSIONS)}, .npz, .h5 or .hdf5)")
 
 
 def _resolve_offset(given, stored, sha, path):
@@ -124,74 +144,66 @@ def read_h5(path, intensity_offset=None):
     return Volume(data, spacing, path, sha, offset, note=f"intensity offset {offset:g} ({how})")
 
 
-def read_dicom_series(folder, intensity_offset=None, slice_tol=0.01):
-    """Read one DICOM series from `folder`; refuse mixed, gapped or irregular series.
+def read_dicom_series(folder, intensity_offset=None, slice_tol=0.01, series=None, modalities=("CT",)):
+    """One DICOM series (slices or multi-frame files) placed from its tags (preprocess/dicom.py).
 
     `slice_tol` is the tolerated relative deviation of a slice step from the
     median step. HU = slope * stored + intercept (+ intensity_offset if given).
     """
-    names = sorted(os.listdir(folder))
-    slices = []
-    for name in names:
-        full = os.path.join(folder, name)
-        if not os.path.isfile(full):
-            continue
-        try:
-            ds = pydicom.dcmread(full)
-        except (InvalidDicomError, EOFError, OSError):
-            continue
-        if "PixelData" not in ds:
-            continue
-        slices.append((full, ds))
-    if not slices:
-        raise VolumeError(f"{folder}: no DICOM image files found")
-    series = {str(getattr(ds, "SeriesInstanceUID", "")) for _, ds in slices}
-    if len(series) > 1:
-        raise VolumeError(f"{folder}: several DICOM series mixed in one folder ({len(series)} SeriesInstanceUIDs); "
-                          f"put each series in its own folder")
-    if len(slices) < 2:
-        raise VolumeError(f"{folder}: a DICOM series needs at least 2 slices, found {len(slices)}")
-    shapes = {(int(ds.Rows), int(ds.Columns)) for _, ds in slices}
-    if len(shapes) > 1:
-        raise VolumeError(f"{folder}: slices differ in shape {sorted(shapes)}")
-    spacings = {tuple(round(float(s), 6) for s in ds.PixelSpacing) for _, ds in slices}
-    if len(spacings) > 1:
-        raise VolumeError(f"{folder}: slices differ in PixelSpacing {sorted(spacings)}")
-    orient = np.array([float(v) for v in slices[0][1].ImageOrientationPatient])
-    normal = np.cross(orient[:3], orient[3:])
-    pos = np.array([np.dot(normal, [float(v) for v in ds.ImagePositionPatient]) for _, ds in slices])
-    order = np.argsort(pos)
-    pos = pos[order]
-    slices = [slices[i] for i in order]
-    steps = np.diff(pos)
-    if np.any(steps <= 1e-6 * max(1.0, abs(pos).max())):
-        k = int(np.argmin(steps))
-        raise VolumeError(f"{folder}: two slices at the same position {pos[k]:.3f} mm "
-                          f"({os.path.basename(slices[k][0])}, {os.path.basename(slices[k + 1][0])})")
-    step = float(np.median(steps))
-    rel = np.abs(steps - step) / step
-    if np.any(rel > slice_tol):
-        k = int(np.argmax(rel))
-        ratio = steps[k] / step
-        if abs(ratio - round(ratio)) < slice_tol and round(ratio) >= 2:
-            raise VolumeError(f"{folder}: missing slice(s): gap of {steps[k]:.3f} mm between positions "
-                              f"{pos[k]:.3f} and {pos[k + 1]:.3f} mm (slice step {step:.3f} mm)")
-        raise VolumeError(f"{folder}: non-uniform slice spacing: step {steps[k]:.3f} mm between positions "
-                          f"{pos[k]:.3f} and {pos[k + 1]:.3f} mm differs from the median {step:.3f} mm "
-                          f"by more than {100 * slice_tol:g} %")
-    data = np.empty((len(slices),) + shapes.pop(), dtype=np.float32)
-    h = hashlib.sha256()
-    for k, (full, ds) in enumerate(slices):
-        slope = float(getattr(ds, "RescaleSlope", 1.0))
-        intercept = float(getattr(ds, "RescaleIntercept", 0.0))
-        data[k] = ds.pixel_array.astype(np.float32) * slope + intercept
-        with open(full, "rb") as f:
-            h.update(f.read())
+    dv = read_dicom(folder, slice_tol=slice_tol, series=series, modalities=modalities)
+    data, geo, _ = to_internal(dv.data, dv.affine, str(folder))
     offset = 0.0 if intensity_offset is None else float(intensity_offset)
     if offset:
         data += np.float32(offset)
-    row, col = (float(s) for s in slices[0][1].PixelSpacing)
-    first = np.array([float(v) for v in slices[0][1].ImagePositionPatient])
-    return Volume(data, np.array([step, row, col]), folder, h.hexdigest(), offset,
-                  origin=np.array([pos[0], first[1], first[0]]),
-                  note=f"DICOM series of {len(slices)} slices, rescale applied (HU), offset {offset:g}")
+    return Volume(data, geo.spacing, str(folder), dv.sha256, offset, note=f"{dv.note}, offset {offset:g}, stored "
+                  f"as {describe(dv.affine)}", geometry=geo, source_affine=dv.affine)
+
+
+def read_itk(path, intensity_offset=None):
+    """A NIfTI or NRRD volume, placed from its header's geometry (LPS through SimpleITK)."""
+    raw, affine = read_itk_volume(path)
+    _check_array(raw, np.linalg.norm(affine[:3, :3], axis=0), path)
+    data, geo, _ = to_internal(raw, affine, path)
+    offset = 0.0 if intensity_offset is None else float(intensity_offset)
+    data = data.astype(np.float32) + np.float32(offset)
+    if intensity_offset is None and float(np.percentile(data, 1)) > NOT_HU_BELOW:
+        raise VolumeError(f"{path}: intensities do not look like HU (1 % of voxels below "
+                          f"{float(np.percentile(data, 1)):g}, no air); give --intensity-offset")
+    return Volume(data, geo.spacing, path, sha256_file(path), offset, geometry=geo, source_affine=affine,
+                  note=f"intensity offset {offset:g} ({'given' if intensity_offset is not None else 'HU assumed'})"
+                       f", stored as {describe(affine)}")
+
+
+def read_labels(path, volume):
+    """A label map on `volume`'s grid (NIfTI/NRRD with the CT's geometry, or .npz 'labels' for an
+    .npz/.h5 CT), in the internal frame, uint16."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise VolumeError(f"--labels {path}: no such file")
+    low = path.lower()
+    if is_itk_volume(path):
+        raw, affine = read_itk_volume(path)
+        if volume.source_affine is None:
+            raise VolumeError(f"--labels {path}: a NIfTI/NRRD label map needs a CT with patient geometry "
+                              f"(DICOM, NIfTI or NRRD); for an .npz/.h5 CT give the labels as .npz")
+        labels, geo, _ = to_internal(raw, affine, path)
+        if labels.shape != volume.shape or not np.allclose(geo.ct_affine, volume.geometry.ct_affine, atol=1e-3):
+            raise VolumeError(f"--labels {path}: not on the CT's grid (shape {raw.shape} at {describe(affine)}, "
+                              f"origin {np.round(affine[:3, 3], 3).tolist()}; the CT: "
+                              f"shape {volume.shape} origin {np.round(volume.source_affine[:3, 3], 3).tolist()})")
+    elif low.endswith(".npz"):
+        if volume.source_affine is not None:
+            raise VolumeError(f"--labels {path}: an .npz label map has no geometry; for a DICOM/NIfTI/NRRD CT "
+                              f"give the labels as NIfTI or NRRD (e.g. 3D Slicer's export)")
+        try:
+            with np.load(path) as npz:
+                if "labels" not in npz.files:
+                    raise VolumeError(f"--labels {path}: .npz lacks array 'labels' (has {sorted(npz.files)})")
+                labels = npz["labels"]
+        except (OSError, ValueError) as exc:
+            raise VolumeError(f"--labels {path}: cannot read as .npz ({exc})") from None
+        if labels.shape != volume.shape:
+            raise VolumeError(f"--labels {path}: shape {labels.shape} differs from the CT's {volume.shape}")
+    else:
+        raise VolumeError(f"--labels {path}: unknown label map type (expected {', '.join(ITK_EXTENSIONS)} or .npz)")
+    return check_labels(labels, f"--labels {path}")

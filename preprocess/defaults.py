@@ -46,6 +46,12 @@ PARAMETERS: dict[str, Parameter] = {
         "'intensity_offset' if present, -1024 for the shipped cthead.npz of the University of "
         "North Carolina; otherwise required)"),
     "slice_tol": Parameter(0.01, "DICOM: tolerated relative slice-step deviation"),
+    "series": Parameter(None, "DICOM: the SeriesInstanceUID to read from a folder that holds several", type=str),
+    "allow_modality": Parameter(None, "DICOM: also read images of this modality (e.g. OT) as HU; CT always",
+                                type=str),
+    "labels": Parameter(None, "label map on the CT grid (NIfTI/NRRD with the CT's geometry, e.g. from 3D "
+                              "Slicer; .npz 'labels' for an .npz/.h5 CT): plan segments can name a label",
+                        type=str),
     "air_threshold": Parameter(-400.0, "air/tissue HU threshold (body mask, skin)"),
     "bone_threshold": Parameter(300.0, "bone HU threshold"),
     "thresholds": Parameter(None, "5 increasing HU upper bounds of air,dark_fat,bright_fat,muscle,skin "
@@ -56,9 +62,11 @@ PARAMETERS: dict[str, Parameter] = {
     "face_reconstruct_mm": Parameter(30.0, "on the face side, give back the thin tissue the opening removed "
                                            "within this distance of the opened mask (0: off)"),
     "dtheta_deg": Parameter(None, "ray angular step (default: ~0.77 voxel at the mean radius)"),
-    "face_direction": Parameter("-y", "where the face looks", type=str, choices=tuple(sorted(FACE_DIRECTIONS))),
-    "z_range_mm": Parameter(None, "ZMIN,ZMAX mm of the meshed slices (default: automatic chin..forehead)",
-                            text=True),
+    "face_direction": Parameter("-y", "where the face looks in an .npz/.h5 volume (DICOM, NIfTI, NRRD: "
+                                      "from their orientation)", type=str, choices=tuple(sorted(FACE_DIRECTIONS))),
+    "z_range_mm": Parameter(None, "ZMIN,ZMAX mm of the meshed slices along the model's z (LPS z for DICOM, "
+                                  "NIfTI, NRRD; slice index x spacing for .npz/.h5; default: automatic "
+                                  "chin..forehead)", text=True),
     "spike_mm": Parameter(2.0, "spike filter: max distance from the local median"),
     "spike_window": Parameter((3, 9), "spike filter window (slices, rays)", text=True),
     "metal_hu": Parameter(2000.0, "metal (streak source) HU threshold"),

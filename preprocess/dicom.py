@@ -348,13 +348,14 @@ def read_dicom(folder, slice_tol=0.01, series=None, modalities=("CT",)) -> Dicom
 
 
 def write_dicom(folder, vol, affine, *, names=None, series_uid=None, intercept=-1024.0, modality="CT",
-                transfer_syntax=None, multiframe=False):
+                transfer_syntax=None, multiframe=False, positions=None):
     """Write a (k, j, i) HU volume with index -> LPS `affine` as CT DICOM (atomic, into a new folder).
 
     One file per slice (CT Image Storage), or one Enhanced CT multi-frame
     file; `names` are the file names (default slice0000.dcm, ...);
     `transfer_syntax` compresses through pydicom's encoders (e.g. RLE
-    Lossless, JPEG-LS Lossless, JPEG 2000 Lossless).
+    Lossless, JPEG-LS Lossless, JPEG 2000 Lossless); `positions` (mm along
+    the slice direction from the affine's origin) replace the regular steps.
     """
     folder = os.fspath(folder)
     if os.path.exists(folder) and (not os.path.isdir(folder) or os.listdir(folder)):
@@ -364,8 +365,9 @@ def write_dicom(folder, vol, affine, *, names=None, series_uid=None, intercept=-
     dirs = affine[:3, :3] / np.linalg.norm(affine[:3, :3], axis=0)
     row_sp, col_sp = (float(v) for v in np.linalg.norm(affine[:3, 1:3], axis=0))
     iop = [float(v) for v in np.concatenate([dirs[:, 2], dirs[:, 1]])]
-    positions = [affine[:3, :3] @ np.array([k, 0.0, 0.0]) + affine[:3, 3] for k in range(nk)]
     thickness = float(np.linalg.norm(affine[:3, 0]))
+    steps = np.arange(nk) * thickness if positions is None else np.asarray(positions, float)
+    positions = [affine[:3, 0] / thickness * steps[k] + affine[:3, 3] for k in range(nk)]
     stored = np.clip(np.round(np.asarray(vol, np.float64) - intercept), 0, 65535).astype(np.uint16)
     series_uid = series_uid or generate_uid()
     study_uid, frame_uid = generate_uid(), generate_uid()

@@ -145,6 +145,14 @@ def mm_from_index(spacing) -> np.ndarray:
     return np.array([[0, 0, sx, 0], [0, sy, 0, 0], [sz, 0, 0, 0], [0, 0, 0, 1.0]])
 
 
+def internal_affine(spacing, origin=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """4x4 index (k, j, i, 1) -> LPS mm of an array in the internal frame whose voxel (0, 0, 0) is at `origin`."""
+    sz, sy, sx = (float(s) for s in spacing)
+    a = np.array([[0.0, 0.0, -sx, 0.0], [0.0, sy, 0.0, 0.0], [-sz, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    a[:3, 3] = origin
+    return a
+
+
 def index_mm_geometry(spacing, origin_zyx=(0.0, 0.0, 0.0)) -> InternalGeometry:
     """The .npz/.h5 convention: positions are index x spacing (+ origin), nothing moves."""
     spacing = np.asarray(spacing, float)

@@ -22,11 +22,13 @@ import os
 
 import h5py
 import numpy as np
-from pydicom.dataset import Dataset, FileMetaDataset
-from pydicom.uid import ExplicitVRLittleEndian, generate_uid
 
 from facepetsc.errors import InputError
 from facepetsc.schema import atomic_path, write_root_attrs
+
+from .dicom import write_dicom
+from .formats import is_itk_volume, write_itk_volume
+from .orientation import internal_affine
 
 HU = {"air": -1000.0, "dark_fat": -120.0, "bright_fat": -60.0, "muscle": 40.0,
       "skin": 90.0, "bone": 1200.0}
@@ -170,7 +172,8 @@ class Phantom:
 
 
 def write_phantom(out, phantom=None, noise_hu=0.0, metal=False, seed=0):
-    """Write the phantom as .npz, .h5/.hdf5, or a DICOM series (a directory)."""
+    """Write the phantom as .npz, .h5/.hdf5 (internal frame, CT-index-mm), NIfTI/NRRD or a DICOM
+    series (a directory; both placed in LPS by scanner_affine)."""
     ph = phantom or Phantom()
     vol = ph.volume(noise_hu=noise_hu, metal=metal, seed=seed)
     out = os.fspath(out)
@@ -190,48 +193,25 @@ def write_phantom(out, phantom=None, noise_hu=0.0, metal=False, seed=0):
                 d.attrs["description"] = "synthetic head CT (z, y, x)"
                 d.attrs["spacing_mm"] = ph.spacing
                 d.attrs["intensity_offset"] = 0.0
+    elif is_itk_volume(out):
+        write_itk_volume(out, np.ascontiguousarray(vol[:, :, ::-1]), scanner_affine(vol.shape, ph.spacing))
     else:
         write_dicom_series(out, vol, ph.spacing)
     return vol
 
 
+def scanner_affine(shape, spacing):
+    """Where write_phantom puts the phantom in LPS: the volume's centre at the origin, stored as a
+    head-first supine axial series (columns towards the patient's left, rows posterior)."""
+    a = internal_affine(spacing)
+    a = a @ np.array([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, -1, shape[2] - 1], [0, 0, 0, 1]])  # columns to the left
+    a[:3, 3] = -a[:3, :3] @ ((np.asarray(shape, float) - 1) / 2)
+    return a
+
+
 def write_dicom_series(folder, vol, spacing, series_uid=None, positions=None, intercept=-1024.0):
-    """Write (z, y, x) HU int16 as one CT DICOM file per slice (uint16, intercept)."""
-    if os.path.exists(folder) and (not os.path.isdir(folder) or os.listdir(folder)):
-        raise InputError(f"{folder}: exists and is not an empty directory")
-    with atomic_path(folder) as tmp:
-        os.makedirs(tmp)
-        series_uid = series_uid or generate_uid()
-        study_uid = generate_uid()
-        sz, sy, sx = (float(s) for s in spacing)
-        for k in range(vol.shape[0]):
-            meta = FileMetaDataset()
-            meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.2"
-            meta.MediaStorageSOPInstanceUID = generate_uid()
-            meta.TransferSyntaxUID = ExplicitVRLittleEndian
-            ds = Dataset()
-            ds.file_meta = meta
-            ds.SOPClassUID = meta.MediaStorageSOPClassUID
-            ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
-            ds.Modality = "CT"
-            ds.PatientName = "Phantom^Facepetsc"
-            ds.StudyInstanceUID = study_uid
-            ds.SeriesInstanceUID = series_uid
-            ds.InstanceNumber = k + 1
-            z = positions[k] if positions is not None else k * sz
-            ds.ImagePositionPatient = [0.0, 0.0, float(z)]
-            ds.ImageOrientationPatient = [1, 0, 0, 0, 1, 0]
-            ds.PixelSpacing = [sy, sx]
-            ds.SliceThickness = sz
-            ds.Rows, ds.Columns = vol.shape[1], vol.shape[2]
-            ds.SamplesPerPixel = 1
-            ds.PhotometricInterpretation = "MONOCHROME2"
-            ds.BitsAllocated = 16
-            ds.BitsStored = 16
-            ds.HighBit = 15
-            ds.PixelRepresentation = 0
-            ds.RescaleIntercept = intercept
-            ds.RescaleSlope = 1
-            stored = np.clip(np.round(vol[k].astype(np.float64) - intercept), 0, 65535).astype(np.uint16)
-            ds.PixelData = stored.tobytes()
-            ds.save_as(os.path.join(tmp, f"slice{k:04d}.dcm"), enforce_file_format=True)
+    """Write an internal-frame (z, y, x) HU volume as a head-first supine CT series (one file per
+    slice, uint16 with an intercept), its geometry in the tags (scanner_affine); `positions` (mm from
+    the first slice towards the neck) replace the regular slice steps."""
+    return write_dicom(folder, np.ascontiguousarray(np.asarray(vol)[:, :, ::-1]), scanner_affine(vol.shape, spacing),
+                       series_uid=series_uid, positions=positions, intercept=intercept)

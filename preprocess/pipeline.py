@@ -18,11 +18,20 @@ import numpy as np
 from facepetsc.cylinder import cylinder_points, u_of_theta
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger
-from facepetsc.schema import MODEL_FORMAT, atomic_path, write_dataset, write_root_attrs
+from facepetsc.schema import (
+    MODEL_DIRECTIONS,
+    MODEL_FORMAT,
+    MODEL_POSITIONS,
+    atomic_path,
+    write_dataset,
+    write_root_attrs,
+)
 
 from . import meshing, springs, surface, tissue
-from .ct_io import Volume, read_volume
+from .ct_io import Volume, read_labels, read_volume
 from .defaults import FACE_DIRECTIONS
+from .labels import label_points
+from .orientation import FRAME_INDEX_MM, describe
 
 log = get_logger(__name__)
 
@@ -42,13 +51,24 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
         log.info("%s: %.2f s", name, t - t0)
         t0 = t
 
-    vol = source if isinstance(source, Volume) else read_volume(source, p["intensity_offset"], p["slice_tol"])
+    modalities = ("CT",) + ((str(p["allow_modality"]).upper(),) if p["allow_modality"] else ())
+    vol = source if isinstance(source, Volume) else read_volume(source, p["intensity_offset"], p["slice_tol"],
+                                                                p["series"], modalities)
     hu, sp = vol.data, np.asarray(vol.spacing, float)
+    geo = vol.geometry
+    labels = read_labels(p["labels"], vol) if p["labels"] else None
     lap("read")
     if not np.all(np.isfinite(hu)):
         raise InputError(f"{vol.source}: volume contains NaN/Inf")
     if p["face_direction"] not in FACE_DIRECTIONS:
         raise InputError(f"--face-direction must be one of {sorted(FACE_DIRECTIONS)}")
+    if geo.frame != FRAME_INDEX_MM and p["face_direction"] != "-y":
+        raise InputError(f"--face-direction: {vol.source} carries its orientation (the face looks "
+                         f"{np.round(geo.anterior, 3).tolist()} in {geo.frame}); the option is for .npz/.h5 volumes")
+    if vol.source_affine is not None:
+        log.info("orientation: stored as %s, read into the internal frame (k->I j->P i->R); face looks %s, "
+                 "top of the head %s in %s", describe(vol.source_affine), np.round(geo.anterior, 3).tolist(),
+                 np.round(geo.superior, 3).tolist(), geo.frame)
     face_theta = FACE_DIRECTIONS[p["face_direction"]]
     mask = surface.body_mask(hu, sp, p["air_threshold"], p["body_opening_mm"], face_theta, p["face_reconstruct_mm"])
     lap("body_mask")
@@ -72,11 +92,14 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
         raise InputError(f"angular step too coarse: {nt} rays")
     theta = theta_seam + np.arange(nt) * (2 * np.pi / nt)
     z_all = np.arange(hu.shape[0]) * sp[0]
+    # the model's z of each internal slice (the frame's third coordinate; internal z for npz/h5)
+    z_frame = geo.mm_to_frame[2, 2] * z_all + geo.mm_to_frame[2, 3]
     if p["z_range_mm"] is not None:
         zlo, zhi = (float(v) for v in p["z_range_mm"])
-        rows = np.flatnonzero((z_all >= zlo - 1e-9) & (z_all <= zhi + 1e-9))
+        rows = np.flatnonzero((z_frame >= zlo - 1e-9) & (z_frame <= zhi + 1e-9))
         if len(rows) < 2:
-            raise InputError(f"--z-range {zlo:g},{zhi:g} mm holds fewer than 2 slices (scan z 0..{z_all[-1]:g} mm)")
+            raise InputError(f"--z-range {zlo:g},{zhi:g} mm holds fewer than 2 slices (scan z "
+                             f"{z_frame.min():g}..{z_frame.max():g} mm in {geo.frame})")
     else:
         rows = np.arange(hu.shape[0])
     metal = surface.metal_slices(hu, p["metal_hu"], p["metal_min_voxels"])
@@ -95,6 +118,9 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
     spikes |= streaks
     if p["z_range_mm"] is None:
         lo, hi, nose = surface.face_z_range(skin_r, z_all[rows], theta, face_theta)
+        zf = z_frame[rows]
+        log.info("face range from the frontal profile: nose tip at z = %.1f mm, chin end at %.1f mm, forehead "
+                 "end at %.1f mm (%s; %d of %d slices)", zf[nose], zf[hi], zf[lo], geo.frame, hi - lo + 1, len(rows))
         sl = slice(lo, hi + 1)
         rows, skin_r, skin_raw, skull_r, spikes = rows[sl], skin_r[sl], skin_raw[sl], skull_r[sl], spikes[sl]
         streaks, mrows = streaks[sl], mrows[sl]
@@ -128,10 +154,18 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
     }
     for key, val in spr.items():
         model[f"springs/{key}"] = val
+    if labels is not None:
+        model["labels/volume"] = labels
+        model["skull/label"] = label_points(labels, sp, skull_v)
+        if "bone/vertices" in model:
+            model["bone/label"] = label_points(labels, sp, model["bone/vertices"])
+        found = np.unique(model["skull/label"][model["skull/label"] > 0]).tolist()
+        log.info("labels: %s on the CT grid; attachment points carry labels %s", p["labels"], found)
     used = dict(p)
     used.update({"thresholds_used": thresholds, "stiffness_table": {n: table[n] for n in tissue.NAMES},
                  "ntheta": nt, "z_rows": [int(rows[0]), int(rows[-1])], **{k: v for k, v in gmm.items()}})
-    info = {"volume": vol, "times": times, "mesh": minfo, "axis_xy": axis_xy, "R": R, "theta_seam": theta_seam,
+    info = {"volume": vol, "geometry": geo, "times": times, "mesh": minfo, "axis_xy": axis_xy, "R": R,
+            "theta_seam": theta_seam,
             "params": used, "spikes_replaced": int(spikes.sum()), "holes_kept": int(holes.sum()),
             "streak_replaced": streaks,
             "metal_rows": mrows, "skin_raw": skin_raw, "rows": rows,
@@ -146,17 +180,30 @@ def write_model(path: str | os.PathLike, model: dict[str, Any], info: dict[str, 
     t = time.perf_counter()
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as h5:
+            geo = vol.geometry
+            frame = {"coordinate_frame": geo.frame, "ct_affine": geo.ct_affine, "anterior": geo.anterior,
+                     "superior": geo.superior}
+            if vol.source_affine is not None:
+                frame["source_affine"] = np.asarray(vol.source_affine, float)
+                frame["source_orientation"] = describe(vol.source_affine)
             write_root_attrs(h5, MODEL_FORMAT, info["params"], source=str(vol.source), source_sha256=vol.sha256,
                              intensity_offset=float(vol.intensity_offset), spacing_mm=np.asarray(vol.spacing, float),
-                             volume_shape=np.asarray(vol.shape, np.int64), origin_mm=np.asarray(vol.origin, float),
-                             input_note=vol.note, stage_seconds=json.dumps(info["times"]))
+                             volume_shape=np.asarray(vol.shape, np.int64), origin_mm=geo.ct_affine[:3, 3].copy(),
+                             input_note=vol.note, stage_seconds=json.dumps(info["times"]), **frame)
             for name, data in model.items():
+                # positions from the internal frame to the file's (identity for npz/h5)
+                if name in MODEL_POSITIONS:
+                    data = geo.to_frame(data)
+                elif name in MODEL_DIRECTIONS:
+                    data = geo.vectors_to_frame(data)
                 write_dataset(h5, name, data)
             g = h5["range"]
             g.attrs["axis_xy"] = np.asarray(info["axis_xy"], float)
             g.attrs["reference_radius"] = float(info["R"])
             g.attrs["theta_seam"] = float(info["theta_seam"])
             g.attrs["axis"] = np.array([0.0, 0.0, 1.0])
+            # the cylinder's (internal) millimetres -> the file's frame: S(u, v) is evaluated through it
+            g.attrs["to_model_frame"] = geo.mm_to_frame
             g.attrs["spikes_replaced"] = info["spikes_replaced"]
             m = h5["mesh"]
             for key in ("deviation_rms_mm", "deviation_max_mm", "min_angle_deg", "target"):

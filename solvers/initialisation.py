@@ -25,13 +25,13 @@ def init_seed(dofmap, skin, normals, surface):
     """Seed eq. 18-19: directions from the vertex normal (w_u along a_cyl x n,
     w_v along w_u x n), magnitudes from the cylindrical parameterisation."""
     _, du, _ = surface.evaluate(dofmap.points)
-    axis = np.array([0.0, 0.0, 1.0])
+    axis = surface.axis
     tu = np.cross(axis, normals)
     tu /= np.linalg.norm(tu, axis=1, keepdims=True)
     tu *= np.sign(np.einsum("ij,ij->i", tu, du))[:, None]
     w_u = tu * np.linalg.norm(du, axis=1, keepdims=True)
     tv = np.cross(w_u, normals)
-    tv = tv / tv[:, 2:3]  # v = z: the z component of w_v is 1
+    tv = tv / (tv @ axis)[:, None]  # v = the height along the axis: w_v's axial component is 1
     ev = dofmap.edge_vertices
     return _dofs_from_derivatives(dofmap, skin, w_u, tv, w_u[ev].mean(axis=1), tv[ev].mean(axis=1))
 
