@@ -23,7 +23,7 @@ from facepetsc import mesh as meshlib
 from facepetsc.errors import InputError, NumericalError
 from facepetsc.fem import DofMap
 
-from .assembly import FEMSystem, check_anchored, collective
+from .assembly import FEMSystem, check_anchored, check_structure, collective
 
 
 def normalise_prescribed(prescribed: tuple | None, ndof: int, ncomp: int) -> tuple[np.ndarray, np.ndarray]:
@@ -36,6 +36,8 @@ def normalise_prescribed(prescribed: tuple | None, ndof: int, ncomp: int) -> tup
     if dofs.size and (dofs.min() < 0 or dofs.max() >= ndof):
         raise InputError(f"prescribed DOF index outside 0..{ndof - 1}")
     vals = np.asarray(vals, dtype=float)
+    if len(dofs) == 0:
+        return dofs, values
     if vals.ndim == 0:
         vals = np.full((len(dofs), ncomp), float(vals))
     vals = vals.reshape(len(dofs), -1)
@@ -79,7 +81,7 @@ def solve(points: ArrayLike, triangles: ArrayLike, alpha: ArrayLike, beta: Array
     dofmap = DofMap(points, triangles)
     dofs, values = normalise_prescribed(prescribed, dofmap.ndof, ncomp)
     system = FEMSystem(points, triangles, dofs, element=element, order=order, comm=comm, dofmap=dofmap)
-    check_anchored(system, nodal_stiffness)
+    check_structure(system, alpha, beta, nodal_stiffness)
     system.assemble(alpha, beta, nodal_stiffness=nodal_stiffness)
     rhs = collective(system.mpicomm, system.rhs, values, f_const, f_vertex, nodal_load, ncomp)
     x = system.solve(rhs)
@@ -90,4 +92,4 @@ def solve(points: ArrayLike, triangles: ArrayLike, alpha: ArrayLike, beta: Array
     return full[:, 0] if ncomp == 1 else full
 
 
-__all__ = ["solve", "check_anchored", "FEMSystem", "NumericalError", "InputError"]
+__all__ = ["solve", "check_anchored", "check_structure", "FEMSystem", "NumericalError", "InputError"]

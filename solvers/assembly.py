@@ -14,6 +14,7 @@ Every solver choice comes from the PETSc options database (-ksp_type,
 -pc_type, -pc_factor_mat_solver_type, -options_file ...); the default is a
 direct Cholesky factorisation with MUMPS.
 """
+import contextlib
 import time
 
 import numpy as np
@@ -25,10 +26,30 @@ from facepetsc import fem
 from facepetsc import mesh as meshlib
 from facepetsc.errors import InputError, NumericalError
 
+from . import checks
+from .checks import (
+    KSP_REASONS,  # noqa: F401 (solvers/volume.py imports it from here)
+    SolveCheck,
+    check_solver_options,
+    ksp_reason_name,
+    wants_ksp_output,
+)
 from .partition import dual_graph, partition_triangles
 
-KSP_REASONS = {getattr(PETSc.KSP.ConvergedReason, k): k for k in dir(PETSc.KSP.ConvergedReason)
-               if not k.startswith("_") and isinstance(getattr(PETSc.KSP.ConvergedReason, k), int)}
+_STAGES: dict = {}
+
+
+@contextlib.contextmanager
+def log_stage(name):
+    """Run the block in the PETSc log stage `name` (registered once), so
+    -log_view tells where the time goes: set-up, assembly, factorisation, solve, output."""
+    if name not in _STAGES:
+        _STAGES[name] = PETSc.Log.Stage(name)
+    _STAGES[name].push()
+    try:
+        yield
+    finally:
+        _STAGES[name].pop()
 
 
 def mpi_comm(comm):
@@ -86,6 +107,10 @@ class FEMSystem:
     """
 
     def __init__(self, points, triangles, fixed_dofs, element="paper", order=None, comm=None, dofmap=None):
+        with log_stage("facepetsc: set-up"):
+            self._set_up(points, triangles, fixed_dofs, element, order, comm, dofmap)
+
+    def _set_up(self, points, triangles, fixed_dofs, element, order, comm, dofmap):
         self.comm, self.mpicomm = mpi_comm(comm)
         self.rank, self.size = self.mpicomm.rank, self.mpicomm.size
         self.order = order
@@ -135,8 +160,11 @@ class FEMSystem:
         self.cell_index = self.free_index[dm.cell_dofs[self.cells]]   # (nc, 12), -1 = fixed
         self._build_pattern()
         self.ke = None
+        self._abs_ke = None
+        self.nodal_stiffness = None
         self.mat = None
         self.ksp = None
+        self.solve_check = None
         self.timings = {"setup_s": time.perf_counter() - t0}
 
     def _partition(self):
@@ -195,11 +223,19 @@ class FEMSystem:
         the last call: only their element matrices are recomputed (the rest is
         reused) and the values are rewritten in place. Returns how many element
         matrices this rank recomputed."""
+        with log_stage("facepetsc: assembly"):
+            return self._assemble(alpha, beta, nodal_stiffness, changed_cells)
+
+    def _assemble(self, alpha, beta, nodal_stiffness=None, changed_cells=None):
         t0 = time.perf_counter()
         nt = len(self.dofmap.triangles)
         alpha = np.broadcast_to(np.asarray(alpha, dtype=float), (nt, 3))
         beta = np.broadcast_to(np.asarray(beta, dtype=float), (nt, 3))
         self.alpha, self.beta = alpha, beta
+        if nodal_stiffness is None and not (alpha[self.active].any() or beta[self.active].any()):
+            raise NumericalError("alpha = beta = 0 on every free triangle: the surface has no stiffness "
+                                 "and K is zero (set alpha or beta > 0)")
+        self._abs_ke = None
         if self.ke is None or changed_cells is None:
             self.ke = collective(self.mpicomm, self.geometry.stiffness,
                                  alpha[self.cells], beta[self.cells], self.order)
@@ -275,20 +311,50 @@ class FEMSystem:
 
     def setup_solver(self):
         t0 = time.perf_counter()
-        if self.ksp is None:
-            default_options()
-            self.ksp = PETSc.KSP().create(self.comm)
-            self.ksp.setOperators(self.mat)
-            self.ksp.setFromOptions()
-        else:
-            self.ksp.setOperators(self.mat)
-        try:
-            self.ksp.setUp()
-        except PETSc.Error as exc:
-            raise NumericalError(f"solver set-up failed (factorisation): PETSc error {exc.ierr}; "
-                                 "the system may be singular (too few rigid DOFs?)") from None
-        self._check_pc()
+        with log_stage("facepetsc: factorisation"):
+            if self.ksp is None:
+                default_options()
+                check_solver_options(self.size)
+                self.ksp = PETSc.KSP().create(self.comm)
+                self.ksp.setOperators(self.mat)
+                try:
+                    self.ksp.setFromOptions()
+                except PETSc.Error as exc:
+                    raise InputError(f"the PETSc solver options were refused (PETSc error {exc.ierr}); "
+                                     "check -ksp_type, -pc_type and their sub-options") from None
+            else:
+                self.ksp.setOperators(self.mat)
+            try:
+                self.ksp.setUp()
+            except PETSc.Error as exc:
+                raise NumericalError(f"solver set-up failed: {self._setup_failure(exc)}") from None
+            self._check_pc()
         self.timings["factor_s"] = time.perf_counter() - t0
+
+    def _setup_failure(self, exc):
+        """What a failed KSPSetUp means, as far as PETSc and MUMPS tell."""
+        pc = self.ksp.getPC()
+        what = f"PETSc error {exc.ierr} (-ksp_type {self.ksp.getType()} -pc_type {pc.getType()}"
+        package = ""
+        if pc.getType() in ("cholesky", "lu", "icc", "ilu"):
+            try:
+                package = pc.getFactorSolverType()
+            except PETSc.Error:
+                package = PETSc.Options().getString("pc_factor_mat_solver_type", "")
+            what += f" -pc_factor_mat_solver_type {package}"
+        what += ")"
+        if package == "mumps":
+            try:
+                info = int(pc.getFactorMatrix().getMumpsInfog(1))
+            except PETSc.Error:
+                info = 0
+            causes = {-10: "MUMPS found K numerically singular", -9: "MUMPS ran out of its work space "
+                      "(-mat_mumps_icntl_14 raises it)", -8: "MUMPS ran out of its work space", -13: "MUMPS "
+                      "could not allocate memory"}
+            if info:
+                return f"{what}: {causes.get(info, 'MUMPS error')} (INFOG(1) = {info})"
+        return (f"{what}; the structure check found every motion held, so the factorisation package "
+                "could not handle this matrix (its type, its rank count or its memory)")
 
     def _check_pc(self):
         pc = self.ksp.getPC()
@@ -301,71 +367,66 @@ class FEMSystem:
                                  "the matrix is singular or not positive definite")
 
     def solve(self, rhs_local):
-        """Solve for each column of rhs_local (nlocal, ncomp): one set-up, ncomp solves.
+        """Solve for each column of rhs_local (nlocal, ncomp): one set-up, ncomp solves,
+        then the true-residual check (solvers/checks.py; a direct solve refined if needed).
 
-        Returns the free solution's owned rows and the converged reasons."""
+        Returns the free solution's owned rows; sets ksp_reasons, ksp_iterations, solve_check."""
         if self.ksp is None or not self._factored:
             self.setup_solver()
             self._factored = True
         t0 = time.perf_counter()
-        rhs_local = np.asarray(rhs_local, dtype=float).reshape(self.nlocal, -1)
-        out = self._direct_multi_solve(rhs_local)
-        if out is not None:
-            self._check_residual(rhs_local, out)
-            self.timings["solve_s"] = time.perf_counter() - t0
-            return out
+        with log_stage("facepetsc: solve"):
+            rhs_local = np.asarray(rhs_local, dtype=float).reshape(self.nlocal, -1)
+            # a monitor or viewer asked for: every column through KSPSolve, so it prints
+            out = None if wants_ksp_output() else self._direct_multi_solve(rhs_local)
+            if out is None:
+                out = self._ksp_solve_columns(rhs_local)
+            self.solve_check = SolveCheck(self.ksp, self.mpicomm, self._abs_matvec).verify(
+                rhs_local, out, self.ksp_reasons)
+        self.timings["solve_s"] = time.perf_counter() - t0
+        return out
+
+    def _ksp_solve_columns(self, rhs_local):
         x, b = self.mat.createVecs()
         out = np.empty_like(rhs_local)
         reasons, iterations = [], []
-        for c in range(rhs_local.shape[1]):
-            b.array[:] = rhs_local[:, c]
-            self.ksp.solve(b, x)
-            reason = self.ksp.getConvergedReason()
-            reasons.append(KSP_REASONS.get(reason, str(reason)))
-            iterations.append(self.ksp.getIterationNumber())
-            if reason < 0:
-                x.destroy()
-                b.destroy()
-                raise NumericalError(f"KSP did not converge: {KSP_REASONS.get(reason, reason)} "
-                                     f"after {self.ksp.getIterationNumber()} iterations "
-                                     f"(-ksp_type {self.ksp.getType()} -pc_type {self.ksp.getPC().getType()})")
-            out[:, c] = x.array
-        x.destroy()
-        b.destroy()
-        bad = int(self.mpicomm.allreduce(int((~np.isfinite(out)).sum())))
-        if bad:
-            raise NumericalError(f"the solution has {bad} NaN/Inf entries: the system is singular "
-                                 "or badly conditioned")
-        if self.ksp.getType() == "preonly":
-            self._check_residual(rhs_local, out)
-        self.timings["solve_s"] = time.perf_counter() - t0
-        self.ksp_reasons, self.ksp_iterations = reasons, iterations
-        return out
-
-    RESIDUAL_TOL = 1e-6
-
-    def _check_residual(self, rhs_local, x_local):
-        """A direct solve reports no convergence: check ||b - K x|| / ||b||.
-
-        A factorisation of a singular K (e.g. a free region whose only rigid
-        DOF is one vertex value under pure bending) can return a finite but
-        meaningless x; its residual gives it away."""
-        x, b = self.mat.createVecs()
         try:
-            worst = 0.0
             for c in range(rhs_local.shape[1]):
-                x.array[:] = x_local[:, c]
-                self.mat.mult(x, b)
-                b.array[:] -= rhs_local[:, c]
-                bnorm = float(np.sqrt(self.mpicomm.allreduce(float(np.dot(rhs_local[:, c], rhs_local[:, c])))))
-                if bnorm > 0:
-                    worst = max(worst, b.norm() / bnorm)
+                b.array[:] = rhs_local[:, c]
+                self.ksp.solve(b, x)
+                reason = self.ksp.getConvergedReason()
+                reasons.append(ksp_reason_name(reason))
+                iterations.append(self.ksp.getIterationNumber())
+                if reason < 0:
+                    raise NumericalError(f"KSP did not converge: {ksp_reason_name(reason)} "
+                                         f"after {self.ksp.getIterationNumber()} iterations "
+                                         f"(-ksp_type {self.ksp.getType()} -pc_type {self.ksp.getPC().getType()})")
+                out[:, c] = x.array
         finally:
             x.destroy()
             b.destroy()
-        if not worst <= self.RESIDUAL_TOL:
-            raise NumericalError(f"the direct solve left a relative residual of {worst:.2e}: the system is "
-                                 "singular or too ill-conditioned (too few rigid DOFs for this energy?)")
+        self.ksp_reasons, self.ksp_iterations = reasons, iterations
+        return out
+
+    def _abs_matvec(self, x_local):
+        """|K| |x| on the owned rows, |K| as the sum of |element matrices| (+ springs):
+        the componentwise backward error is then the one of a perturbation of
+        each element matrix."""
+        if self._abs_ke is None:
+            self._abs_ke = np.abs(self.ke)
+        ncomp = x_local.shape[1]
+        full = np.concatenate(self.mpicomm.allgather(np.abs(x_local)), axis=0)  # free numbering
+        idx = self.cell_index
+        xe = np.where((idx >= 0)[..., None], full[np.maximum(idx, 0)], 0.0)    # (nc, 12, ncomp)
+        ye = np.matmul(self._abs_ke, xe)
+        flat = idx.ravel()
+        own = (flat >= self.rstart) & (flat < self.rend)
+        out = np.zeros((self.nlocal, ncomp))
+        for c in range(ncomp):
+            out[:, c] = np.bincount(flat[own] - self.rstart, weights=ye[..., c].ravel()[own], minlength=self.nlocal)
+        if self.nodal_stiffness is not None:
+            out += np.abs(self.owned_rows(np.asarray(self.nodal_stiffness, dtype=float)))[:, None] * np.abs(x_local)
+        return out
 
     def _direct_multi_solve(self, rhs_local):
         """All right-hand sides in one triangular solve of the factor (MatMatSolve)
@@ -391,10 +452,6 @@ class FEMSystem:
             for mat in (b, x):
                 if mat is not None:
                     mat.destroy()
-        bad = int(self.mpicomm.allreduce(int((~np.isfinite(out)).sum())))
-        if bad:
-            raise NumericalError(f"the solution has {bad} NaN/Inf entries: the system is singular "
-                                 "or badly conditioned")
         self.ksp_reasons = ["CONVERGED_ITS"] * ncomp  # a direct solve: one application of the factor
         self.ksp_iterations = [1] * ncomp
         return out
@@ -438,3 +495,9 @@ def check_anchored(system, nodal_stiffness=None):
             f"singular system: {int((~anchored).sum())} free region(s) ({sizes.tolist()} triangles) "
             "have no rigid vertex value (w) and no spring: a translation costs no energy. "
             "Make part of the boundary rigid.")
+
+
+def check_structure(system, alpha, beta, nodal_stiffness=None):
+    """NumericalError naming a motion the energy leaves free or holds too weakly
+    (solvers/checks.py): the singular systems a factorisation would still 'solve'."""
+    checks.check_structure(system.dofmap, system.active, system.fixed, alpha, beta, nodal_stiffness)

@@ -32,7 +32,7 @@ from facepetsc import mesh as meshlib
 from facepetsc.cylinder import CylinderSurface
 from facepetsc.errors import InputError
 
-from .assembly import FEMSystem, check_anchored, collective
+from .assembly import FEMSystem, check_structure, collective
 from .initialisation import init_lsq, init_range, init_seed, surface_distance
 from .maps import read_map, variation_factor
 
@@ -188,10 +188,10 @@ class Scene:
         factor = self.stiffening(skin)
         changed = np.flatnonzero(factor != factor_prev) if factor_prev is not None else None
         ns, nl, fv = self.spring_terms(skin, skull_prev, skull_new)
+        alpha, beta = self.alpha0 * factor[:, None], self.beta0 * factor[:, None]
         if self.system.ke is None:
-            check_anchored(self.system, ns)
-        recomputed = self.system.assemble(self.alpha0 * factor[:, None], self.beta0 * factor[:, None],
-                                          nodal_stiffness=ns, changed_cells=changed)
+            check_structure(self.system, alpha, beta, ns)
+        recomputed = self.system.assemble(alpha, beta, nodal_stiffness=ns, changed_cells=changed)
         rhs = collective(self.system.mpicomm, self.system.rhs, None, None, fv, nl, 3)
         t1 = time.perf_counter()
         x = self.system.solve(rhs)

@@ -1,0 +1,448 @@
+"""Is a linear solve believable? Two checks every solver path runs.
+
+Structure, before the solve: the motions the surface energy leaves free.
+Per connected free region the zero-energy motions of the energy (DESIGN.md
+2.4) are the affine ones, w = c0 + c1 u + c2 v (bending alone; stretching
+removes the tilts, only where alpha > 0); a region is singular when one of
+them vanishes on every prescribed DOF and every spring of the region, and
+ill-conditioned when one does nearly (the prescribed points almost on a line).
+DOFs that only triangles with alpha = beta = 0 touch are free outright.
+
+The true residual, after every KSP solve. A direct solve is judged by the
+componentwise backward error (Oettli-Prager)
+
+    omega = max_i |b - K x|_i / (|K| |x| + |b|)_i,
+
+which scaling of rows and of DOFs (values against derivatives) cannot fool,
+and improved by iterative refinement with the same factor when it is too
+large; ||r|| / ||b|| cannot be met in double precision by accurate solutions
+of systems with cond(K) ~ 1e13 and is not used for them. An iterative KSP is
+held to what it reported: the true (unpreconditioned) residual must meet its
+rtol, unless its solution is as good as a direct one (omega below the
+tolerance).
+
+Options (PETSc options database, defaults set here):
+  -facepetsc_backward_error_tol  1e-12   accept a solution with omega at or below this
+  -facepetsc_refine_max_it       3       iterative refinement steps of a direct solve
+  -facepetsc_residual_slack      10      an iterative KSP's true residual may exceed rtol*||b|| by this
+"""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+import scipy.sparse as sp
+from petsc4py import PETSc  # initialised by facepetsc.cli with the command line's PETSc options
+from scipy.sparse.csgraph import connected_components
+
+from facepetsc.errors import NumericalError
+
+CHECK_DEFAULTS = {"facepetsc_backward_error_tol": 1e-12, "facepetsc_refine_max_it": 3,
+                  "facepetsc_residual_slack": 10.0}
+# a motion the constraints hold only at this relative level counts as free (rounding) ...
+SINGULAR_RATIO = 1e-10
+# ... and below this one as held too weakly for double precision
+WEAK_RATIO = 1e-6
+# packages that factor sequential matrices only
+SEQUENTIAL_SOLVERS = {"cholmod", "umfpack", "klu", "superlu", "petsc", "spqr", "mkl_pardiso", "lusol",
+                      "bas", "essl", "matlab", "cusparse"}
+MONITOR_OPTIONS = ("ksp_monitor", "ksp_monitor_true_residual", "ksp_converged_reason", "ksp_view",
+                   "ksp_view_pre", "ksp_monitor_short", "ksp_view_solution", "ksp_view_rhs")
+
+
+def check_options() -> dict[str, float]:
+    """The check tolerances, from the options database (defaults written into it,
+    so the options a result records include them)."""
+    opts = PETSc.Options()
+    out = {}
+    for key, default in CHECK_DEFAULTS.items():
+        if not opts.hasName(key):
+            opts.setValue(key, default)
+        out[key] = opts.getReal(key)
+    return out
+
+
+# ------------------------------------------------------------ structure
+
+
+def _affine_rows(dofmap, dofs, centre, scale):
+    """Each DOF's value on the affine modes (1, (u-uc)/L, (v-vc)/L), unit rows (n, 3)."""
+    nv = dofmap.nv
+    rows = np.zeros((len(dofs), 3))
+    vertex = dofs < 3 * nv
+    comp = dofs % 3
+    vid = dofs // 3
+    value = vertex & (comp == 0)
+    p = dofmap.points[vid[value]]
+    rows[value, 0] = 1.0
+    rows[value, 1:] = (p - centre[value]) / scale[value, None]
+    rows[vertex & (comp == 1), 1] = 1.0
+    rows[vertex & (comp == 2), 2] = 1.0
+    edge = ~vertex
+    rows[edge, 1:] = dofmap.edge_normals()[dofs[edge] - 3 * nv]
+    return rows / np.linalg.norm(rows, axis=1)[:, None]
+
+
+def _describe(c, centre, scale, points, prescribed_vertices):
+    """Words for the motion w = c0 + c1 (u-uc)/L + c2 (v-vc)/L."""
+    c = np.asarray(c, dtype=float)
+    c = c / np.abs(c).max()
+    if np.hypot(c[1], c[2]) <= 1e-8:
+        return "a translation (the same w added everywhere)"
+    g = c[1:] / np.hypot(c[1], c[2])
+    through = centre - c[0] * scale * c[1:] / (c[1] ** 2 + c[2] ** 2)
+    through[np.abs(through) <= 1e-12 * scale] = 0.0
+    axis = np.array([-g[1], g[0]])
+    axis = axis * np.sign(axis[np.argmax(np.abs(axis) > 1e-12)]) + 0.0  # one sign for a line
+    text = (f"a tilt about the line through (u, v) = ({through[0]:.4g}, {through[1]:.4g}) "
+            f"along ({axis[0]:.3f}, {axis[1]:.3f})")
+    if len(prescribed_vertices):
+        # the motion vanishes on the line: name the prescribed vertex it turns about when there is one
+        d = np.abs((points[prescribed_vertices] - through) @ g)
+        on = prescribed_vertices[d <= 1e-9 * scale]
+        if len(on) == 1:
+            text += f" (through prescribed vertex {int(on[0])})"
+    return text
+
+
+def unconstrained_motions(dofmap, active, fixed, alpha, beta, nodal_stiffness=None) -> list[tuple[str, str]]:
+    """The zero-energy motions of the free DOFs the constraints do not stop.
+
+    dofmap: fem.DofMap; active: the triangles with a free DOF; fixed (ndof,) bool;
+    alpha, beta (nt, 3); nodal_stiffness (ndof,) or None. Returns a list of
+    (kind, sentence), kind "singular" (free to rounding) or "weak" (held at a
+    relative level below WEAK_RATIO); empty when every motion is held."""
+    nt = len(dofmap.triangles)
+    a = np.broadcast_to(np.asarray(alpha, dtype=float), (nt, 3))[active]
+    b = np.broadcast_to(np.asarray(beta, dtype=float), (nt, 3))[active]
+    held = fixed.copy()
+    if nodal_stiffness is not None:
+        held |= np.asarray(nodal_stiffness, dtype=float).reshape(dofmap.ndof, -1)[:, 0] > 0
+    cell_dofs = dofmap.cell_dofs[active]
+    zero = ~(a.any(axis=1) | b.any(axis=1))
+    found = []
+    if zero.all():
+        return [("singular", "alpha = beta = 0 on every free triangle: the surface has no stiffness "
+                             "(set alpha or beta > 0 in the plan's [material])")]
+    stiff = np.zeros(dofmap.ndof, dtype=bool)
+    stiff[cell_dofs[~zero].ravel()] = True
+    loose = np.zeros(dofmap.ndof, dtype=bool)
+    loose[cell_dofs[zero].ravel()] = True
+    loose &= ~stiff & ~held
+    if loose.any():
+        first = int(np.flatnonzero(loose)[0])
+        where = (f"vertex {first // 3}" if first < 3 * dofmap.nv
+                 else f"edge {first - 3 * dofmap.nv}")
+        found.append(("singular", f"{int(loose.sum())} free DOF(s) (the first at {where}) belong only to "
+                                  f"triangles with alpha = beta = 0: nothing resists them"))
+    # regions: stiff triangles linked through shared free DOFs (a bipartite graph triangle - DOF)
+    cells = np.flatnonzero(~zero)
+    cd = cell_dofs[cells]
+    free_entry = ~fixed[cd]
+    nc = len(cells)
+    rows = np.repeat(np.arange(nc), 12)[free_entry.ravel()]
+    cols = nc + cd.ravel()[free_entry.ravel()]
+    n = nc + dofmap.ndof
+    graph = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    _, region = np.unique(labels[:nc], return_inverse=True)
+    nreg = int(region.max()) + 1
+    ac, bc = a[cells], b[cells]
+    bend_pd = (bc > 0).all(axis=1)
+    stretch_pd = (ac[:, 0] > 0) & (ac[:, 2] > 0) & (4 * ac[:, 0] * ac[:, 2] > ac[:, 1] ** 2)
+    # a region with a triangle whose energy is neither: more zero-energy motions
+    # than the affine ones; left to the residual check
+    unknown = np.bincount(region, weights=~(bend_pd | stretch_pd), minlength=nreg) > 0
+    # region centre and size from its triangles' vertices
+    tri = dofmap.triangles[active][cells]
+    cnt = np.bincount(region, minlength=nreg) * 3.0
+    centre = np.stack([np.bincount(np.repeat(region, 3), weights=dofmap.points[tri.ravel(), k], minlength=nreg)
+                       for k in range(2)], axis=1) / cnt[:, None]
+    span = dofmap.points[tri.ravel()] - centre[np.repeat(region, 3)]
+    scale = np.sqrt(np.bincount(np.repeat(region, 3), weights=(span ** 2).sum(axis=1), minlength=nreg) / cnt)
+    scale = np.maximum(scale, 1e-300)
+    # constraint rows: (region, held DOF) pairs
+    held_entry = held[cd]
+    pair_region = np.repeat(region, 12)[held_entry.ravel()]
+    pair_dof = cd.ravel()[held_entry.ravel()]
+    if len(pair_dof):
+        key = np.unique(pair_region * dofmap.ndof + pair_dof)
+        pair_region, pair_dof = key // dofmap.ndof, key % dofmap.ndof
+    rows = _affine_rows(dofmap, pair_dof, centre[pair_region], scale[pair_region])
+    order = np.argsort(pair_region, kind="stable")
+    bounds = np.searchsorted(pair_region[order], np.arange(nreg + 1))
+    # stretching energy of the tilts (per unit tilt in the scaled coordinates)
+    p = dofmap.points
+    area = np.abs(np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]])) / 2
+    stretch = np.zeros((nreg, 3, 3))
+    for (i, j), col in (((1, 1), 0), ((2, 2), 2), ((1, 2), 1)):
+        stretch[:, i, j] = np.bincount(region, weights=area * ac[:, col] / (2 if i != j else 1), minlength=nreg)
+    stretch[:, 2, 1] = stretch[:, 1, 2]
+    prescribed_vertices = np.flatnonzero(fixed[0:3 * dofmap.nv:3])
+    for k in np.flatnonzero(~unknown):
+        block = rows[order[bounds[k]:bounds[k + 1]]]
+        if len(block):
+            _, s, vt = np.linalg.svd(block, full_matrices=False)
+            s = np.concatenate([s, np.zeros(3 - len(s))])
+            vt = np.concatenate([vt, np.linalg.svd(vt, full_matrices=True)[2][len(vt):]]) if len(vt) < 3 else vt
+        else:
+            s, vt = np.zeros(3), np.eye(3)
+        top = max(s[0], 1.0)
+        small = s <= WEAK_RATIO * top
+        if not small.any():
+            continue
+        basis = vt[small].T
+        q = basis.T @ stretch[k] @ basis
+        qtop = np.trace(stretch[k])
+        mu, w = np.linalg.eigh(q)
+        free = [(basis @ w[:, j], float(np.linalg.norm(block @ (basis @ w[:, j])) / top) if len(block) else 0.0)
+                for j in range(len(mu)) if not (qtop > 0 and mu[j] > 1e-12 * qtop)]
+        if not free:
+            continue
+        ntri = int((region == k).sum())
+        where = (f"free region {k + 1} of {nreg} ({ntri} triangles)" if nreg > 1
+                 else f"the free region ({ntri} triangles)")
+        level = max(lv for _, lv in free)
+        text = _describe_all([c for c, _ in free], centre[k], scale[k], p, prescribed_vertices)
+        if level <= SINGULAR_RATIO:
+            found.append(("singular", f"{text} costs no energy in {where}: no prescribed DOF or spring stops it"))
+        else:
+            found.append(("weak", f"{text} is held only weakly in {where} (to {level:.0e} of the region's "
+                                  "size: the prescribed DOFs nearly allow it)"))
+    return found
+
+
+def _describe_all(modes, centre, scale, points, prescribed_vertices):
+    """Words for a set of free affine motions (1 to 3 of them)."""
+    if len(modes) == 3:
+        return "a translation or a tilt in any direction (w = a + b u + c v)"
+    if len(modes) == 2:
+        m = np.array(modes)
+        grad = m[:, 1:]
+        if abs(np.linalg.det(grad)) > 1e-8 * np.abs(grad).max() ** 2:
+            # both vanish at one point: every tilt about it
+            xy = np.linalg.solve(grad, -m[:, 0])
+            point = centre + scale * xy
+            point[np.abs(point) <= 1e-12 * scale] = 0.0
+            text = f"a tilt in any direction about (u, v) = ({point[0]:.4g}, {point[1]:.4g})"
+            if len(prescribed_vertices):
+                d = np.linalg.norm(points[prescribed_vertices] - point, axis=1)
+                near = prescribed_vertices[d <= 1e-9 * scale]
+                if len(near):
+                    text += f" (prescribed vertex {int(near[0])}, whose w alone is held)"
+            return text
+        return " and ".join(_describe(c, centre, scale, points, prescribed_vertices) for c in modes)
+    return _describe(modes[0], centre, scale, points, prescribed_vertices)
+
+
+def check_structure(dofmap, active, fixed, alpha, beta, nodal_stiffness=None) -> None:
+    """NumericalError naming the first free or weakly held motion, if any."""
+    motions = unconstrained_motions(dofmap, active, fixed, alpha, beta, nodal_stiffness)
+    if not motions:
+        return
+    singular = [text for kind, text in motions if kind == "singular"]
+    more = f" ({len(motions) - 1} more)" if len(motions) > 1 else ""
+    if singular:
+        raise NumericalError(f"singular system: {singular[0]}{more}. Prescribe w at three vertices not on a "
+                             "line, clamp part of the boundary, or add stretching (alpha > 0)")
+    raise NumericalError(f"ill-conditioned system (not singular): {motions[0][1]}{more}; double precision "
+                         "cannot resolve it. Prescribe DOFs that are farther apart")
+
+
+# ------------------------------------------------------------ residual
+
+
+def is_direct(ksp) -> bool:
+    """A plain application of a factorisation (-ksp_type preonly -pc_type cholesky|lu)."""
+    return ksp.getType() == "preonly" and ksp.getPC().getType() in ("cholesky", "lu")
+
+
+def wants_ksp_output() -> bool:
+    """A KSP monitor or viewer was asked for: solve through KSPSolve so it prints."""
+    opts = PETSc.Options()
+    return any(opts.hasName(name) for name in MONITOR_OPTIONS)
+
+
+def csr_abs_matvec(mat, mpicomm) -> Callable[[np.ndarray], np.ndarray]:
+    """|A| |x| for an AIJ matrix: x (nlocal, ncomp) owned rows -> (nlocal, ncomp)."""
+    ai, aj, av = mat.getValuesCSR()
+    rstart, rend = mat.getOwnershipRange()
+    n = mat.getSize()[1]
+    absa = sp.csr_matrix((np.abs(av), aj, ai), shape=(rend - rstart, n))
+
+    def matvec(x_local):
+        full = np.concatenate(mpicomm.allgather(np.abs(x_local)), axis=0)
+        return absa @ full
+    return matvec
+
+
+class SolveCheck:
+    """The true residual of K x = b after a KSP solve, on every rank.
+
+    ksp: the solver (its operator is K); mpicomm: mpi4py communicator;
+    abs_matvec: |K| |x| for owned rows (nlocal, ncomp) (default: from K's CSR)."""
+
+    def __init__(self, ksp, mpicomm, abs_matvec: Callable[[np.ndarray], np.ndarray] | None = None):
+        self.ksp = ksp
+        self.mpicomm = mpicomm
+        self.mat = ksp.getOperators()[0]
+        self.abs_matvec = abs_matvec or csr_abs_matvec(self.mat, mpicomm)
+        self.options = check_options()
+
+    def _max(self, value):
+        return float(self.mpicomm.allreduce(float(value), op=_mpi_max()))
+
+    def _norm2(self, a):
+        return float(np.sqrt(self.mpicomm.allreduce(float(np.sum(a * a)))))
+
+    def measure(self, b_local, x_local):
+        """(residual (nlocal, ncomp), omega per column, ||r||/||b|| per column)."""
+        x, y = self.mat.createVecs()
+        try:
+            r = np.empty_like(b_local)
+            for c in range(b_local.shape[1]):
+                x.array[:] = x_local[:, c]
+                self.mat.mult(x, y)
+                r[:, c] = b_local[:, c] - y.array
+        finally:
+            x.destroy()
+            y.destroy()
+        denom = self.abs_matvec(x_local) + np.abs(b_local)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(denom > 0, np.abs(r) / denom, np.where(r == 0, 0.0, np.inf))
+        omega = [self._max(ratio[:, c].max(initial=0.0)) for c in range(r.shape[1])]
+        rel = []
+        for c in range(r.shape[1]):
+            bn = self._norm2(b_local[:, c])
+            rel.append(self._norm2(r[:, c]) / bn if bn > 0 else self._norm2(r[:, c]))
+        return r, omega, rel
+
+    def verify(self, b_local, x_local, reasons=None) -> dict[str, Any]:
+        """Accept x (refining it in place for a direct solve) or raise NumericalError.
+
+        b_local, x_local (nlocal, ncomp) owned rows. Returns backward_error,
+        relative_residual (lists per column) and refinements."""
+        tol = self.options["facepetsc_backward_error_tol"]
+        b_local = np.asarray(b_local, dtype=float).reshape(len(b_local), -1)
+        bad = self._max((~np.isfinite(x_local)).sum())
+        if bad:
+            raise NumericalError(f"the solution has {int(bad)} NaN/Inf entries: the system is singular "
+                                 "or the solver broke down")
+        r, omega, rel = self.measure(b_local, x_local)
+        ksp, pc = self.ksp, self.ksp.getPC()
+        steps = 0
+        if is_direct(ksp):
+            d, e = self.mat.createVecs()
+            try:
+                while max(omega) > tol and steps < int(self.options["facepetsc_refine_max_it"]):
+                    for c in range(r.shape[1]):
+                        e.array[:] = r[:, c]
+                        ksp.solve(e, d)
+                        x_local[:, c] += d.array
+                    steps += 1
+                    r, omega, rel = self.measure(b_local, x_local)
+            finally:
+                d.destroy()
+                e.destroy()
+            if max(omega) > tol:
+                raise NumericalError(
+                    f"the direct solve's backward error |b - K x|_i / (|K| |x| + |b|)_i is {max(omega):.1e} "
+                    f"after {steps} refinement step(s), above {tol:.0e}: K is too ill-conditioned for the "
+                    f"factorisation (-pc_factor_mat_solver_type {pc.getFactorSolverType()}); it is not singular "
+                    "by structure (every motion is held)")
+        else:
+            rtol, atol, _, _ = ksp.getTolerances()
+            slack = self.options["facepetsc_residual_slack"]
+            for c in range(r.shape[1]):
+                bn = self._norm2(b_local[:, c])
+                if omega[c] <= tol or self._norm2(r[:, c]) <= slack * max(rtol * bn, atol):
+                    continue
+                reason = reasons[c] if reasons else "converged"
+                norm = ksp.getNormType()
+                norm_name = {v: k for k, v in vars(PETSc.KSP.NormType).items() if isinstance(v, int)}.get(norm, norm)
+                raise NumericalError(
+                    f"-ksp_type {ksp.getType()} -pc_type {pc.getType()} reported {reason}, but the true residual "
+                    f"||b - K x|| / ||b|| is {rel[c]:.1e}, not below rtol {rtol:.0e} (backward error "
+                    f"{omega[c]:.1e}): the {str(norm_name).lower()} norm the KSP tested hides an ill-conditioned "
+                    "system. Use the direct default (-ksp_type preonly -pc_type cholesky) or "
+                    "-ksp_norm_type unpreconditioned")
+        return {"backward_error": omega, "relative_residual": rel, "refinements": steps}
+
+
+def _mpi_max():
+    from mpi4py import MPI
+    return MPI.MAX
+
+
+def solve_checked(ksp, b, x, mpicomm, check: SolveCheck | None = None) -> dict[str, Any]:
+    """KSPSolve b -> x (PETSc Vecs), then the reason and the true-residual check.
+
+    For other solvers on PETSc (the volumetric model): raises NumericalError on
+    divergence or an unbelievable solution; x is refined in place."""
+    ksp.solve(b, x)
+    reason = ksp.getConvergedReason()
+    name = ksp_reason_name(reason)
+    if reason < 0:
+        raise NumericalError(f"KSP did not converge: {name} after {ksp.getIterationNumber()} iterations "
+                             f"(-ksp_type {ksp.getType()} -pc_type {ksp.getPC().getType()})")
+    check = check or SolveCheck(ksp, mpicomm)
+    x_local = np.array(x.array, copy=True).reshape(-1, 1)
+    info = check.verify(np.array(b.array).reshape(-1, 1), x_local, [name])
+    x.array[:] = x_local[:, 0]
+    info.update(reason=name, iterations=ksp.getIterationNumber())
+    return info
+
+
+KSP_REASONS = {getattr(PETSc.KSP.ConvergedReason, k): k for k in dir(PETSc.KSP.ConvergedReason)
+               if not k.startswith("_") and isinstance(getattr(PETSc.KSP.ConvergedReason, k), int)}
+
+
+def ksp_reason_name(reason: int) -> str:
+    return KSP_REASONS.get(reason, str(reason))
+
+
+# ------------------------------------------------------------ options
+
+
+def _type_names(cls) -> set[str]:
+    return {v for k, v in vars(cls).items() if not k.startswith("_") and isinstance(v, str)}
+
+
+def check_solver_options(size: int) -> None:
+    """InputError for solver options PETSc would refuse late (or with an opaque code):
+    unknown -ksp_type / -pc_type / -pc_factor_mat_solver_type, a sequential factor
+    package or PC on more than one rank."""
+    from facepetsc.errors import InputError
+    opts = PETSc.Options()
+    for key, cls in (("ksp_type", PETSc.KSP.Type), ("pc_type", PETSc.PC.Type),
+                     ("pc_factor_mat_solver_type", PETSc.Mat.SolverType)):
+        if opts.hasName(key):
+            value = opts.getString(key)
+            if value not in _type_names(cls):
+                raise InputError(f"-{key} {value}: not a PETSc {key.split('_')[0].upper()} type "
+                                 f"(e.g. {', '.join(sorted(_type_names(cls))[:8])} ...)")
+    if size > 1:
+        package = opts.getString("pc_factor_mat_solver_type", "")
+        if opts.getString("pc_type", "") in ("cholesky", "lu") and package in SEQUENTIAL_SOLVERS:
+            raise InputError(f"-pc_factor_mat_solver_type {package} factors on one rank only and this job has "
+                             f"{size}: run it without mpirun (or -n 1), or use mumps under mpirun")
+        pc = opts.getString("pc_type", "")
+        if pc in ("icc", "ilu"):
+            raise InputError(f"-pc_type {pc} works on one rank only; under mpirun use -pc_type bjacobi "
+                             f"-sub_pc_type {pc} (solvers/cg-icc.opts)")
+
+
+def options_in_effect(ksp=None) -> dict[str, str]:
+    """The options database plus the KSP's settings as set up (types, tolerances)."""
+    out = {k: str(v) for k, v in PETSc.Options().getAll().items()}
+    if ksp is not None:
+        pc = ksp.getPC()
+        rtol, atol, dtol, max_it = ksp.getTolerances()
+        out.update(ksp_type=ksp.getType(), pc_type=pc.getType(), ksp_rtol=repr(rtol), ksp_atol=repr(atol),
+                   ksp_divtol=repr(dtol), ksp_max_it=str(max_it))
+        if pc.getType() in ("cholesky", "lu", "icc", "ilu"):
+            try:
+                out["pc_factor_mat_solver_type"] = pc.getFactorSolverType()
+            except PETSc.Error:  # pragma: no cover - a PC without a factor package
+                pass
+    return dict(sorted(out.items()))
