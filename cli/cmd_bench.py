@@ -1,4 +1,4 @@
-"""`facepetsc bench plate|system|preprocess|surgery`: the benchmarks (facepetsc.bench),
+"""`facepetsc bench plate|system|preprocess|ct-read|surgery`: the benchmarks (facepetsc.bench),
 speed against error, printed as tables and written as CSV (and PNG)."""
 from __future__ import annotations
 
@@ -21,6 +21,11 @@ def cmd_system(args: argparse.Namespace) -> int:
 def cmd_preprocess(args: argparse.Namespace) -> int:
     from facepetsc.bench.preprocess import run_preprocess
     return run_preprocess(args)
+
+
+def cmd_ct_read(args: argparse.Namespace) -> int:
+    from facepetsc.bench.ct_read import run_ct_read
+    return run_ct_read(args)
 
 
 def cmd_surgery(args: argparse.Namespace) -> int:
@@ -54,6 +59,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pre.add_argument("--picture", default=None, help="draw the cthead skin and skull meshes to this PNG")
     pre.add_argument("--cthead-only", action="store_true")
     pre.set_defaults(func=cmd_preprocess)
+
+    ct_read = sub.add_parser("ct-read", help="CT read speed: a 512x512x300 DICOM series (target < 5 s), "
+                             "multi-frame, JPEG-LS, NIfTI")
+    ct_read.add_argument("--shape", default="300,512,512", help="nz,ny,nx")
+    ct_read.add_argument("--repeat", type=int, default=3)
+    ct_read.add_argument("--all", action="store_true", help="also JPEG-LS compressed and NIfTI")
+    ct_read.add_argument("--csv", default="out/bench_ct_read.csv")
+    ct_read.set_defaults(func=cmd_ct_read)
 
     surgery = sub.add_parser("surgery", help="surgery plausibility and displacement error against time (1 rank)")
     surgery.add_argument("--out", default="out/bench_surgery")

@@ -39,9 +39,10 @@ def _default_text(value) -> str:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("preprocess", help="CT volume (DICOM dir, .npz, .h5) -> model.h5",
+    p = subparsers.add_parser("preprocess", help="CT volume (DICOM dir, NIfTI, NRRD, .npz, .h5) -> model.h5",
                               description=pipeline.__doc__)
-    p.add_argument("input", help="DICOM series directory, .npz (volume, spacing_mm) or .h5 (volume)")
+    p.add_argument("input", help="DICOM directory (a series or multi-frame CT), .nii/.nii.gz/.nrrd/.nhdr, "
+                                 ".npz (volume, spacing_mm) or .h5 (volume)")
     p.add_argument("--out", required=True, help="model file to write (HDF5)")
     # every option defaults to None (= not given): the table's default applies
     for name, par in PARAMETERS.items():
@@ -53,7 +54,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_preprocess)
 
     q = subparsers.add_parser("phantom", help="write a synthetic head CT with known surfaces")
-    q.add_argument("--out", required=True, help="ct.npz, ct.h5 or a directory (DICOM series)")
+    q.add_argument("--out", required=True, help="ct.npz, ct.h5, ct.nii(.gz), ct.nrrd or a directory (DICOM series)")
     q.add_argument("--shape", default="48,96,96", help="nz,ny,nx")
     q.add_argument("--spacing", default="2,1,1", help="sz,sy,sx mm")
     q.add_argument("--noise", type=float, default=0.0, help="Gaussian noise sigma (HU)")
