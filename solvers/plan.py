@@ -5,9 +5,10 @@ Example (run/plans/*.toml)::
 
     [[segment]]
     name = "mandible"
-    box_min_mm = [0, 0, 170]          # CT millimetres, x y z
+    box_min_mm = [0, 0, 170]          # the model's coordinates (mm, x y z: LPS or CT-index-mm)
     box_max_mm = [256, 120, 230]
     halfspaces = [{point_mm = [0, 0, 175], normal = [0, 0, 1]}]  # keep (p - point).normal >= 0
+    # label = 3                       # bone the --labels map labels 3 (alone, or cut by the box/halfspaces)
     translation_mm = [0, -8, 0]
     rotation_deg = 0.0
     rotation_axis = [1, 0, 0]
@@ -43,7 +44,7 @@ try:
 except ModuleNotFoundError:  # Python < 3.11
     import tomli as tomllib
 
-SEGMENT_KEYS = {"name": str, "box_min_mm": "vec3", "box_max_mm": "vec3", "halfspaces": list,
+SEGMENT_KEYS = {"name": str, "box_min_mm": "vec3", "box_max_mm": "vec3", "halfspaces": list, "label": int,
                 "translation_mm": "vec3", "rotation_deg": float, "rotation_axis": "vec3",
                 "rotation_center_mm": "vec3"}
 BOUNDARY_KEYS = {"mode": str, "margin_mm": float, "map": str}
@@ -61,10 +62,11 @@ DEFAULT_FORCE_SCALE = {"coupled": 1.0, "paper": 8.2e-8}
 
 
 class Segment:
-    """A bone segment: a region of CT space and a rigid transform."""
+    """A bone segment: a region of the model's space and/or a label of its label map, and a rigid transform."""
 
-    def __init__(self, name, box_min, box_max, halfspaces, translation, angle_deg, axis, center):
+    def __init__(self, name, box_min, box_max, halfspaces, translation, angle_deg, axis, center, label=None):
         self.name = name
+        self.label = label
         self.box_min, self.box_max = box_min, box_max
         self.halfspaces = halfspaces
         self.translation = translation
@@ -72,9 +74,16 @@ class Segment:
         self.axis = axis / np.linalg.norm(axis)
         self.center = center
 
-    def contains(self, points):
+    def contains(self, points, labels=None):
+        """Which points lie in the segment; `labels` (one per point, from the model's label map) is
+        needed when the segment names a label."""
         p = np.asarray(points, dtype=float)
         inside = np.ones(len(p), dtype=bool)
+        if self.label is not None:
+            if labels is None:
+                raise InputError(f"plan: segment {self.name!r} names label {self.label}, but the model has no "
+                                 f"label map (preprocess --labels)")
+            inside &= np.asarray(labels) == self.label
         if self.box_min is not None:
             inside &= np.all(p >= self.box_min, axis=1)
         if self.box_max is not None:
@@ -195,8 +204,11 @@ def parse_plan(text, folder="."):
             halfspaces.append((point, normal / np.linalg.norm(normal)))
         box_min = _value(seg, "box_min_mm", "vec3", where)
         box_max = _value(seg, "box_max_mm", "vec3", where)
-        if box_min is None and box_max is None and not halfspaces:
-            raise InputError(f"plan: {where} has no region (box_min_mm/box_max_mm or halfspaces)")
+        label = _value(seg, "label", int, where)
+        if label is not None and not 0 < label <= 65535:
+            raise InputError(f"plan: {where}.label must be a label value 1..65535, got {label}")
+        if box_min is None and box_max is None and not halfspaces and label is None:
+            raise InputError(f"plan: {where} has no region (label, box_min_mm/box_max_mm or halfspaces)")
         axis = _value(seg, "rotation_axis", "vec3", where, np.array([1.0, 0.0, 0.0]))
         if np.linalg.norm(axis) == 0:
             raise InputError(f"plan: {where}.rotation_axis must not be zero")
@@ -206,7 +218,7 @@ def parse_plan(text, folder="."):
             raise InputError(f"plan: {where} rotates but has no rotation_center_mm")
         segments.append(Segment(_value(seg, "name", str, where, f"segment{n + 1}"), box_min, box_max, halfspaces,
                                 _value(seg, "translation_mm", "vec3", where, np.zeros(3)), angle, axis,
-                                np.zeros(3) if center is None else center))
+                                np.zeros(3) if center is None else center, label))
     boundary = data.get("boundary", {})
     _check_keys(boundary, BOUNDARY_KEYS, "boundary")
     mode = _value(boundary, "mode", str, "boundary", "auto")

@@ -57,8 +57,9 @@ class Scene:
         self.dofmap = fem.DofMap(self.uv, self.tris)
         # bone segments: each attachment point belongs to the first segment containing it
         self.member = np.full(nv, -1, dtype=np.int64)
+        skull_label = model.get("skull/label")
         for s, seg in enumerate(plan.segments):
-            inside = seg.contains(self.skull0) & hit & (self.member < 0)
+            inside = seg.contains(self.skull0, skull_label) & hit & (self.member < 0)
             if not inside.any():
                 raise InputError(f"plan: segment {seg.name!r} contains no skull attachment point")
             self.member[inside] = s
