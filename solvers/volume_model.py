@@ -2,7 +2,7 @@
 boundary conditions, displacement (DESIGN.md 2.7; docs/surgery.md).
 
 Region of interest. The box around the moving bone (bone voxels whose centre
-lies in a moving segment) and the free skin, grown by `margin_mm` on every
+lies in a moving segment; if nothing moves, in any segment) and the free skin, grown by `margin_mm` on every
 side and clipped to the CT. The voxel counts are rounded up to a multiple of
 8 so that -pc_type mg can coarsen the grid three times.
 
@@ -17,7 +17,8 @@ relative values; `homogeneous` gives every soft class the same modulus).
 Boundary conditions. Nodes touching bone move with the rigid transform of the
 segment holding the bone voxel's centre (first moving segment, as the plan's
 order; bone of no moving segment is fixed). Nodes on the region's faces are
-fixed. Nodes touching no tissue element are fixed at zero (they carry no
+fixed (fixed_faces=False leaves the cut traction-free: a bound on what the
+cut does, and the translation invariance test). Nodes touching no tissue element are fixed at zero (they carry no
 stiffness). Tissue not face-connected to an anchored element (one with a face
 on bone or on the region's faces) would float: it is dropped (counted in the
 log). With teeth = "slip", tissue nodes touching teeth voxels take only the
@@ -133,9 +134,9 @@ def voxels_to_nodes(values, reduce=np.logical_or):
     return out
 
 
-def anchored_tissue(tissue, bone):
-    """Tissue voxels face-connected to an element with a face on bone or on the box's faces."""
-    padded_bone = np.pad(bone, 1, constant_values=True)   # outside the box counts as anchored
+def anchored_tissue(tissue, bone, fixed_faces=True):
+    """Tissue voxels face-connected to an element with a face on bone (or on the box's faces when fixed)."""
+    padded_bone = np.pad(bone, 1, constant_values=fixed_faces)   # outside the box: anchored if fixed
     anchor = np.zeros_like(tissue)
     inner = (slice(1, -1),) * 3
     for axis in range(3):
@@ -152,7 +153,7 @@ class VolumeScene:
     """The voxel model of a plan on a model's label volume, identical on every rank."""
 
     def __init__(self, labels, names, frame, plan, skin, free_vertex, voxel_mm=2.0, poisson=0.45,
-                 margin_mm=20.0, moduli=None, teeth="bonded", teeth_points=None, comm=None):
+                 margin_mm=20.0, moduli=None, teeth="bonded", teeth_points=None, fixed_faces=True, comm=None):
         if not voxel_mm > 0:
             raise InputError(f"--voxel-mm must be > 0, got {voxel_mm}")
         if voxel_mm < frame.spacing.min() - 1e-9:
@@ -167,7 +168,8 @@ class VolumeScene:
         self.lo, shape = self._region(labels, names, np.asarray(free_vertex, dtype=bool), margin_mm)
         self.young, self.bone, self.label = coarsen(labels, names, frame, self.lo, self.h, shape, self.moduli)
         tissue = self.young > 0
-        kept = anchored_tissue(tissue, self.bone)
+        self.fixed_faces = fixed_faces
+        kept = anchored_tissue(tissue, self.bone, fixed_faces)
         self.dropped = int(tissue.sum() - kept.sum())
         self.young = np.where(kept, self.young, 0.0)
         if not kept.any():
@@ -196,13 +198,18 @@ class VolumeScene:
         frame = self.frame
         bone_ijk = np.argwhere(labels == names.index("bone"))          # (n, 3) z y x
         q_bone = bone_ijk[:, ::-1] * frame.spacing
-        moving = self._segment_of(frame.from_grid(q_bone)) >= 0
+        p_bone = frame.from_grid(q_bone)
+        moving = self._segment_of(p_bone) >= 0
+        if not moving.any():   # a plan that moves nothing: the model of its segments (its answer is zero)
+            moving = np.zeros(len(q_bone), dtype=bool)
+            for segment in self.plan.segments:
+                moving |= segment.contains(p_bone)
         pts = [q_bone[moving]]
         if free_vertex.any():
             pts.append(frame.to_grid(self.skin[free_vertex]))
         pts = np.concatenate(pts)
         if len(pts) == 0:
-            raise InputError("the plan moves no bone and frees no skin: no region of interest")
+            raise InputError("the plan's segments hold no bone and free no skin: no region of interest")
         ct_lo = -0.5 * frame.spacing
         ct_hi = (np.array(labels.shape[::-1]) - 0.5) * frame.spacing
         lo = np.maximum(pts.min(axis=0) - margin, ct_lo)
@@ -227,9 +234,10 @@ class VolumeScene:
         self.node_segment = voxels_to_nodes(seg + 1, np.maximum) - 1     # -1 fixed bone (or no bone)
         self.tissue_node = voxels_to_nodes(self.young > 0)
         face = np.zeros(self.tissue_node.shape, dtype=bool)
-        face[[0, -1]] = True
-        face[:, [0, -1]] = True
-        face[:, :, [0, -1]] = True
+        if self.fixed_faces:
+            face[[0, -1]] = True
+            face[:, [0, -1]] = True
+            face[:, :, [0, -1]] = True
         self.prescribed = self.bone_node | face | ~self.tissue_node
         self.nfree_nodes = int((~self.prescribed).sum())
 

@@ -343,3 +343,192 @@ def test_preallocation_is_exact():
     assert info["nz_unneeded"] == 0
     assert model.mat.getSize()[0] == model.nfree == 3 * int((~prescribed).sum())
     model.destroy()
+
+
+# ---------------------------------------------------------------- the model on a phantom CT
+
+from facepetsc import cli  # noqa: E402
+from facepetsc.results import ResultFile  # noqa: E402
+from facepetsc.schema import read_model  # noqa: E402
+from facepetsc.solvers.plan import parse_plan  # noqa: E402
+from facepetsc.solvers.simulate_volume import read_labels  # noqa: E402
+from facepetsc.solvers.volume_model import LABEL_NAMES, CTFrame, VolumeScene, surface_free_vertices  # noqa: E402
+
+PHANTOM_PLAN = """
+[[segment]]
+name = "mandible"
+box_min_mm = [0.0, 0.0, 66.0]
+box_max_mm = [96.0, 47.5, 96.0]
+translation_mm = {t}
+[boundary]
+margin_mm = 15.0
+"""
+MODULI = {"dark_fat": 10.0, "bright_fat": 20.0, "muscle": 100.0, "skin": 200.0}
+
+
+@pytest.fixture(scope="module")
+def phantom_model(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("volume")
+    ct, model = str(folder / "ct.npz"), str(folder / "model.h5")
+    assert cli.main(["phantom", "--out", ct, "--shape", "48,96,96"]) == 0
+    assert cli.main(["preprocess", ct, "--out", model, "--triangles", "1500"]) == 0
+    return model
+
+
+def phantom_scene(path, t=(0.0, -8.0, 0.0), plan_text=None, comm=None, **kwargs):
+    model = read_model(path)
+    labels, names, _ = read_labels(path)
+    plan = parse_plan(plan_text or PHANTOM_PLAN.format(t=list(t)))
+    free = surface_free_vertices(model, plan)
+    options = {"voxel_mm": 4.0, "moduli": MODULI, **kwargs}
+    return VolumeScene(labels, names, CTFrame.from_attrs(model["attrs"]), plan, model["skin/vertices"], free,
+                       comm=comm, **options), free
+
+
+def solve_scene(scene, fraction=1.0):
+    with petsc_options(ksp_rtol=1e-9):
+        u, skin = scene.solve(fraction)
+    scene.destroy()
+    return u, skin
+
+
+def test_label_volume_is_written_compressed(phantom_model):
+    import h5py
+    with h5py.File(phantom_model) as h5:
+        labels = h5["tissue/labels"]
+        assert labels.dtype == np.uint8 and labels.compression == "gzip" and labels.chunks
+        assert labels.shape == tuple(h5.attrs["volume_shape"])
+        names = [n.decode() for n in h5["tissue/names"][()]]
+        assert names == LABEL_NAMES_LIST
+        counts = np.bincount(labels[()].ravel(), minlength=len(names))
+    # the phantom has air around it, bone, and every soft class
+    assert counts[names.index("outside_air")] > 0 and counts[names.index("bone")] > 0
+    assert all(counts[names.index(n)] > 0 for n in ("dark_fat", "bright_fat", "muscle", "skin"))
+
+
+LABEL_NAMES_LIST = list(LABEL_NAMES)
+
+
+def test_chin_follows_the_advance(phantom_model):
+    scene, free = phantom_scene(phantom_model)
+    u, skin = solve_scene(scene)
+    forward = -skin[:, 1]
+    assert forward.max() > 6.0                       # tissue over the moved bone follows it
+    assert forward.max() < 8.0 + 1e-6                # and never outruns it
+    assert np.abs(skin[~scene.skin_inside]).max() == 0.0
+
+
+def test_plan_that_moves_nothing_gives_zero(phantom_model):
+    scene, _ = phantom_scene(phantom_model, t=(0.0, 0.0, 0.0))
+    assert scene.nfree_nodes > 1000
+    u, skin = solve_scene(scene)
+    assert np.all(u == 0.0) and np.all(skin == 0.0)
+
+
+def test_translating_all_bone_translates_all_tissue(phantom_model):
+    """One segment holding all bone, the cut left free: a rigid translation of
+    the whole model, exact to the solver tolerance."""
+    plan = PHANTOM_PLAN.format(t=[1.0, -2.0, 0.5]).replace("box_min_mm = [0.0, 0.0, 66.0]",
+                                                           "box_min_mm = [-10.0, -10.0, -10.0]")
+    plan = plan.replace("box_max_mm = [96.0, 47.5, 96.0]", "box_max_mm = [200.0, 200.0, 200.0]")
+    scene, _ = phantom_scene(phantom_model, plan_text=plan, fixed_faces=False, margin_mm=4.0)
+    u, skin = solve_scene(scene)
+    carried = scene.tissue_node | scene.bone_node
+    np.testing.assert_allclose(u[carried], np.broadcast_to([1.0, -2.0, 0.5], u[carried].shape), atol=1e-6)
+    inside = scene.skin_inside
+    assert inside.sum() > 100
+    np.testing.assert_allclose(skin[inside], np.broadcast_to([1.0, -2.0, 0.5], skin[inside].shape), atol=1e-6)
+
+
+def test_model_one_rank_and_all_ranks_agree(phantom_model):
+    s_all, _ = phantom_scene(phantom_model, comm=PETSc.COMM_WORLD)
+    s_one, _ = phantom_scene(phantom_model, comm=PETSc.COMM_SELF)
+    _, skin_all = solve_scene(s_all)
+    _, skin_one = solve_scene(s_one)
+    assert np.abs(skin_all - skin_one).max() < 1e-6 * np.abs(skin_one).max()
+
+
+@pytest.mark.parametrize("change", [{"poisson": 0.3}, {"moduli": {k: 1.0 for k in MODULI}},
+                                    {"margin_mm": 30.0}, {"voxel_mm": 3.0}],
+                         ids=["poisson", "homogeneous", "margin", "voxel"])
+def test_reference_moves_with_its_parameters(phantom_model, change):
+    """Sensitivity: each modelling choice moves the skin (measurably, not wildly)."""
+    _, base = solve_scene(phantom_scene(phantom_model)[0])
+    _, other = solve_scene(phantom_scene(phantom_model, **change)[0])
+    diff = np.linalg.norm(base - other, axis=1)
+    assert 0.01 < diff.max() < 8.0, diff.max()
+
+
+def test_slip_at_teeth_frees_the_tangential_motion(phantom_model):
+    """Teeth: the bone surface under the lips. Sliding lets the tissue there lag
+    behind the forward move (its normal is mostly along the move, so the change
+    is in the sideways and vertical components)."""
+    model = read_model(phantom_model)
+    skull = model["skull/vertices"][model["skull/hit"].astype(bool)]
+    teeth = skull[(skull[:, 2] > 66.0) & (skull[:, 2] < 80.0)]
+    bonded, _ = phantom_scene(phantom_model)
+    _, skin_b = solve_scene(bonded)
+    slip, _ = phantom_scene(phantom_model, teeth="slip", teeth_points=teeth)
+    assert slip.slip_node.sum() > 10
+    _, skin_s = solve_scene(slip)
+    assert np.linalg.norm(skin_s - skin_b, axis=1).max() > 0.05
+
+
+def test_simulate_volume_writes_a_result_the_outputs_read(phantom_model, tmp_path, comm):
+    plan = tmp_path / "plan.toml"
+    plan.write_text(PHANTOM_PLAN.format(t=[0.0, -8.0, 0.0]))
+    out = tmp_path / "ref.h5"
+    if comm is not None:  # rank 0 writes: every rank names its file
+        out = type(tmp_path)(comm.bcast(str(out), root=0))
+    assert cli.main(["simulate", phantom_model, "--plan", str(plan), "--model", "volume", "--voxel-mm", "4",
+                     "--out", str(out)]) == 0
+    with ResultFile(str(out)) as r:
+        assert r.model_kind == "volume"
+        assert r.free is not None and r.free.any()
+        step = r.step()
+        assert step["displacement"].shape == (r.nv, 3)
+        assert -step["displacement"][:, 1].max() < 8.0 + 1e-6 and -step["displacement"][:, 1].min() >= -1.0
+    assert os.path.exists(str(out).replace(".h5", "_volume.xdmf"))
+    assert cli.main(["inspect", str(out)]) == 0
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--voxel-mm", "0.5"], "smaller than the CT"),
+    (["--poisson", "0.5"], "Poisson"),
+    (["--teeth", "slip"], "teeth"),
+])
+def test_simulate_volume_bad_input_one_line_no_output(phantom_model, tmp_path, capsys, args, needle):
+    plan = tmp_path / "plan.toml"
+    plan.write_text(PHANTOM_PLAN.format(t=[0.0, -8.0, 0.0]))
+    out = tmp_path / "bad.h5"
+    code = cli.main(["simulate", phantom_model, "--plan", str(plan), "--model", "volume", "--out", str(out)] + args)
+    assert code == 2
+    err = capsys.readouterr().err
+    if PETSc.COMM_WORLD.rank == 0:
+        assert needle in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not out.exists() and not os.path.exists(str(out) + ".partial")
+
+
+def test_old_model_without_labels_is_refused(phantom_model, tmp_path, capsys):
+    import shutil
+
+    import h5py
+    old = tmp_path / "old.h5"
+    shutil.copy(phantom_model, old)     # every rank has its own tmp_path (conftest)
+    with h5py.File(old, "a") as h5:
+        del h5["tissue/labels"]
+    plan = tmp_path / "plan.toml"
+    plan.write_text(PHANTOM_PLAN.format(t=[0.0, -8.0, 0.0]))
+    out = tmp_path / "r.h5"
+    assert cli.main(["simulate", str(old), "--plan", str(plan), "--model", "volume", "--out", str(out)]) == 2
+    assert ("no tissue label volume" in capsys.readouterr().err) == (PETSc.COMM_WORLD.rank == 0)
+    assert not out.exists()
+
+
+def test_region_without_tissue_is_refused():
+    labels = np.zeros((20, 20, 20), dtype=np.uint8)
+    labels[5:15, 5:15, 5:15] = LABEL_NAMES.index("bone")
+    plan = parse_plan(PHANTOM_PLAN.format(t=[0.0, -1.0, 0.0]).replace("66.0", "0.0"))
+    frame = CTFrame((1.0, 1.0, 1.0))
+    with pytest.raises(InputError, match="no soft tissue"):
+        VolumeScene(labels, LABEL_NAMES, frame, plan, np.zeros((3, 3)), np.zeros(3, bool), voxel_mm=2.0)
