@@ -26,21 +26,24 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("render", help="PNG of the face before/after (profile, frontal) and the displacement")
+    p = subparsers.add_parser("render", help="PNG of the face before/after (profile, frontal), "
+                                             "the signed distance and the mid-sagittal profile")
     p.add_argument("file", help="result.h5")
     p.add_argument("--out", required=True, help="PNG to write (e.g. prediction.png)")
     p.add_argument("--step", type=int, default=None, help="step K (1-based; default the last)")
     p.add_argument("--size", default="1800x1200", help="image WIDTHxHEIGHT in pixels (default 1800x1200)")
-    p.add_argument("--skull", action="store_true", help="add a row with the skull before/after")
+    p.add_argument("--skull", action="store_true",
+                   help="add a row with the bone surface before/after (the attachment points when no bone is stored)")
     p.set_defaults(func=cmd_render)
 
-    p = subparsers.add_parser("export", help="skin (and skull) before/after as PLY, OBJ or STL")
+    p = subparsers.add_parser("export", help="skin (and bone) before/after as PLY, OBJ, STL, glTF (.glb) or VTP")
     p.add_argument("file", help="result.h5")
     p.add_argument("--format", required=True, choices=FORMATS)
     p.add_argument("--step", type=int, default=None, help="step K (1-based; default the last)")
     p.add_argument("--out", default=None,
                    help="folder (existing, or ending in /) or file-name prefix; default beside the result")
-    p.add_argument("--skull", action="store_true", help="the skull attachment surfaces too")
+    p.add_argument("--skull", action="store_true",
+                   help="the bone surface too (ply/obj/stl: the attachment points when no bone is stored)")
     p.set_defaults(func=cmd_export)
 
     p = subparsers.add_parser("inspect", help="human summary of a model.h5 / result.h5 (any project HDF5 file)")

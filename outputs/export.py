@@ -1,5 +1,9 @@
 """`facepetsc export`: skin (and skull) before and after as PLY (binary), OBJ (text)
-or STL (binary), single precision, the result's triangles."""
+or STL (binary), single precision, the result's triangles; as glTF binary or
+VTP with the displacement and signed distance as fields (outputs/mesh3d.py).
+
+With --skull: the bone surface when the result holds it (`/bone`), else
+the spring attachment points on the skin's triangles."""
 from __future__ import annotations
 
 import os
@@ -11,11 +15,13 @@ from facepetsc.errors import InputError
 from facepetsc.log import get_logger
 from facepetsc.schema import atomic_write_bytes
 
+from .mesh3d import FORMATS_3D, export_3d
 from .step import load_step
 
 log = get_logger(__name__)
 
-FORMATS = ("ply", "obj", "stl")
+MESH_FORMATS = ("ply", "obj", "stl")
+FORMATS = MESH_FORMATS + FORMATS_3D
 
 
 def mesh_bytes(fmt, points, triangles, comment="", scalars=None):
@@ -58,19 +64,25 @@ def mesh_bytes(fmt, points, triangles, comment="", scalars=None):
         if header.lower().startswith(b"solid"):         # some readers take "solid" for ASCII STL
             header = b"facepetsc " + header[:70]
         return header + struct.pack("<I", len(tri)) + rec.tobytes()
-    raise InputError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
+    raise InputError(f"--format {fmt!r}: choose one of {', '.join(MESH_FORMATS)}")
 
 
-def export_paths(path, out, fmt, skull=False):
-    """{key: file path} for skin_before, skin_after (+ skull_before, skull_after)."""
+def export_prefix(path, out):
+    """The file-name prefix: DIR/<result name> for a folder, the --out text, or the result's path."""
     stem = os.path.splitext(os.path.basename(os.fspath(path)))[0]
     if out is None:
-        prefix = os.path.splitext(os.fspath(path))[0]
-    elif os.path.isdir(out) or str(out).endswith(os.sep):
-        prefix = os.path.join(out, stem)
-    else:
-        prefix = os.fspath(out)
-    keys = ["skin_before", "skin_after"] + (["skull_before", "skull_after"] if skull else [])
+        return os.path.splitext(os.fspath(path))[0]
+    if os.path.isdir(out) or str(out).endswith(os.sep):
+        return os.path.join(out, stem)
+    return os.fspath(out)
+
+
+def export_paths(path, out, fmt, skull=False, bone=False):
+    """{key: file path} for skin_before, skin_after (+ bone_* or skull_*)."""
+    prefix = export_prefix(path, out)
+    keys = ["skin_before", "skin_after"]
+    if skull:
+        keys += ["bone_before", "bone_after"] if bone else ["skull_before", "skull_after"]
     return {k: f"{prefix}_{k}.{fmt}" for k in keys}
 
 
@@ -80,15 +92,27 @@ def export_result(path: str | os.PathLike, fmt: str, step: int | None = None, ou
     fmt = str(fmt).lower()
     if fmt not in FORMATS:
         raise InputError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
+    if fmt in FORMATS_3D:
+        return export_3d(path, fmt, step=step, out=out, bone=skull)
     data = load_step(path, step, skull=skull)
-    paths = export_paths(path, out, fmt, skull)
+    bone = data["bone"]
+    paths = export_paths(path, out, fmt, skull, bone=bone is not None)
     dmag = np.linalg.norm(data["displacement"], axis=1)
     base = os.path.basename(os.fspath(path))
+    meshes = {"skin_before": (data["skin_before"], data["triangles"]),
+              "skin_after": (data["skin_after"], data["triangles"])}
+    if bone is not None:
+        meshes["bone_before"] = (bone["vertices"], bone["triangles"])
+        meshes["bone_after"] = (bone["moved"], bone["triangles"])
+    elif skull:
+        meshes["skull_before"] = (data["skull_before"], data["triangles"])
+        meshes["skull_after"] = (data["skull_after"], data["triangles"])
     for key, target in paths.items():
         surface, when = key.split("_")
         label = "initial" if when == "before" else f"step {data['step']}"
-        comment = f"facepetsc {surface} {when} surgery ({label}) from {base}, mm, CT coordinates"
+        comment = f"facepetsc {surface} {when} surgery ({label}) from {base}, mm, the result's coordinates"
         scalars = dmag if (fmt == "ply" and key == "skin_after") else None
-        atomic_write_bytes(target, mesh_bytes(fmt, data[key], data["triangles"], comment, scalars))
-        log.info("wrote %s (%d vertices, %d triangles)", target, len(data[key]), len(data["triangles"]))
+        points, tri = meshes[key]
+        atomic_write_bytes(target, mesh_bytes(fmt, points, tri, comment, scalars))
+        log.info("wrote %s (%d vertices, %d triangles)", target, len(points), len(tri))
     return paths

@@ -111,7 +111,7 @@ def export_3d(path, fmt, step=None, out=None, bone=True):
     elif os.path.isdir(out) or str(out).endswith(os.sep):
         prefix = os.path.join(out, stem)
     else:
-        prefix = os.fspath(out)
+        prefix = os.fspath(out)        # the same rule as export.export_prefix (export imports this module)
     writer = _write_vtp if fmt == "vtp" else _write_glb
     paths = {}
     for key, (pts, tri, fields) in meshes.items():

@@ -20,11 +20,11 @@ def ct_outline(model_path, frame, lateral_origin, a_range, h_range, step_mm=1.0)
     """(A, H, mask) of the scanned body (tissue label > 0) on a grid in the
     mid-sagittal plane, or None with the reason when the model has no labels."""
     if not model_path or not os.path.exists(model_path):
-        return None, "the model file is not at hand"
+        return None, "no CT outline: the model file is not at hand"
     ant, sup, lat = frame
     with open_h5(model_path) as h5:
         if "tissue/labels" not in h5:
-            return None, "the model holds no tissue labels (CT outline not available)"
+            return None, "no CT outline: the model holds no tissue labels"
         labels = h5["tissue/labels"]
         shape = labels.shape
         if "ct_affine" in h5.attrs:
@@ -49,7 +49,25 @@ def ct_outline(model_path, frame, lateral_origin, a_range, h_range, step_mm=1.0)
     return (A, H, mask.reshape(A.shape)), None
 
 
-def draw_profile(ax, rows, info, skin_after, model_path=None):
+def outer_contour(mask, seal_px=3):
+    """(n, 2) (column, row) indices of the outer boundary of the largest body
+    region of a 2-D mask (openings up to ~2 seal_px wide, nostrils and lips,
+    closed first so the airways do not show), or None."""
+    import cv2
+    from scipy import ndimage
+    if not mask.any() or mask.all():
+        return None
+    padded = np.pad(mask, seal_px)
+    closed = ndimage.binary_closing(padded, iterations=seal_px)[seal_px:-seal_px, seal_px:-seal_px]
+    filled = ndimage.binary_fill_holes(closed | mask).astype(np.uint8)
+    contours, _ = cv2.findContours(filled, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    c = max(contours, key=cv2.contourArea)[:, 0, :]
+    return np.vstack([c, c[:1]])
+
+
+def draw_profile(ax, rows, info, skin_after, model_path=None, font=8.0):
     """The profile plot into a matplotlib axes; returns a note on the CT outline."""
     prof = info["profile"]
     ant, sup, lat = info["frame"]
@@ -60,16 +78,16 @@ def draw_profile(ax, rows, info, skin_after, model_path=None):
     outline, note = ct_outline(model_path, info["frame"], prof.origin, a_range, h_range)
     if outline is not None:
         A, H, mask = outline
-        if mask.any() and not mask.all():
-            ax.contour(A, H, mask.astype(float), levels=[0.5], colors="0.55", linewidths=1.0)
-            ax.plot([], [], color="0.55", lw=1.0, label="body outline in the CT")
+        line = outer_contour(mask)
+        if line is not None:
+            ax.plot(A[0, line[:, 0]], H[line[:, 1], 0], color="0.55", lw=1.0, label="body outline in the CT")
             note = None
         else:
             note = "the CT outline does not cross this plane"
     ax.plot(prof.a, prof.h, color="#1f4fbf", lw=1.6, label="skin before")
     ax.plot(after @ ant, after @ sup, color="#c0392b", lw=1.6, label="skin after")
     ax.axhline(prof.h.min(), color="0.3", lw=0.8, ls=":")
-    ax.text(prof.a.min() - 55.0, prof.h.min() - 1.0, "mesh ends", fontsize=8, va="top", color="0.3")
+    ax.text(prof.a.min() - 55.0, prof.h.min() - 1.0, "mesh ends", fontsize=font, va="top", color="0.3")
     for row in rows:
         if row["status"] != "ok":
             continue
@@ -80,14 +98,14 @@ def draw_profile(ax, rows, info, skin_after, model_path=None):
             ax.annotate("", xy=(p1 @ ant, p1 @ sup), xytext=(p0 @ ant, p0 @ sup),
                         arrowprops=dict(arrowstyle="->", color="#c0392b", lw=1.2))
         ax.text(max(p0 @ ant, p1 @ ant) + 3.0, p0 @ sup, f"{SHORT[row['landmark']]} {row['d_anterior']:+.1f}",
-                fontsize=8, va="center")
+                fontsize=font, va="center")
     ax.set_xlim(*a_range)
     ax.set_ylim(*h_range)
     ax.set_aspect("equal")
     ax.set_xlabel("anterior (mm)")
     ax.set_ylabel("superior (mm)")
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8)
+    ax.legend(loc="upper left", fontsize=font)
     return note
 
 

@@ -1,4 +1,6 @@
 """Signed distance between skins, and the glTF / VTP exports read back by VTK."""
+import os
+
 import numpy as np
 import pytest
 import synthetic_face as sf
@@ -94,3 +96,30 @@ def test_export_without_bone_and_bad_format(tmp_path):
     assert set(files) == {"skin_before", "skin_after"}
     with pytest.raises(InputError, match="choose one of"):
         mesh3d.export_3d(path, "fbx")
+
+
+def test_export_command_glb_vtp(face_result, tmp_path):
+    from facepetsc import cli
+    path, _ = face_result
+    for fmt in ("glb", "vtp"):
+        assert cli.main(["export", path, "--format", fmt, "--skull", "--out", str(tmp_path) + "/"]) == 0
+    names = sorted(os.listdir(tmp_path))
+    assert names == sorted(f"face_{s}_{w}.{f}" for s in ("skin", "bone") for w in ("before", "after")
+                           for f in ("glb", "vtp"))
+
+
+def test_render_draws_the_bone_surface_with_the_moving_segment_coloured(face_result, tmp_path):
+    import cv2
+
+    from facepetsc.outputs import render
+    path, _ = face_result
+    png = str(tmp_path / "bone.png")
+    layout = render.render_result(path, png, size=(900, 600), skull=True)
+    img = cv2.imread(png)[..., ::-1].astype(int)
+
+    def coloured(col):
+        """pixels of the first segment's orange (shaded): red well above green and blue"""
+        x0, y0, x1, y1 = layout.panels[("skull", col)]
+        p = img[y0:y1, x0:x1]
+        return int(((p[..., 0] - p[..., 1] > 40) & (p[..., 0] - p[..., 2] > 60)).sum())
+    assert coloured("after") > 100 and coloured("before") < 10

@@ -13,7 +13,7 @@ import pytest
 
 from facepetsc import cli, log
 from facepetsc.errors import InputError
-from facepetsc.outputs import export, render
+from facepetsc.outputs import export, render, views
 from facepetsc.results import ResultWriter
 
 AMP = 8.0
@@ -133,15 +133,22 @@ def test_render_size_panels_and_change(rendered):
             assert right_skin <= right_blue + 2          # anti-aliased edge
         else:
             assert right_skin > right_blue + 5
-    # the coloured panel: bright (high viridis) where the chin moved, dark where rigid
-    x0, _, x1, _ = layout.panels[("frontal", "displacement")]
-    chin = layout.project("frontal", "displacement", info["skin"][moved]).round().astype(int)
+    # the signed-distance panel (diverging map): red where the chin moved forward, neutral grey where rigid
+    x0, _, x1, _ = layout.panels[("frontal", "signed_distance")]
+    chin = layout.project("frontal", "signed_distance", info["skin"][moved]).round().astype(int)
     colours = img[chin[:, 1], chin[:, 0]]
-    assert np.median(colours[:, 1]) > 150       # viridis high end: green/yellow
-    r0, r1 = _band_rows(layout, "frontal", "displacement", 30.0, 60.0)
+    # red, forward (positive); the top of RdBu_r is dark red (103, 0, 31), shaded darker
+    assert np.median(colours[:, 0] - colours[:, 2]) > 40 and np.median(colours[:, 0] - colours[:, 1]) > 40
+    r0, r1 = _band_rows(layout, "frontal", "signed_distance", 30.0, 60.0)
     cx = (x0 + x1) // 2
     forehead = img[r0:r1, cx - 10:cx + 10].reshape(-1, 3)
-    assert np.median(forehead[:, 1]) < 80        # viridis low end: dark purple
+    assert np.median(np.abs(forehead[:, 0] - forehead[:, 2])) < 25   # white shaded grey: no change
+    # the header names the plan and the profile plot sits right of the grid
+    assert layout.extra["header"][3] == layout.panels[("profile", "before")][1]
+    px0, py0, px1, py1 = layout.extra["profile_plot"]
+    assert px0 >= layout.panels[("profile", "signed_distance")][2] and px1 == img.shape[1]
+    plot = img[py0:py1, px0:px1]
+    assert (np.abs(plot - [0x1f, 0x4f, 0xbf]).max(axis=2) < 40).sum() > 20      # the blue "before" line
 
 
 def test_render_cli_skull_and_step(result, tmp_path, capsys):
@@ -151,7 +158,10 @@ def test_render_cli_skull_and_step(result, tmp_path, capsys):
     img = _read_png(str(png))
     assert img.shape == (450, 450, 3)
     # three rows: the skull row's after panel differs from before in the jaw band only
-    layout = render.Layout((450, 450), ["profile", "frontal", "skull"], render.COLUMNS)
+    again = tmp_path.parent / "skull_again.png"
+    layout = render.render_result(path, str(again), step=1, size=(450, 450), skull=True)
+    assert np.abs(_read_png(str(again)) - img).max() <= 1          # the CLI draws what the function draws
+    os.remove(again)
     bx0, by0, bx1, by1 = layout.panels[("skull", "before")]
     ax0, ay0, ax1, ay1 = layout.panels[("skull", "after")]
     w = min(bx1 - bx0, ax1 - ax0)
@@ -198,15 +208,14 @@ def test_bad_files(tmp_path, capsys):
 
 
 def _pv_read(path):
-    render._pyvista()
-    import pyvista as pv
+    pv = views.pyvista()
     mesh = pv.read(path)
     faces = mesh.faces.reshape(-1, 4)
     assert np.all(faces[:, 0] == 3)
     return np.asarray(mesh.points, dtype=float), faces[:, 1:]
 
 
-@pytest.mark.parametrize("fmt", export.FORMATS)
+@pytest.mark.parametrize("fmt", export.MESH_FORMATS)      # glb, vtp: tests/test_mesh3d.py
 def test_export_round_trip(result, tmp_path, fmt):
     path, info = result
     assert cli.main(["export", path, "--format", fmt, "--out", str(tmp_path) + os.sep, "--skull", "--step", "1"]) == 0
