@@ -201,7 +201,7 @@ def check_decodable(ds, path):
     if not decoder.is_available:
         missing = "; ".join(decoder.missing_dependencies) or "a decoding plugin"
         raise DicomError(f"{_name(path)}: pixel data compressed as {ts.name}: no decoder installed "
-                         f"(install one of: {missing})")
+                         f"(pydicom's plugins for it: {missing})")
 
 
 def pixels(ds, path):

@@ -2,8 +2,9 @@
 
 The pipeline (docs/preprocess.md): read -> body mask -> tissue thresholds ->
 range maps (Canny + outside-in rays) -> spike filter -> face z-range ->
-adaptive (u, v) mesh -> normals, skull points along inward normals ->
-springs with series stiffness -> model.h5 (facepetsc.schema, atomic write).
+adaptive (u, v) mesh -> normals -> bone surface (flying edges), teeth ->
+attachments at the nearest bone -> springs with series stiffness through the
+soft tissue -> model.h5 (facepetsc.schema, atomic write).
 """
 from __future__ import annotations
 
@@ -27,13 +28,15 @@ from facepetsc.schema import (
     write_root_attrs,
 )
 
-from . import meshing, springs, surface, tissue
+from . import bone, meshing, springs, surface, tissue
 from .ct_io import Volume, read_labels, read_volume
 from .defaults import FACE_DIRECTIONS
 from .labels import label_points
 from .orientation import FRAME_INDEX_MM, describe
 
 log = get_logger(__name__)
+
+COMPRESSED = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
 
 
 def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> tuple[dict, dict]:
@@ -56,15 +59,15 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
                                                                 p["series"], modalities)
     hu, sp = vol.data, np.asarray(vol.spacing, float)
     geo = vol.geometry
+    if geo.frame != FRAME_INDEX_MM and p["face_direction"] != "-y":
+        raise InputError(f"--face-direction: {vol.source} carries its orientation (the face looks "
+                         f"{np.round(geo.anterior, 3).tolist()} in {geo.frame}); the option is for .npz/.h5 volumes")
     labels = read_labels(p["labels"], vol) if p["labels"] else None
     lap("read")
     if not np.all(np.isfinite(hu)):
         raise InputError(f"{vol.source}: volume contains NaN/Inf")
     if p["face_direction"] not in FACE_DIRECTIONS:
         raise InputError(f"--face-direction must be one of {sorted(FACE_DIRECTIONS)}")
-    if geo.frame != FRAME_INDEX_MM and p["face_direction"] != "-y":
-        raise InputError(f"--face-direction: {vol.source} carries its orientation (the face looks "
-                         f"{np.round(geo.anterior, 3).tolist()} in {geo.frame}); the option is for .npz/.h5 volumes")
     if vol.source_affine is not None:
         log.info("orientation: stored as %s, read into the internal frame (k->I j->P i->R); face looks %s, "
                  "top of the head %s in %s", describe(vol.source_affine), np.round(geo.anterior, 3).tolist(),
@@ -139,14 +142,25 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
     skin_v = P.reshape(-1, 3)[sel]
     lap("mesh")
     normals = springs.vertex_normals(skin_v, tris, axis_xy)
-    skull_v, hit, _ = springs.trace_to_bone(hu, sp, skin_v, -normals, bone_thr, p["max_spring_length_mm"],
-                                            step=p["trace_step_mm"])
+    bone_v, bone_t = bone.bone_surface(hu, sp, bone_thr, near=skin_v, reach_mm=p["max_spring_length_mm"])
+    anterior = np.array([np.cos(face_theta), np.sin(face_theta), 0.0])
+    teeth = bone.tooth_vertices(hu, sp, bone_v, front=(anterior, p["teeth_depth_mm"]), enamel_hu=p["enamel_hu"])
+    att = bone.attach(skin_v, bone_v, bone_t, teeth, p["max_spring_length_mm"])
+    smooth = bone.attachment_smoothness(skin_v, att["points"], att["hit"], tris)
+    hit = att["hit"]
+    log.info("attachments: %d of %d skin vertices without bone within %g mm (held by the surface alone), "
+             "%.1f %% of edges reversed, length jump p90 %.1f mm, %d on teeth", smooth["misses"], len(skin_v),
+             p["max_spring_length_mm"], 100 * smooth["reversed_fraction"], smooth["length_jump_p90_mm"],
+             int(att["teeth"].sum()))
     lap("skull")
-    spr = springs.build_springs(hu, sp, skin_v, skull_v, hit, tris, thresholds, table, step=p["stiffness_step_mm"])
+    spr = springs.build_springs(hu, sp, skin_v, att["points"], hit, tris, thresholds, table,
+                                step=p["stiffness_step_mm"])
     lap("springs")
     model = {
         "mesh/uv": uv, "mesh/triangles": tris.astype(np.int64), "skin/vertices": skin_v, "skin/normals": normals,
-"skull/vertices": skull_v, "skull/hit": hit.astype(np.uint8),
+        "skull/vertices": att["points"], "skull/hit": hit.astype(np.uint8), "skull/normals": att["normals"],
+        "skull/teeth": att["teeth"].astype(np.uint8),
+        "bone/vertices": bone_v, "bone/triangles": bone_t, "bone/teeth": teeth.astype(np.uint8),
         "range/theta": theta, "range/z": z, "range/skin": skin_r,
         "tissue/names": np.array(tissue.LABEL_NAMES),
         "tissue/stiffness": tissue.label_stiffness(table),
@@ -156,7 +170,7 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
         model[f"springs/{key}"] = val
     if labels is not None:
         model["labels/volume"] = labels
-        model["skull/label"] = label_points(labels, sp, skull_v)
+        model["skull/label"] = label_points(labels, sp, att["points"])
         if "bone/vertices" in model:
             model["bone/label"] = label_points(labels, sp, model["bone/vertices"])
         found = np.unique(model["skull/label"][model["skull/label"] > 0]).tolist()
@@ -170,7 +184,7 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
             "streak_replaced": streaks,
             "metal_rows": mrows, "skin_raw": skin_raw, "rows": rows,
             "mask": mask, "misses": int((~hit).sum()), "skull_range": skull_r,
-            "labels": tissue.label_volume(hu, thresholds)}
+            "labels": tissue.label_volume(hu, thresholds), "attachment": smooth}
     return model, info
 
 
@@ -196,7 +210,8 @@ def write_model(path: str | os.PathLike, model: dict[str, Any], info: dict[str, 
                     data = geo.to_frame(data)
                 elif name in MODEL_DIRECTIONS:
                     data = geo.vectors_to_frame(data)
-                write_dataset(h5, name, data)
+                # the bone surface is large (~0.3 M vertices on the shipped CT): compressed
+                write_dataset(h5, name, data, data_options=COMPRESSED if name.startswith("bone/") else None)
             g = h5["range"]
             g.attrs["axis_xy"] = np.asarray(info["axis_xy"], float)
             g.attrs["reference_radius"] = float(info["R"])
@@ -209,6 +224,8 @@ def write_model(path: str | os.PathLike, model: dict[str, Any], info: dict[str, 
             for key in ("deviation_rms_mm", "deviation_max_mm", "min_angle_deg", "target"):
                 m.attrs[key] = info["mesh"][key]
             h5["skull"].attrs["misses"] = info["misses"]
+            for key, value in info.get("attachment", {}).items():
+                h5["skull"].attrs[key] = value
             if "labels" in info:
                 labels = info["labels"]
                 write_dataset(h5, "tissue/labels", labels, data_options={

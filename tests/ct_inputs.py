@@ -18,7 +18,7 @@ VARIANTS = {
     "axial feet-to-head HFS (usual DICOM order)": ((0, 1, 2), (0, 2)),
     "axial head-to-feet HFS": ((0, 1, 2), (2,)),
     "axial FFS": ((0, 1, 2), (0,)),
-    "axial prone": ((0, 1, 2), (0, 1)),
+    "axial prone (HFP)": ((0, 1, 2), (1,)),
     "axial rows along x": ((0, 2, 1), (0, 1)),
     "coronal": ((1, 0, 2), (2,)),
     "coronal reversed": ((1, 0, 2), (0, 1)),
@@ -30,7 +30,9 @@ VARIANTS = {
 
 
 def phantom_affine(spacing, origin=PHANTOM_ORIGIN):
-    """4x4 internal index (k, j, i, 1) -> LPS mm: k towards the feet, j posterior, i to the right."""
+    """4x4 internal index (k, j, i, 1) -> LPS mm: k towards the feet, j posterior, i to the right.
+
+    Written out here rather than taken from the code under test."""
     sz, sy, sx = (float(s) for s in spacing)
     a = np.array([[0.0, 0.0, -sx, 0.0], [0.0, sy, 0.0, 0.0], [-sz, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
     a[:3, 3] = origin

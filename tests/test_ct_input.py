@@ -5,12 +5,14 @@ import shutil
 
 import numpy as np
 import pytest
-from ct_inputs import VARIANTS, phantom_affine, shuffled_names, variant
+from ct_inputs import PHANTOM_ORIGIN, VARIANTS, phantom_affine, shuffled_names, to_lps, variant
 
+from facepetsc import cli
 from facepetsc.preprocess.dicom import DicomError, read_dicom, write_dicom
 from facepetsc.preprocess.formats import FormatError, read_itk_volume, write_itk_volume
 from facepetsc.preprocess.orientation import OrientationError, to_internal
 from facepetsc.preprocess.phantom import Phantom
+from facepetsc.schema import read_model
 
 SPACING = (2.0, 1.0, 1.0)
 
@@ -227,3 +229,141 @@ def test_bad_itk_files(tmp_path):
     sitk.WriteImage(sitk.Image(8, 8, sitk.sitkInt16), str(flat))
     with pytest.raises(FormatError, match="3-D scalar"):
         read_itk_volume(flat)
+
+
+# ---- the whole preprocess on every input kind (CLI) ----
+
+MODEL_SHAPE = (32, 64, 64)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The phantom as .npz (CT-index-mm) preprocessed with the automatic face range."""
+    folder = tmp_path_factory.mktemp("ref")
+    ph = Phantom(MODEL_SHAPE, SPACING)
+    np.savez(folder / "ct.npz", volume=ph.volume(), spacing_mm=ph.spacing, intensity_offset=0.0)
+    assert cli.main(["preprocess", str(folder / "ct.npz"), "--out", str(folder / "model.h5")]) == 0
+    return ph, read_model(folder / "model.h5")
+
+
+def _assert_same_model(model, ref, affine):
+    """Same mesh, springs and vertex positions after mapping CT-index-mm -> LPS by `affine`."""
+    ph, m0 = ref
+    assert model["attrs"]["coordinate_frame"] == "LPS" and m0["attrs"]["coordinate_frame"] == "CT-index-mm"
+    assert len(model["skin/vertices"]) == len(m0["skin/vertices"])
+    assert np.array_equal(model["mesh/triangles"], m0["mesh/triangles"])
+    assert np.array_equal(model["springs/stiffness"], m0["springs/stiffness"])
+    for key in ("skin/vertices", "skull/vertices"):
+        want = to_lps(m0[key], affine, SPACING)
+        assert np.abs(model[key] - want).max() < 1e-6, key
+    assert np.allclose(model["skin/normals"], m0["skin/normals"] * [-1, 1, -1], atol=1e-12)
+    assert np.allclose(model["attrs"]["anterior"], [0, -1, 0]) and np.allclose(model["attrs"]["superior"], [0, 0, 1])
+    assert np.allclose(m0["attrs"]["superior"], [0, 0, -1])
+    assert np.allclose(model["attrs"]["ct_affine"], affine, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", sorted(set(VARIANTS) - {"internal"}))
+def test_same_model_in_every_orientation(tmp_path, reference, name):
+    """DICOM in every orientation and slice order (shuffled names): the model of the .npz, mapped to LPS."""
+    ph, _ = reference
+    a0 = phantom_affine(SPACING)
+    v, a = variant(ph.volume(), a0, *VARIANTS[name])
+    write_dicom(tmp_path / "ct", v, a, names=shuffled_names(v.shape[0], seed=len(name)))
+    assert cli.main(["preprocess", str(tmp_path / "ct"), "--out", str(tmp_path / "model.h5")]) == 0
+    _assert_same_model(read_model(tmp_path / "model.h5"), reference, a0)
+
+
+@pytest.mark.parametrize("ext", [".nii.gz", ".nrrd"])
+@pytest.mark.parametrize("name", ["RAS canonical (NIfTI)", "coronal"])
+def test_nifti_nrrd_give_the_npz_model(tmp_path, reference, ext, name):
+    ph, _ = reference
+    a0 = phantom_affine(SPACING)
+    v, a = variant(ph.volume(), a0, *VARIANTS[name])
+    write_itk_volume(tmp_path / f"ct{ext}", v, a)
+    assert cli.main(["preprocess", str(tmp_path / f"ct{ext}"), "--out", str(tmp_path / "model.h5")]) == 0
+    _assert_same_model(read_model(tmp_path / "model.h5"), reference, a0)
+
+
+def test_origin_moves_the_model(tmp_path, reference):
+    """Sensitivity: another origin moves every vertex by the same offset, nothing else."""
+    ph, _ = reference
+    shift = np.array([12.5, -3.25, 40.0])
+    a = phantom_affine(SPACING, np.asarray(PHANTOM_ORIGIN) + shift)
+    write_dicom(tmp_path / "ct", ph.volume(), a)
+    assert cli.main(["preprocess", str(tmp_path / "ct"), "--out", str(tmp_path / "model.h5")]) == 0
+    m = read_model(tmp_path / "model.h5")
+    want = to_lps(reference[1]["skin/vertices"], phantom_affine(SPACING), SPACING) + shift
+    assert np.abs(m["skin/vertices"] - want).max() < 1e-6
+
+
+def test_z_range_in_patient_coordinates(tmp_path, reference):
+    """--z-range is read along the model's z: LPS z for DICOM."""
+    ph, _ = reference
+    a0 = phantom_affine(SPACING)
+    write_dicom(tmp_path / "ct", ph.volume(), a0)
+    top = PHANTOM_ORIGIN[2]                                 # internal slice 0 is the top of the head
+    npz = tmp_path / "ct.npz"
+    np.savez(npz, volume=ph.volume(), spacing_mm=ph.spacing, intensity_offset=0.0)
+    # negative numbers: the = form, so argparse does not take them for an option
+    assert cli.main(["preprocess", str(tmp_path / "ct"), "--out", str(tmp_path / "a.h5"),
+                     f"--z-range={top - 50},{top - 10}"]) == 0
+    assert cli.main(["preprocess", str(npz), "--out", str(tmp_path / "b.h5"), "--z-range", "10,50"]) == 0
+    a, b = read_model(tmp_path / "a.h5"), read_model(tmp_path / "b.h5")
+    assert np.abs(a["skin/vertices"] - to_lps(b["skin/vertices"], a0, SPACING)).max() < 1e-6
+    z = a["skin/vertices"][:, 2]
+    assert z.min() >= top - 50 - 1e-9 and z.max() <= top - 10 + 1e-9
+
+
+def _cli_refuses(tmp_path, capsys, argv, needle):
+    out = tmp_path / "refused.h5"
+    rc = cli.main(["preprocess"] + [str(a) for a in argv] + ["--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert needle in err, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert not out.exists() and not [f for f in os.listdir(tmp_path) if f.startswith(".refused")]
+
+
+@pytest.mark.parametrize("case", sorted(BAD_SERIES))
+def test_bad_dicom_cli_exit_2(tmp_path, capsys, small, case):
+    vol, a0 = small
+    make, needle = BAD_SERIES[case]
+    _cli_refuses(tmp_path, capsys, [make(tmp_path, vol, a0)], needle)
+
+
+def test_missing_codec_cli_exit_2(tmp_path, capsys, small, monkeypatch):
+    from pydicom.pixels.decoders.base import get_decoder
+    from pydicom.uid import JPEGLSLossless
+    vol, a0 = small
+    folder = _series(tmp_path, vol, a0, transfer_syntax=JPEGLSLossless)
+    decoder = get_decoder(JPEGLSLossless)
+    monkeypatch.setattr(decoder, "_available", {})
+    monkeypatch.setattr(decoder, "_unavailable", {"pyjpegls": ("pyjpegls",), "pylibjpeg": ("pylibjpeg-libjpeg",)})
+    _cli_refuses(tmp_path, capsys, [folder],
+                 "no decoder installed (pydicom's plugins for it: pyjpegls - requires pyjpegls")
+
+
+def test_unreadable_file_among_good_ones_named(tmp_path, capsys, small):
+    vol, a0 = small
+    folder = _series(tmp_path, vol, a0)
+    path = os.path.join(folder, "slice0004.dcm")
+    raw = open(path, "rb").read()
+    with open(path, "wb") as f:
+        f.write(raw[:128] + b"XXXX" + raw[132:])              # the DICOM marker garbled
+    _cli_refuses(tmp_path, capsys, [folder], "not readable as DICOM here: slice0004.dcm")
+    # a stray non-DICOM file beside a complete series is skipped
+    _series(tmp_path, vol, a0, name="ok")
+    (tmp_path / "ok" / "README.txt").write_text("scanner notes")
+    from facepetsc.preprocess.ct_io import read_volume
+    assert "1 non-image file(s) skipped" in read_volume(tmp_path / "ok").note
+
+
+def test_face_direction_refused_for_oriented_input(tmp_path, capsys, small):
+    vol, a0 = small
+    _cli_refuses(tmp_path, capsys, [_series(tmp_path, vol, a0), "--face-direction", "+x"], "carries its orientation")
+
+
+def test_not_hu_nifti_needs_offset(tmp_path, capsys, small):
+    vol, a0 = small
+    write_itk_volume(tmp_path / "raw.nii", (vol + 1024).astype(np.int16), a0)
+    _cli_refuses(tmp_path, capsys, [tmp_path / "raw.nii"], "--intensity-offset")
