@@ -30,11 +30,18 @@ MODEL_DATASETS = {
     "mesh/triangles": ("1", "vertex indices, counter-clockwise in (u, v)"),
     "skin/vertices": ("mm", "skin points x_s in the file's coordinate frame (x, y, z)"),
     "skin/normals": ("1", "outward unit vertex normals"),
-    "skull/vertices": ("mm", "attachment points x_b along the inward normal"),
-    "skull/hit": ("1", "1 where the inward normal met bone, 0 for a miss"),
+    "skull/vertices": ("mm", "main-spring attachment x_b of each skin vertex: its nearest point on the bone surface"),
+    "skull/hit": ("1", "1 where bone lies within the maximum spring length, 0 for a miss"),
+    "skull/normals": ("1", "outward unit normal of the bone surface at each attachment"),
+    "skull/teeth": ("1", "1 where the attachment lies on a tooth (the tissue there may slide)"),
+    "bone/vertices": ("mm", "bone surface (flying edges of the bone threshold, smoothed) vertices"),
+    "bone/triangles": ("1", "bone surface triangles (indices into bone/vertices), normals out of the bone"),
+    "bone/teeth": ("1", "1 where the bone vertex is tooth (within a few mm of enamel)"),
     "springs/skin_vertex": ("1", "skin end i of each spring"),
     "springs/skull_vertex": ("1", "skull end j of each spring (index into skull/vertices)"),
-    "springs/stiffness": ("relative", "series stiffness c_k of each spring; 0 for a miss"),
+    "springs/stiffness": ("relative", "series stiffness c_k of each spring through the soft tissue up to the "
+                                      "bone entry; 0 for a miss"),
+    "springs/length": ("mm", "length l_k of each spring from the skin to the bone entry"),
     "range/theta": ("rad", "ray angles of the range maps"),
     "range/z": ("mm", "z of the range-map rows"),
     "range/skin": ("mm", "skin range r(theta, z) after spike filtering"),
@@ -44,11 +51,12 @@ MODEL_DATASETS = {
     "tissue/labels": ("1", "tissue class per CT voxel (z, y, x): index into tissue/names"),
     "labels/volume": ("1", "the --labels map on the CT grid (z, y, x; ct_affine): 0 none, N > 0 label N"),
     "skull/label": ("1", "label of the labelled voxel nearest each attachment point (0: none within reach)"),
+    "bone/label": ("1", "label of the labelled voxel nearest each bone surface vertex (0: none within reach)"),
 }
 # Datasets holding positions and directions: written in the file's coordinate frame (root attribute
 # coordinate_frame; docs/schema.md), mapped there from preprocess's internal frame on writing.
 MODEL_POSITIONS = ("skin/vertices", "skull/vertices", "bone/vertices")
-MODEL_DIRECTIONS = ("skin/normals", "bone/normals")
+MODEL_DIRECTIONS = ("skin/normals", "skull/normals", "bone/normals")
 MODEL_REQUIRED = ["mesh/uv", "mesh/triangles", "skin/vertices", "skull/vertices",
                   "springs/skin_vertex", "springs/skull_vertex", "springs/stiffness"]
 
@@ -192,4 +200,8 @@ def read_model(path: str | os.PathLike) -> dict[str, Any]:
     for name in ("skin/vertices", "skull/vertices"):
         if model[name].shape != (nv, 3):
             raise SchemaError(f"{path}: {name} has shape {model[name].shape}, expected ({nv}, 3)")
+    if "bone/triangles" in model:
+        nb, bt = len(model.get("bone/vertices", ())), model["bone/triangles"]
+        if bt.ndim != 2 or bt.shape[1] != 3 or (bt.size and (bt.min() < 0 or bt.max() >= nb)):
+            raise SchemaError(f"{path}: bone/triangles must be (mb, 3) indices into {nb} bone vertices")
     return model

@@ -76,8 +76,11 @@ PARAMETERS: dict[str, Parameter] = {
     "triangles": Parameter(None, "mesh triangle budget instead of --max-deviation-mm (e.g. 2500, 7000, 39000)",
                            type=int),
     "coarse": Parameter(8, "initial grid stride of the mesh refinement", type=int),
-    "max_spring_length_mm": Parameter(40.0, "longest spring: beyond it, a miss"),
-    "trace_step_mm": Parameter(None, "skull tracing step (default half a voxel)"),
+    "max_spring_length_mm": Parameter(40.0, "farthest bone a skin vertex attaches to: beyond it, a miss "
+                                            "(the vertex is held by the surface alone)"),
+    "enamel_hu": Parameter(1900.0, "teeth: enamel HU threshold (cortical bone stays below it)"),
+    "teeth_depth_mm": Parameter(90.0, "teeth: enamel counts only within this depth behind the most anterior "
+                                      "bone (the petrous bone is dense too)"),
     "stiffness_step_mm": Parameter(None, "stiffness sampling (default quarter voxel)"),
     "canny": Parameter((40, 120), "Canny low,high thresholds on the 8-bit soft-tissue window", text=True),
 }

@@ -145,16 +145,17 @@ def test_model_contents(result):
     rad = model["skin/vertices"][:, :2] - info["axis_xy"]
     assert np.mean(np.einsum("ij,ij->i", rad, model["skin/normals"][:, :2]) > 0) > 0.95
     hit = model["skull/hit"].astype(bool)
-    assert hit.mean() > 0.5 and (~hit).sum() > 0          # the back of the lower part has no bone
+    assert hit.mean() > 0.5          # nearest bone: the back of the lower part reaches the cranium or the jaw
     st = model["springs/stiffness"]
     main = np.arange(nv)                                    # the first nv springs: i -> i
     assert np.all(model["springs/skin_vertex"][main] == main)
     assert np.all(model["springs/skull_vertex"][main] == main)
     assert np.all(st[main][~hit] == 0)
     assert np.all(st[main][hit] > 0)
-    # a main spring (skin -> its own skull point) is at most the maximum spring length
+    # a main spring (skin -> its own skull point) is at most the maximum spring length; a miss is beyond it
     length = np.linalg.norm(model["skin/vertices"] - model["skull/vertices"], axis=1)
     assert np.all(length[hit] <= 40.0 + 1e-6)
+    assert np.all(length[~hit] > 40.0)
 
 
 def test_cli_phantom_preprocess_inspect(tmp_path, capsys):
