@@ -3,17 +3,31 @@
 Each cmd_* module registers its sub-commands (argparse parsers with
 set_defaults(func=handler)) and calls down into the rooms; a new command is a
 register() in one of them (or a new cmd_* module listed in COMMAND_MODULES).
+
+Failures (README.md, Errors): a FacepetscError is one line,
+`facepetsc CMD: error: ...`, exit 2. Under mpirun a collective command that
+fails on some ranks only (or is interrupted there) must not leave the others
+waiting in a collective call: the failed ranks wait a few seconds for the
+others on a communicator of their own; if all arrive the job ends normally
+(exit 2, the error printed once by rank 0), otherwise the failed rank prints
+its error and aborts the whole job (MPI_Abort). An open result file is closed
+first, so its `.partial` stays resumable.
 """
 from __future__ import annotations
 
 import argparse
+import os
+import re
 import sys
+import time
+import traceback
 from typing import Sequence
 
 import petsc4py
 
-from facepetsc import __version__, log
+from facepetsc import __version__, log, results
 from facepetsc.errors import FacepetscError
+from facepetsc.paths import check_output
 
 from . import cmd_bench, cmd_outputs, cmd_preprocess, cmd_reports, cmd_simulate
 
@@ -26,50 +40,224 @@ COMMAND_MODULES = (
     cmd_bench,        # bench plate|system|preprocess|surgery
 )
 
+# how long ranks that failed wait for the others before aborting the job
+FAILURE_WAIT_S = 5.0
+EXIT_ERROR, EXIT_INTERRUPT = 2, 130
+_NEGATIVE_VALUE = re.compile(r"^-(\d|\.\d)")
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+# command -> (output attribute, input attributes, allowed suffixes, output may be a folder); checked
+# before the work starts (simulate checks its own, with the lock: solvers/simulate.py prepare_output)
+OUTPUT_RULES = {
+    "preprocess": ("out", ("input",), None, False),
+    "phantom": ("out", (), None, True),
+    "render": ("out", ("file",), IMAGE_SUFFIXES, False),
+    "export": ("out", ("file",), None, True),
+}
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """The output checks of facepetsc.paths for the command's --out (OUTPUT_RULES)."""
+    rule = OUTPUT_RULES.get(args.command)
+    if rule is None:
+        return
+    name, inputs, suffixes, folder_ok = rule
+    out = getattr(args, name, None)
+    if out is None:
+        return
+    if folder_ok and (out.endswith(("/", "\\")) or os.path.isdir(out)):
+        suffixes = None
+    check_output(out, inputs=[getattr(args, i) for i in inputs], suffixes=suffixes, folder_ok=folder_ok)
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line usage errors (`facepetsc CMD: error: ...`, exit 2)."""
+
+    def error(self, message):
+        self.exit(EXIT_ERROR, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+class DefaultsHelpFormatter(argparse.HelpFormatter):
+    """Each option's default in its help line (unless the help already gives it)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if ("default" in text.lower() or default is None or default is False or default == argparse.SUPPRESS
+                or not action.option_strings):
+            return text
+        if isinstance(default, (list, tuple)):
+            default = ",".join(str(v) for v in default)
+        return f"{text} (default: {default})"
+
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="facepetsc", description=__doc__.split("\n")[0])
+    parser = Parser(prog="facepetsc", description=__doc__.split("\n")[0])
     parser.add_argument("--version", action="version", version=f"facepetsc {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for module in COMMAND_MODULES:
         module.register(sub)
     # --quiet / --verbose before or after the sub-command
     log.add_arguments(parser)
     parser.set_defaults(quiet=False, verbose=False)
+    for p in _all_parsers(parser):
+        p.formatter_class = DefaultsHelpFormatter
     return parser
 
 
-def init_petsc(petsc_args: Sequence[str]) -> None:
-    """Hand the PETSc options (-ksp_type …, -options_file …, -log_view) to PETSc, once,
-    before any module imports petsc4py.PETSc (the handlers of the commands that
-    use PETSc import the solvers late for this reason)."""
+def _all_parsers(parser):
+    out = [parser]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for p in action.choices.values():
+                out.extend(_all_parsers(p))
+    return out
+
+
+def _options_taking_values(parser) -> set[str]:
+    return {s for p in _all_parsers(parser) for a in p._actions
+            if a.option_strings and a.nargs != 0 for s in a.option_strings}
+
+
+def join_negative_values(parser: argparse.ArgumentParser, argv: Sequence[str]) -> list[str]:
+    """`--z-range -10,50` -> `--z-range=-10,50`: argparse would take a value that
+    starts with '-' (negative HU, millimetres) for an option."""
+    takes = _options_taking_values(parser)
+    out, i = [], 0
+    argv = list(argv)
+    while i < len(argv):
+        tok = argv[i]
+        if tok in takes and i + 1 < len(argv) and _NEGATIVE_VALUE.match(argv[i + 1]):
+            out.append(f"{tok}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(tok)
+        i += 1
+    return out
+
+
+def init_petsc(petsc_args: Sequence[str]) -> dict | None:
+    """Hand the PETSc options (-ksp_type …, -options_file …, -log_view, -help) to PETSc
+    before any module imports petsc4py.PETSc (the handlers of the commands that use
+    PETSc import the solvers late for this reason). When PETSc is already running
+    (main called again in one process) the options are inserted for this call;
+    returns the database as it was then, for restore_petsc_options."""
     if "petsc4py.PETSc" not in sys.modules:
         petsc4py.init(["facepetsc"] + list(petsc_args))
+        return None
+    from petsc4py import PETSc
+    opts = PETSc.Options()
+    before = opts.getAll()
+    if petsc_args:
+        opts.insertString(" ".join(petsc_args))
+    return before
+
+
+def restore_petsc_options(before: dict | None) -> None:
+    if before is None:
+        return
+    from petsc4py import PETSc
+    opts = PETSc.Options()
+    for key in opts.getAll():
+        if key not in before:
+            opts.delValue(key)
+    for key, value in before.items():
+        opts.setValue(key, value)
+
+
+def _error_line(command: str, exc: BaseException) -> str:
+    if isinstance(exc, KeyboardInterrupt):
+        return f"facepetsc {command}: interrupted"
+    if isinstance(exc, FacepetscError):
+        return f"facepetsc {command}: error: {exc}"
+    if isinstance(exc, OSError) and exc.strerror:
+        where = f"{exc.filename}: " if exc.filename else ""
+        return f"facepetsc {command}: error: {where}{exc.strerror}"
+    return f"facepetsc {command}: internal error: {type(exc).__name__}: {exc}"
+
+
+def _say(line: str) -> None:
+    sys.stderr.write(line + "\n")
+    sys.stderr.flush()
+
+
+class FailureGuard:
+    """Ends a collective job on every rank when it fails on some (see the module docstring)."""
+
+    def __init__(self, collective: bool):
+        self.comm = None
+        if collective:
+            from mpi4py import MPI
+            if MPI.COMM_WORLD.size > 1:
+                # its own context: never matched against a collective the others are in
+                self.comm = MPI.COMM_WORLD.Dup()
+
+    def fail(self, command: str, exc: BaseException) -> int:
+        code = EXIT_INTERRUPT if isinstance(exc, KeyboardInterrupt) else EXIT_ERROR
+        line = _error_line(command, exc)
+        internal = not isinstance(exc, (FacepetscError, KeyboardInterrupt, OSError))
+        if self.comm is None:
+            if internal:
+                traceback.print_exc()
+            _say(line)
+            return code
+        request = self.comm.Ibarrier()
+        deadline = time.monotonic() + FAILURE_WAIT_S
+        while not request.Test():
+            if time.monotonic() > deadline:
+                # the others are busy or stuck in a collective: end the job from here
+                if internal:
+                    traceback.print_exc()
+                _say(f"{line} (rank {self.comm.rank}; ending the job)")
+                results.close_open_writers()
+                from mpi4py import MPI
+                MPI.COMM_WORLD.Abort(code)
+            time.sleep(0.01)
+        # every rank failed: the same error, said once
+        codes = self.comm.allgather(code)
+        if self.comm.rank == 0:
+            if internal:
+                traceback.print_exc()
+            _say(line)
+        return max(codes)
+
+    def close(self) -> None:
+        if self.comm is not None:
+            self.comm.Free()
+            self.comm = None
+
+
+def _split_petsc_help(argv: list[str]) -> tuple[list[str], list[str]]:
+    """PETSc's -help (argparse would read it as -h elp)."""
+    keep = [a for a in argv if a != "-help"]
+    return keep, ["-help"] * (len(keep) != len(argv))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The console script: run one sub-command; returns the exit code."""
     argv = sys.argv[1:] if argv is None else list(argv)
+    argv, petsc_help = _split_petsc_help(argv)
     parser = build_parser()
     # PETSc options (-ksp_type …) pass through to PETSc untouched
-    args, rest = parser.parse_known_args(argv)
+    args, rest = parser.parse_known_args(join_negative_values(parser, argv))
     if args.command is None:
         parser.print_help()
-        return 2
+        return EXIT_ERROR
     unknown = [a for a in rest if a.startswith("--")]
     if unknown:
         parser.error(f"unrecognised arguments: {' '.join(unknown)}")
-    args.petsc_args = rest
+    args.petsc_args = rest + petsc_help
     log.configure_from_args(args)
-    init_petsc(rest)
+    before = init_petsc(args.petsc_args)
+    guard = FailureGuard(getattr(args, "collective", False))
     try:
+        check_outputs(args)
         return args.func(args) or 0
-    except FacepetscError as exc:
-        # a collective command (simulate, bench) raises the same error on every
-        # rank: say it once; serial commands run alone on each rank and each speaks
-        if not getattr(args, "collective", False) or log.rank() == 0:
-            print(f"facepetsc {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except (Exception, KeyboardInterrupt) as exc:
+        return guard.fail(args.command, exc)
+    finally:
+        guard.close()
+        restore_petsc_options(before)
 
 
 if __name__ == "__main__":

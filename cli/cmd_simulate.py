@@ -2,6 +2,21 @@
 from __future__ import annotations
 
 import argparse
+import os
+
+from facepetsc.errors import InputError
+from facepetsc.paths import check_output
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -9,14 +24,18 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     # come after facepetsc.cli.init_petsc has handed PETSc the command line's options
     if args.model_kind == "volume":
         if args.resume or args.max_steps is not None:
-            from facepetsc.errors import InputError
             raise InputError("--resume and --max-steps are for the surface model; a volume run is one job")
+        check_output(args.out, inputs=[args.model, args.plan], also=[os.path.splitext(args.out)[0] + ".xdmf"])
+        if os.path.exists(args.out) and not args.overwrite:
+            raise InputError(f"{args.out} exists; --overwrite replaces it")
         from facepetsc.solvers.simulate_volume import run_volume_simulation
         run_volume_simulation(args.model, args.plan, args.out, voxel_mm=args.voxel_mm, poisson=args.poisson,
-                              margin_mm=args.margin_mm, teeth=args.teeth, moduli=args.moduli, quiet=False)
+                              margin_mm=args.margin_mm, teeth=args.teeth, moduli=args.moduli, cut=args.cut,
+                              quiet=False)
         return 0
     from facepetsc.solvers.simulate import run_simulation
-    run_simulation(args.model, args.plan, args.out, resume=args.resume, quiet=False, max_steps=args.max_steps)
+    run_simulation(args.model, args.plan, args.out, resume=args.resume, quiet=False, max_steps=args.max_steps,
+                   overwrite=args.overwrite)
     return 0
 
 
@@ -24,9 +43,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("simulate", help="move bone as a plan says and predict the face (MPI)")
     p.add_argument("model", help="model.h5 from facepetsc preprocess")
     p.add_argument("--plan", required=True, help="plan.toml (see solvers/plan.py, run/plans/)")
-    p.add_argument("--out", required=True, help="result.h5 (result.xdmf is written beside it)")
+    p.add_argument("--out", required=True, help="result.h5 (result.xdmf is written beside it; an existing result is "
+                                                "refused without --overwrite)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its last finished step")
-    p.add_argument("--max-steps", type=int, default=None,
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing result (or an unfinished .partial); without it they are kept")
+    p.add_argument("--max-steps", type=positive_int, default=None,
                    help="stop after this many steps (a batch-queue time slice); continue later with --resume")
     v = p.add_argument_group("volumetric reference (--model volume; docs/surgery.md)")
     v.add_argument("--model", dest="model_kind", choices=("surface", "volume"), default="surface",
@@ -38,6 +60,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "boundary.margin_mm)")
     v.add_argument("--teeth", choices=("bonded", "slip"), default="bonded",
                    help="tissue on teeth: bonded (moves with them) or slip (normal motion only)")
+    v.add_argument("--cut", choices=("fixed", "free"), default="fixed",
+                   help="the region's cut faces: fixed (default) or traction-free (bounds what the cut does)")
     v.add_argument("--moduli", choices=("table", "homogeneous"), default="table",
                    help="Young's moduli: the model's stiffness table (seed Table 1) or one for all soft tissue")
     p.set_defaults(func=cmd_simulate, collective=True)

@@ -2,8 +2,11 @@
 
 Layout in docs/schema.md. While a run is going the file is `<out>.partial`;
 each finished step is flushed before the next starts, so `--resume` can go on
-from the last one; the file is renamed to its final name only when the last
-step is written. An XDMF file beside it lets ParaView open the steps.
+from the last one; the file is closed and then renamed to its final name only
+when the last step is written. An XDMF file beside it lets ParaView open the
+steps (written once, at the end: rewriting it every step made output quadratic
+in the step count). A live run holds an exclusive lock on `<out>.lock`
+(OutputLock): a second run on the same `--out` is refused, never interleaved.
 
 Conventions shared by every model (surface and volume): root attribute
 `model` ("surface" or "volume"), `/free/vertex` always, per step
@@ -12,8 +15,11 @@ model. A step's skin positions are initial skin + displacement (not stored).
 """
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import socket
+import weakref
 from typing import Any, Mapping
 
 import h5py
@@ -47,6 +53,66 @@ def step_name(k: int) -> str:
     return f"steps/{k:04d}"
 
 
+# writers and locks of this process, closed by close_open_writers() before an abort
+_OPEN = weakref.WeakSet()
+
+
+def close_open_writers() -> None:
+    """Close every open result file and release every output lock of this process
+    (the CLI calls it before MPI_Abort: the `.partial` stays consistent, resumable)."""
+    for obj in list(_OPEN):
+        try:
+            obj.close()
+        except Exception:  # pragma: no cover - best effort on the way out
+            pass
+
+
+class OutputLock:
+    """Exclusive lock (flock) on `<out>.lock` for the life of a run; the lock file
+    holds the owner's pid and host. The kernel drops the lock when the process
+    dies, so a killed run never blocks the next one."""
+
+    def __init__(self, out: str | os.PathLike):
+        self.out = os.fspath(out)
+        self.path = self.out + ".lock"
+        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "unknown"
+                os.close(fd)
+                raise InputError(f"{self.out} is being written by another run (pid/host {holder}); "
+                                 "wait for it to end or choose another --out") from None
+            # the file may have been removed by its last owner between our open and flock
+            try:
+                same = os.path.samestat(os.fstat(fd), os.stat(self.path))
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()} {socket.gethostname()}\n".encode(), 0)
+        self.fd = fd
+        _OPEN.add(self)
+
+    def close(self) -> None:
+        """Release the lock and remove the lock file (unlinked while still held)."""
+        if self.fd is None:
+            return
+        try:
+            os.remove(self.path)
+        except FileNotFoundError:
+            pass
+        os.close(self.fd)
+        self.fd = None
+        _OPEN.discard(self)
+
+    release = close
+
+
 def _attr_value(value: Any) -> Any:
     return json.dumps(value) if isinstance(value, (dict, list, tuple)) else value
 
@@ -57,6 +123,7 @@ class ResultWriter:
     def __init__(self, path: str | os.PathLike, h5: h5py.File):
         self.path = os.fspath(path)
         self.h5 = h5
+        _OPEN.add(self)
 
     @classmethod
     def create(cls, path: str | os.PathLike, initial: Mapping[str, np.ndarray], root_attrs: Mapping[str, Any],
@@ -79,18 +146,40 @@ class ResultWriter:
         return cls(path, h5)
 
     @classmethod
-    def resume(cls, path: str | os.PathLike) -> tuple[ResultWriter, int]:
-        """Re-open `<path>.partial`; returns (writer, steps_done)."""
+    def resume(cls, path: str | os.PathLike, steps: int | None = None) -> tuple[ResultWriter, int]:
+        """Re-open `<path>.partial`; returns (writer, steps_done). steps: the plan's
+        step count (steps_done beyond it is refused)."""
         tmp = partial_path(path)
         if not os.path.exists(tmp):
             raise InputError(f"--resume: no unfinished run at {tmp}")
-        h5 = h5py.File(tmp, "a")
-        check_format(h5, RESULT_FORMAT, tmp)
-        done = int(h5.attrs["steps_done"])
-        # a step group beyond steps_done was cut short: drop it
-        for key in list(h5["steps"].keys()):
-            if int(key) > done:
-                del h5["steps"][key]
+        try:
+            h5 = h5py.File(tmp, "a")
+        except OSError as exc:
+            raise InputError(f"--resume: {tmp} is damaged and cannot be continued ({exc}); "
+                             "start again with --overwrite") from None
+        try:
+            check_format(h5, RESULT_FORMAT, tmp)
+            done = h5.attrs.get("steps_done")
+            if isinstance(done, np.ndarray) or not isinstance(done, (int, np.integer)):
+                raise InputError(f"--resume: {tmp}: steps_done is {done!r}, not a step count")
+            done = int(done)
+            if done < 0 or (steps is not None and done > steps):
+                raise InputError(f"--resume: {tmp}: steps_done = {done} is outside 0..{steps}")
+            if "steps" not in h5 or "initial/dofs" not in h5 or "initial/skull" not in h5:
+                raise InputError(f"--resume: {tmp} lacks its initial state or its steps group; "
+                                 "start again with --overwrite")
+            missing = [k for k in range(1, done + 1)
+                       if step_name(k) not in h5 or "dofs" not in h5[step_name(k)] or "skull" not in h5[step_name(k)]]
+            if missing:
+                raise InputError(f"--resume: {tmp} says {done} steps are done but step {missing[0]} is "
+                                 "missing; start again with --overwrite")
+            # a step group beyond steps_done was cut short: drop it
+            for key in list(h5["steps"].keys()):
+                if not key.isdigit() or int(key) > done:
+                    del h5["steps"][key]
+        except BaseException:
+            h5.close()
+            raise
         return cls(path, h5), done
 
     def last_step(self) -> tuple[np.ndarray, np.ndarray]:
@@ -114,19 +203,23 @@ class ResultWriter:
             g.attrs[key] = _attr_value(value)
         self.h5.attrs["steps_done"] = k
         self.h5.flush()
-        write_xdmf(self.path, self.h5)
 
     def set_attrs(self, **attrs: Any) -> None:
         for key, value in attrs.items():
             self.h5.attrs[key] = _attr_value(value)
 
     def finish(self) -> None:
-        """Close and rename to the final name (the XDMF already points there)."""
+        """The XDMF beside the result, then close (flushed) and rename to the final name."""
+        write_xdmf(self.path, self.h5)
         self.h5.close()
+        _OPEN.discard(self)
         os.replace(partial_path(self.path), self.path)
 
     def close(self) -> None:
-        self.h5.close()
+        """Close the `.partial` (flushed; a later --resume continues it)."""
+        if self.h5.id.valid:
+            self.h5.close()
+        _OPEN.discard(self)
 
 
 def write_xdmf(path: str | os.PathLike, h5: h5py.File) -> None:

@@ -51,6 +51,8 @@ BOUNDARY_KEYS = {"mode": str, "margin_mm": float, "map": str}
 MATERIAL_KEYS = {"alpha": "coef", "beta": "coef", "alpha_map": dict, "beta_map": dict}
 LOADING_KEYS = {"steps": int, "force_scale": float, "spring_model": str, "stiffening": float,
                 "initialisation": str, "element": str}
+# each step is a factorisation and a stored state (~100 B per skin vertex): 1000 covers any stepped loading
+MAX_STEPS = 1000
 TOP_KEYS = {"segment", "boundary", "material", "loading"}
 
 # k_c. coupled: the springs dominate alpha, beta = 0.01, 0.02 by orders of
@@ -185,6 +187,8 @@ def parse_plan(text, folder="."):
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"plan: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise InputError("plan: tables or arrays nested too deeply to be a plan") from None
     _check_keys(data, TOP_KEYS, "plan")
     raw_segments = data.get("segment", [])
     if not isinstance(raw_segments, list):
@@ -246,8 +250,9 @@ def parse_plan(text, folder="."):
     loading = data.get("loading", {})
     _check_keys(loading, LOADING_KEYS, "loading")
     steps = _value(loading, "steps", int, "loading", 1)
-    if steps < 1:
-        raise InputError("plan: loading.steps must be >= 1")
+    if not 1 <= steps <= MAX_STEPS:
+        raise InputError(f"plan: loading.steps must be in 1..{MAX_STEPS}, got {steps} (each step is a solve "
+                         "and a stored state)")
     model = _value(loading, "spring_model", str, "loading", "coupled")
     if model not in ("coupled", "paper"):
         raise InputError(f"plan: loading.spring_model must be 'coupled' or 'paper', got {model!r}")
