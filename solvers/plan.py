@@ -24,10 +24,16 @@ Example (run/plans/*.toml)::
     beta = 0.02            # or [b11, b12, b22]; scalar b means [b, 2b, b] (thin-plate form)
     # alpha_map = {file = "alpha.png", variation = 0.1}
 
+    [[teeth]]                          # optional: attachments in here slide (besides the
+    box_min_mm = [0, 0, 140]           # model's enamel-detected teeth); box and/or halfspaces
+    box_max_mm = [256, 60, 175]
+
     [loading]
     steps = 1
-    force_scale = 1.0      # k_c
-    spring_model = "coupled"   # or "paper" (the seed's one-way forces)
+    spring_model = "tissue"    # or "coupled" (isotropic, the previous default), "paper" (the seed's one-way forces)
+    force_scale = 1e-5         # k_c (default per model: DEFAULT_FORCE_SCALE)
+    transverse_ratio = 0.35    # tissue: transverse / axial spring stiffness
+    sliding_teeth = true       # tissue: springs ending on teeth act only along the tooth's normal
     stiffening = 1.0           # strain stiffening of the surface between steps
     initialisation = "lsq"     # or "seed", "range"
     element = "paper"          # or "hct"
@@ -50,17 +56,27 @@ SEGMENT_KEYS = {"name": str, "box_min_mm": "vec3", "box_max_mm": "vec3", "halfsp
 BOUNDARY_KEYS = {"mode": str, "margin_mm": float, "map": str}
 MATERIAL_KEYS = {"alpha": "coef", "beta": "coef", "alpha_map": dict, "beta_map": dict}
 LOADING_KEYS = {"steps": int, "force_scale": float, "spring_model": str, "stiffening": float,
-                "initialisation": str, "element": str}
+                "initialisation": str, "element": str, "transverse_ratio": float, "sliding_teeth": bool}
+REGION_KEYS = {"box_min_mm": "vec3", "box_max_mm": "vec3", "halfspaces": list}
 # each step is a factorisation and a stored state (~100 B per skin vertex): 1000 covers any stepped loading
 MAX_STEPS = 1000
-TOP_KEYS = {"segment", "boundary", "material", "loading"}
+TOP_KEYS = {"segment", "teeth", "boundary", "material", "loading"}
+SPRING_MODELS = ("tissue", "coupled", "paper")
 
-# k_c. coupled: the springs dominate alpha, beta = 0.01, 0.02 by orders of
+# k_c. tissue: a spring's axial stiffness is k_c (k_i / n_i) c / l, l its soft
+# length; k_c = 1e-5 makes the springs under a vertex (c ~ 25, l ~ 10 mm)
+# about as stiff as alpha = 0.01 over a patch of the tissue's thickness: the
+# skin's transition between moving and fixed bone is about as wide as the
+# tissue is thick (docs/surgery.md; bench/calibrate_springs.py fits it against
+# the volumetric reference).
+# coupled: the springs dominate alpha, beta = 0.01, 0.02 by orders of
 # magnitude, so k_c = 1 pins the skin to the bone where springs attach.
 # paper: forces ~ k_c c |t| per unit area against K ~ alpha: calibrated on the
 # shipped CT (7k triangles, one step) so that the soft-tissue chin follows an
 # 8 mm advance 1:1; on the phantom the same k_c gives 0.25 (docs/surgery.md).
-DEFAULT_FORCE_SCALE = {"coupled": 1.0, "paper": 8.2e-8}
+DEFAULT_FORCE_SCALE = {"tissue": 1e-5, "coupled": 1.0, "paper": 8.2e-8}
+# tissue: transverse / axial stiffness of a spring, G / E = 1 / (2 (1 + nu)) at nu = 0.45
+DEFAULT_TRANSVERSE_RATIO = 0.35
 
 
 class Segment:
@@ -108,10 +124,29 @@ class Segment:
     def moves(self):
         return bool(np.any(self.translation != 0.0) or self.angle != 0.0)
 
+    def matrix(self, fraction=1.0):
+        """4x4 rigid transform of `fraction` of the move: transform(p) = (M @ [p, 1])[:3]."""
+        origin = self.transform(np.zeros((1, 3)), fraction)
+        m = np.eye(4)
+        m[:3, :3] = (self.transform(np.eye(3), fraction) - origin).T
+        m[:3, 3] = origin[0]
+        return m
+
+
+class Region:
+    """A region of the model's space (box and half-spaces), e.g. where the plan names teeth."""
+
+    def __init__(self, box_min, box_max, halfspaces):
+        self.name, self.label = "teeth", None
+        self.box_min, self.box_max, self.halfspaces = box_min, box_max, halfspaces
+
+    contains = Segment.contains
+
 
 class Plan:
-    def __init__(self, segments, boundary, material, loading, text, folder):
+    def __init__(self, segments, boundary, material, loading, text, folder, teeth=()):
         self.segments = segments
+        self.teeth = list(teeth)
         self.boundary = boundary
         self.material = material
         self.loading = loading
@@ -182,6 +217,20 @@ def coefficient_triple(arr, bending):
     return np.array([a, 2 * a if bending else 0.0, a])
 
 
+def _region(table, where):
+    """(box_min, box_max, halfspaces) of a [[segment]] or [[teeth]] table; None, None, [] when it has none."""
+    halfspaces = []
+    for h, hs in enumerate(_value(table, "halfspaces", list, where, [])):
+        hwhere = f"{where}.halfspaces[{h}]"
+        _check_keys(hs, {"point_mm", "normal"}, hwhere)
+        point = _value(hs, "point_mm", "vec3", hwhere)
+        normal = _value(hs, "normal", "vec3", hwhere)
+        if point is None or normal is None or np.linalg.norm(normal) == 0:
+            raise InputError(f"plan: {hwhere} needs point_mm and a non-zero normal")
+        halfspaces.append((point, normal / np.linalg.norm(normal)))
+    return _value(table, "box_min_mm", "vec3", where), _value(table, "box_max_mm", "vec3", where), halfspaces
+
+
 def parse_plan(text, folder="."):
     try:
         data = tomllib.loads(text)
@@ -197,17 +246,7 @@ def parse_plan(text, folder="."):
     for n, seg in enumerate(raw_segments):
         where = f"segment {n + 1}"
         _check_keys(seg, SEGMENT_KEYS, where)
-        halfspaces = []
-        for h, hs in enumerate(_value(seg, "halfspaces", list, where, [])):
-            hwhere = f"{where}.halfspaces[{h}]"
-            _check_keys(hs, {"point_mm", "normal"}, hwhere)
-            point = _value(hs, "point_mm", "vec3", hwhere)
-            normal = _value(hs, "normal", "vec3", hwhere)
-            if point is None or normal is None or np.linalg.norm(normal) == 0:
-                raise InputError(f"plan: {hwhere} needs point_mm and a non-zero normal")
-            halfspaces.append((point, normal / np.linalg.norm(normal)))
-        box_min = _value(seg, "box_min_mm", "vec3", where)
-        box_max = _value(seg, "box_max_mm", "vec3", where)
+        box_min, box_max, halfspaces = _region(seg, where)
         label = _value(seg, "label", int, where)
         if label is not None and not 0 < label <= 65535:
             raise InputError(f"plan: {where}.label must be a label value 1..65535, got {label}")
@@ -223,6 +262,17 @@ def parse_plan(text, folder="."):
         segments.append(Segment(_value(seg, "name", str, where, f"segment{n + 1}"), box_min, box_max, halfspaces,
                                 _value(seg, "translation_mm", "vec3", where, np.zeros(3)), angle, axis,
                                 np.zeros(3) if center is None else center, label))
+    raw_teeth = data.get("teeth", [])
+    if not isinstance(raw_teeth, list):
+        raise InputError("plan: teeth regions are given as [[teeth]] tables")
+    teeth = []
+    for n, table in enumerate(raw_teeth):
+        where = f"teeth {n + 1}"
+        _check_keys(table, REGION_KEYS, where)
+        region = _region(table, where)
+        if region[0] is None and region[1] is None and not region[2]:
+            raise InputError(f"plan: {where} has no region (box_min_mm/box_max_mm or halfspaces)")
+        teeth.append(Region(*region))
     boundary = data.get("boundary", {})
     _check_keys(boundary, BOUNDARY_KEYS, "boundary")
     mode = _value(boundary, "mode", str, "boundary", "auto")
@@ -253,9 +303,9 @@ def parse_plan(text, folder="."):
     if not 1 <= steps <= MAX_STEPS:
         raise InputError(f"plan: loading.steps must be in 1..{MAX_STEPS}, got {steps} (each step is a solve "
                          "and a stored state)")
-    model = _value(loading, "spring_model", str, "loading", "coupled")
-    if model not in ("coupled", "paper"):
-        raise InputError(f"plan: loading.spring_model must be 'coupled' or 'paper', got {model!r}")
+    model = _value(loading, "spring_model", str, "loading", "tissue")
+    if model not in SPRING_MODELS:
+        raise InputError(f"plan: loading.spring_model must be one of {list(SPRING_MODELS)}, got {model!r}")
     init = _value(loading, "initialisation", str, "loading", "lsq")
     if init not in ("lsq", "seed", "range"):
         raise InputError(f"plan: loading.initialisation must be 'lsq', 'seed' or 'range', got {init!r}")
@@ -268,10 +318,15 @@ def parse_plan(text, folder="."):
     stiffening = _value(loading, "stiffening", float, "loading", 1.0)
     if stiffening < 0:
         raise InputError("plan: loading.stiffening must be >= 0")
+    transverse = _value(loading, "transverse_ratio", float, "loading", DEFAULT_TRANSVERSE_RATIO)
+    if not 0.0 <= transverse <= 1.0:
+        raise InputError(f"plan: loading.transverse_ratio must be in [0, 1], got {transverse!r}")
+    sliding = _value(loading, "sliding_teeth", bool, "loading", True)
     loading = {"steps": steps, "spring_model": model, "initialisation": init, "element": element,
-               "force_scale": force_scale, "stiffening": stiffening}
+               "force_scale": force_scale, "stiffening": stiffening, "transverse_ratio": transverse,
+               "sliding_teeth": sliding}
     return Plan(segments, {"mode": mode, "margin_mm": margin, "map": bmap},
-                {"alpha": alpha, "beta": beta, "maps": maps}, loading, text, folder)
+                {"alpha": alpha, "beta": beta, "maps": maps}, loading, text, folder, teeth)
 
 
 def load_plan(path):

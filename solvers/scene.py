@@ -16,6 +16,14 @@ stiffness c_k, area weight k_i and force scale k_c:
   skin settles in equilibrium with the bone: (K + kappa) d = sum kappa_ij T_j,
   T_j the skull point's total displacement. Translating the whole skull
   translates the whole skin.
+- ``tissue`` (default): the springs are the soft tissue between skin and
+  bone: axial stiffness k = k_c (k_i / n_i) c_ij / l_ij (n_i springs at
+  vertex i, l_ij the soft length from the skin to the bone entry: a thin
+  layer is stiff, a thick one soft) and transverse stiffness tau k, tangent
+  k (s s^T + tau (I - s s^T)); springs ending on teeth act along the tooth's
+  normal only. (K (x) I_3 + S) d = sum_j S_ij T_j, a block-3 system
+  (solvers/spring_system.py). Pulled obliquely, the skin moves sideways and
+  vertically too; the whole skull translated still moves the whole skin.
 
 Between steps the surface stiffens with strain (a modelling choice beyond the
 seed, which re-computed "the stiffness of the patches affected"): each
@@ -35,6 +43,9 @@ from facepetsc.errors import InputError
 from .assembly import FEMSystem, check_structure, collective
 from .initialisation import init_lsq, init_range, init_seed, surface_distance
 from .maps import read_map, variation_factor
+from .spring_system import BlockSpringSolver, spring_blocks, vertex_sums
+
+MIN_SPRING_LENGTH_MM = 1.0  # a spring to bone right under the skin: its stiffness ~ 1 / l stays bounded
 
 
 class Scene:
@@ -54,6 +65,7 @@ class Scene:
         self.sc = np.asarray(model["springs/stiffness"], dtype=float)
         if not np.all(np.isfinite(self.sc)) or np.any(self.sc < 0):
             raise InputError("model: springs/stiffness must be finite and >= 0")
+        self._spring_anatomy(model, plan, hit)
         self.dofmap = fem.DofMap(self.uv, self.tris)
         # bone segments: each attachment point belongs to the first segment containing it
         self.member = np.full(nv, -1, dtype=np.int64)
@@ -94,6 +106,7 @@ class Scene:
                 self.a_init = a
             if self.surface is not None:
                 self.init_report[name] = surface_distance(self.dofmap, a, self.surface, geo)
+        self.block_solver = None
         self.system = None  # nothing free (a plan that moves nothing): no unknowns at all
         self.free_triangles = self.free_dofs = 0
         if self.free_vertex.any():
@@ -104,8 +117,45 @@ class Scene:
 
     def close(self):
         """Destroy the PETSc objects (collective: call on every rank)."""
+        if self.block_solver is not None:
+            self.block_solver.destroy()
         if self.system is not None:
             self.system.destroy()
+
+    def _spring_anatomy(self, model, plan, hit):
+        """Spring lengths, the bone normals and teeth at the attachments, the bone
+        surface and the segment carrying each bone vertex (-1: fixed bone)."""
+        nv = len(self.uv)
+        if "springs/length" in model:
+            self.slen = np.asarray(model["springs/length"], dtype=float)
+        else:  # an older model: the straight distance
+            self.slen = np.linalg.norm(self.skin0[self.si] - self.skull0[self.sj], axis=1)
+        if self.slen.shape != self.sc.shape or not np.all(np.isfinite(self.slen)) or np.any(self.slen < 0):
+            raise InputError("model: springs/length must be finite, >= 0 and one per spring")
+        self.skull_normal = np.asarray(model["skull/normals"], float) if "skull/normals" in model else None
+        teeth = np.zeros(nv, bool)
+        if "skull/teeth" in model:
+            teeth |= np.asarray(model["skull/teeth"]).astype(bool)
+        for region in plan.teeth:
+            teeth |= region.contains(self.skull0) & hit
+        self.skull_teeth = teeth
+        self.bone = None
+        if "bone/vertices" in model and "bone/triangles" in model:
+            bv = np.asarray(model["bone/vertices"], float)
+            segment = np.full(len(bv), -1, dtype=np.int64)
+            bone_label = model.get("bone/label")
+            for s, seg in enumerate(plan.segments):
+                if seg.label is not None and bone_label is None:
+                    continue  # a labelled segment on a model without bone labels: its bone is not known
+                segment[seg.contains(bv, bone_label) & (segment < 0)] = s
+            self.bone = {"bone/vertices": bv, "bone/triangles": np.asarray(model["bone/triangles"], np.int64),
+                         "bone/segment": segment}
+            if "bone/teeth" in model:
+                self.bone["bone/teeth"] = np.asarray(model["bone/teeth"]).astype(np.uint8)
+
+    def segment_transforms(self, fraction):
+        """(nseg, 4, 4): each plan segment's rigid transform at `fraction` of the plan."""
+        return np.array([seg.matrix(fraction) for seg in self.plan.segments]).reshape(-1, 4, 4)
 
     def _free_vertices(self, model):
         b = self.plan.boundary
@@ -152,6 +202,9 @@ class Scene:
         nv = len(self.uv)
         kw = meshlib.vertex_area_weights(skin, self.tris)
         weight = kc * kw[self.si] * self.sc
+        self.vertex_blocks = None
+        if self.plan.loading["spring_model"] == "tissue":
+            return self.tissue_terms(kw, skull_new)
         if self.plan.loading["spring_model"] == "paper":
             # eq. 20 weights by k_i and eq. 22 integrates over the area again;
             # k_i relative to its mean keeps the seed's area weighting without
@@ -176,6 +229,38 @@ class Scene:
         nl[0:3 * nv:3] = load
         return ns, nl, None
 
+    def tissue_stiffness(self, kw):
+        """Axial stiffness of every spring: k_c (k_i / n_i) c / l."""
+        ld = self.plan.loading
+        active = self.sc > 0
+        count = np.bincount(self.si[active], minlength=len(self.uv))
+        share = kw[self.si] / np.maximum(count[self.si], 1)
+        return np.where(active, ld["force_scale"] * share * self.sc / np.maximum(self.slen, MIN_SPRING_LENGTH_MM), 0.0)
+
+    def tissue_terms(self, kw, skull_new):
+        """The tissue model's nodal shift s_bar (ndof,) and load (ndof, 3); the
+        vertex blocks go to the block solver (self.vertex_blocks)."""
+        ld = self.plan.loading
+        nv = len(self.uv)
+        direction = self.skin0[self.si] - self.skull0[self.sj]
+        direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
+        sliding = None
+        if ld["sliding_teeth"] and self.skull_teeth.any():
+            sliding = self.skull_teeth[self.sj]
+            normal = self.skull_normal[self.sj] if self.skull_normal is not None else direction
+        blocks = spring_blocks(direction, self.tissue_stiffness(kw), ld["transverse_ratio"], sliding,
+                               normal if sliding is not None else None)
+        total = skull_new[self.sj] - self.skull0[self.sj]
+        S, load = vertex_sums(self.si, blocks, np.einsum("nij,nj->ni", blocks, total), nv)
+        shift = np.trace(S, axis1=1, axis2=2) / 3.0
+        self.vertex_blocks = (S, shift)
+        ndof = self.dofmap.ndof
+        ns = np.zeros(ndof)
+        ns[0:3 * nv:3] = shift
+        nl = np.zeros((ndof, 3))
+        nl[0:3 * nv:3] = load
+        return ns, nl, None
+
     def run_step(self, k, d_prev, skull_prev, factor_prev):
         """One loading step; returns (d, skull, factor, info)."""
         n = self.plan.loading["steps"]
@@ -195,14 +280,22 @@ class Scene:
         recomputed = self.system.assemble(alpha, beta, nodal_stiffness=ns, changed_cells=changed)
         rhs = collective(self.system.mpicomm, self.system.rhs, None, None, fv, nl, 3)
         t1 = time.perf_counter()
-        x = self.system.solve(rhs)
+        if self.vertex_blocks is not None:
+            if self.block_solver is None:
+                self.block_solver = BlockSpringSolver(self.system)
+            self.block_solver.set_blocks(*self.vertex_blocks)
+            x = self.block_solver.solve(rhs)
+            reasons, iterations = [self.block_solver.reason], [self.block_solver.iterations]
+        else:
+            x = self.system.solve(rhs)
+            reasons, iterations = self.system.ksp_reasons, self.system.ksp_iterations
         delta = self.system.full_vector(x)
         t2 = time.perf_counter()
-        d = delta if self.plan.loading["spring_model"] == "coupled" else d_prev + delta
+        d = d_prev + delta if self.plan.loading["spring_model"] == "paper" else delta
         patches = len(self.system.active) if changed is None else int(np.isin(changed, self.system.active).sum())
         recomputed_all = int(self.system.mpicomm.allreduce(recomputed))
         info = {"fraction": k / n, "assemble_s": t1 - t0, "solve_s": t2 - t1,
-                "ksp_reason": self.system.ksp_reasons, "ksp_iterations": self.system.ksp_iterations,
+                "ksp_reason": reasons, "ksp_iterations": iterations,
                 "patches_recomputed": patches, "element_matrices_computed": recomputed_all,
                 "system_setup_s": self.system.timings["setup_s"]}
         return d, skull_new, factor, info

@@ -1,0 +1,253 @@
+"""Springs that decide the face: series stiffness through soft tissue only, the
+tissue model's block-3 springs (axial + transverse, sliding on teeth), and the
+invariants and sensitivities the prediction must show (issue 10)."""
+import numpy as np
+import pytest
+from petsc4py import PETSc
+
+from facepetsc import cli, fem
+from facepetsc import mesh as meshlib
+from facepetsc.preprocess import springs, tissue
+from facepetsc.preprocess.phantom import HU
+from facepetsc.schema import read_model
+from facepetsc.solvers.assembly import FEMSystem
+from facepetsc.solvers.plan import parse_plan
+from facepetsc.solvers.scene import Scene
+from facepetsc.solvers.spring_system import BlockSpringSolver, spring_blocks, vertex_sums
+
+MID = np.array([-500.0, -90.0, -10.0, 65.0, 300.0])   # thresholds halfway between the phantom's HU levels
+
+MANDIBLE = """
+[[segment]]
+name = "mandible"
+box_min_mm = {box_min}
+box_max_mm = {box_max}
+translation_mm = {t}
+{extra}
+[boundary]
+mode = "auto"
+margin_mm = {margin}
+[material]
+alpha = {alpha}
+beta = 0.02
+[loading]
+steps = {steps}
+spring_model = "{model}"
+{loading}"""
+
+
+def plan_text(t=(0.0, -8.0, 0.0), steps=1, model="tissue", margin=15.0, alpha=0.01, loading="", extra="",
+              whole=False):
+    box = ([-1e3] * 3, [1e3] * 3) if whole else ([0.0, 0.0, 66.0], [96.0, 47.5, 96.0])
+    return MANDIBLE.format(t=list(t), steps=steps, model=model, margin=1000.0 if whole else margin, alpha=alpha,
+                           loading=loading, extra=extra, box_min=box[0], box_max=box[1])
+
+
+# ---------------------------------------------------------------- series stiffness
+
+
+def test_series_stiffness_ends_at_the_bone():
+    """A spring through skin, dark fat and muscle into bone, and on through
+    muscle again: the stiffness counts the soft tissue up to the bone entry
+    only, 1/c = (1/l) sum l_h / c_h (layers 0.02 mm-sharp: within 1 %), and the
+    length is the distance to the bone entry."""
+    h = 0.02
+    x = np.arange(0.0, 50.0 + h / 2, h)
+    prof = np.select([x < 6.0, x < 16.0, x < 21.0, x < 30.0], [HU["skin"], HU["dark_fat"], HU["muscle"], HU["bone"]],
+                     HU["muscle"]).astype(np.float32)
+    hu = np.broadcast_to(prof, (3, 3, len(x))).copy()
+    sp = np.array([1.0, 1.0, h])
+    p0 = np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0]])
+    p1 = np.array([[25.0, 1.0, 1.0], [45.0, 1.0, 1.0]])   # ends inside the bone / beyond it, in muscle
+    S = tissue.DEFAULT_STIFFNESS
+    layers = {"skin": 5.0, "dark_fat": 10.0, "muscle": 5.0}
+    want = sum(layers.values()) / sum(length / S[name] for name, length in layers.items())
+    got, length = springs.series_stiffness(hu, sp, p0, p1, MID, S, return_length=True)
+    np.testing.assert_allclose(got, want, rtol=0.01)
+    np.testing.assert_allclose(length, 20.0, atol=2 * h)
+    # counting the bone's length (the old integral) would have made it 1.9 times stiffer
+    assert want * 24.0 / 20.0 > 1.01 * got[0]
+
+
+def test_series_stiffness_of_a_spring_starting_in_bone_is_zero():
+    hu = np.full((3, 3, 20), HU["bone"], np.float32)
+    c, length = springs.series_stiffness(hu, np.ones(3), np.array([[2.0, 1.0, 1.0]]), np.array([[15.0, 1.0, 1.0]]),
+                                         MID, tissue.DEFAULT_STIFFNESS, return_length=True)
+    assert c[0] == 0.0 and length[0] == 0.0
+
+
+# ---------------------------------------------------------------- the block-3 springs
+
+
+def test_spring_blocks_axial_transverse_and_sliding():
+    s = np.array([[0.0, 1.0, 0.0], [0.0, 0.6, 0.8]])
+    b = spring_blocks(s, np.array([2.0, 3.0]), 0.25, sliding=np.array([False, True]),
+                      normal=np.array([[0, 0, 0], [1.0, 0.0, 0.0]]))
+    np.testing.assert_allclose(b[0] @ [0, 1, 0], [0, 2, 0])          # axial: k
+    np.testing.assert_allclose(b[0] @ [1, 0, 0], [0.5, 0, 0])        # transverse: tau k
+    np.testing.assert_allclose(b[1] @ [0, 0.6, 0.8], 0.0, atol=1e-15)  # sliding: nothing along the tooth
+    np.testing.assert_allclose(b[1] @ [1, 0, 0], [3, 0, 0])          # only along its normal
+
+
+def _global_matrix(system):
+    """The free-DOF scalar matrix on every rank (small systems only)."""
+    ai, aj, av = system.mat.getValuesCSR()
+    rows = np.repeat(np.arange(system.rstart, system.rend), np.diff(ai))
+    parts = system.mpicomm.allgather((rows, aj, av))
+    dense = np.zeros((system.nfree, system.nfree))
+    for r, c, v in parts:
+        np.add.at(dense, (r, c), v)
+    return dense
+
+
+def test_block_solver_equals_a_dense_solve(comm):
+    """(K (x) I + S) d = f by CG with the scalar preconditioner against numpy's
+    dense solve of the same 3N system, anisotropic random blocks."""
+    points, tris = meshlib.refine_red(*meshlib.unit_square_symmetric(), 2)
+    dm = fem.DofMap(points, tris)
+    bv, _ = dm.boundary()
+    system = FEMSystem(points, tris, dm.vertex_dofs(bv[:3]), comm=comm, dofmap=dm)
+    rng = np.random.default_rng(3)
+    nv = dm.nv
+    dirs = rng.normal(size=(nv, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    blocks = spring_blocks(dirs, rng.uniform(0.5, 2.0, nv), 0.2)
+    S, _ = vertex_sums(np.arange(nv), blocks, np.zeros((nv, 3)), nv)
+    shift = np.trace(S, axis1=1, axis2=2) / 3
+    ns = np.zeros(dm.ndof)
+    ns[0:3 * nv:3] = shift
+    system.assemble((0.0, 0.0, 0.0), (1.0, 2.0, 1.0), nodal_stiffness=ns)
+    solver = BlockSpringSolver(system)
+    solver.set_blocks(S, shift)
+    f = rng.normal(size=(dm.ndof, 3))
+    x = system.full_vector(solver.solve(system.owned_rows(f)))
+    P = _global_matrix(system)
+    A = np.kron(P, np.eye(3))
+    free = system.free_dofs
+    for k, g in enumerate(free):
+        if g < 3 * nv and g % 3 == 0:
+            A[3 * k:3 * k + 3, 3 * k:3 * k + 3] += S[g // 3] - shift[g // 3] * np.eye(3)
+    want = np.linalg.solve(A, f[free].ravel()).reshape(-1, 3)
+    np.testing.assert_allclose(x[free], want, rtol=0, atol=1e-7 * np.abs(want).max())
+    assert 1 < solver.iterations < 60
+    solver.destroy()
+    system.destroy()
+
+
+# ---------------------------------------------------------------- on the phantom
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("springs")
+    ct, model = str(folder / "ct.npz"), str(folder / "model.h5")
+    assert cli.main(["phantom", "--out", ct, "--shape", "48,96,96"]) == 0
+    assert cli.main(["preprocess", ct, "--out", model, "--triangles", "1500", "--quiet"]) == 0
+    return model
+
+
+@pytest.fixture(scope="module")
+def model(model_path):
+    return read_model(model_path)
+
+
+def solve(model, text, comm=None):
+    """All steps in memory: (scene, skin displacement (nv, 3) after the last step, infos)."""
+    plan = parse_plan(text)
+    scene = Scene(model, plan, comm=comm)
+    d = np.zeros((scene.dofmap.ndof, 3))
+    skull, factor, infos = scene.skull0.copy(), None, []
+    for k in range(1, plan.loading["steps"] + 1):
+        d, skull, factor, info = scene.run_step(k, d, skull, factor)
+        infos.append(info)
+    scene.close()
+    return scene, d[0:3 * scene.dofmap.nv:3], infos
+
+
+def lag(scene, disp):
+    """How far each free skin vertex lags behind its main spring's bone move."""
+    bone = scene.skull_at(1.0) - scene.skull0
+    return np.linalg.norm(bone - disp, axis=1)[scene.free_vertex & scene.moving_skull]
+
+
+def test_softer_springs_let_the_skin_lag_behind(model):
+    """Halving k_c, or the tissue's stiffness, lets the skin over the moving
+    bone lag further behind it (the isotropic springs stiff against the
+    surface did not: their skin interpolated the bone whatever k_c)."""
+    scene, base, _ = solve(model, plan_text())
+    _, half, _ = solve(model, plan_text(loading="force_scale = 5e-6"))
+    softer = dict(model)
+    softer["springs/stiffness"] = 0.5 * model["springs/stiffness"]
+    _, soft_tissue, _ = solve(softer, plan_text())
+    grows = lag(scene, half) - lag(scene, base)
+    assert grows.max() > 0.3, grows.max()          # mm, somewhere in the free region
+    assert np.median(grows) > 0.0
+    np.testing.assert_allclose(soft_tissue, half, rtol=0, atol=1e-6)   # c and k_c enter as a product
+    # the old default pinned the skin: halving its k_c changed it by micrometres
+    _, c1, _ = solve(model, plan_text(model="coupled", loading="force_scale = 1.0"))
+    _, c2, _ = solve(model, plan_text(model="coupled", loading="force_scale = 0.5"))
+    assert np.abs(c2 - c1).max() < 0.05 * grows.max()
+
+
+def test_a_stiffer_surface_resists_and_spreads_the_move(model):
+    """alpha x 10: the skin, held at the rigid border, follows the moving bone
+    less (more lag) and spreads the move further over bone that stays."""
+    scene, base, _ = solve(model, plan_text())
+    _, stiff, _ = solve(model, plan_text(alpha=0.1))
+    assert np.median(lag(scene, stiff)) > np.median(lag(scene, base)) + 0.5
+    still, moving = scene.free_vertex & ~scene.moving_skull, scene.free_vertex & scene.moving_skull
+    assert still.sum() > 20
+    spread = lambda d: np.linalg.norm(d[still], axis=1).mean() / np.linalg.norm(d[moving], axis=1).mean()  # noqa: E731
+    assert spread(stiff) > 1.05 * spread(base)
+
+
+def test_oblique_springs_move_the_skin_sideways_and_vertically(model):
+    """A purely forward bone move: the tissue model moves skin in x and z as
+    well where springs pull obliquely; the isotropic one cannot."""
+    _, tissue_d, _ = solve(model, plan_text())
+    _, coupled_d, _ = solve(model, plan_text(model="coupled"))
+    assert np.abs(tissue_d[:, 2]).max() > 0.1 and np.abs(tissue_d[:, 0]).max() > 0.05
+    assert np.abs(coupled_d[:, [0, 2]]).max() < 1e-9
+
+
+def test_springs_on_teeth_slide(model):
+    """The mandible's attachments named teeth and the jaw moved along its
+    front surface (vertically): sliding springs transmit less of it."""
+    teeth = "[[teeth]]\nbox_min_mm = [0.0, 0.0, 66.0]\nbox_max_mm = [96.0, 47.5, 96.0]\n"
+    up = (0.0, 0.0, -4.0)
+    scene, tied, _ = solve(model, plan_text(t=up, extra=teeth, loading="sliding_teeth = false"))
+    _, sliding, _ = solve(model, plan_text(t=up, extra=teeth))
+    front = scene.free_vertex & scene.moving_skull
+    assert scene.skull_teeth[front].all()
+    assert np.abs(sliding[front, 2]).mean() < 0.8 * np.abs(tied[front, 2]).mean()
+
+
+def test_step_count_converges(model):
+    _, d8, _ = solve(model, plan_text(steps=8))
+    _, d16, _ = solve(model, plan_text(steps=16))
+    assert np.abs(d8 - d16).max() < 0.05
+
+
+def test_whole_skull_translation_moves_the_whole_skin(model):
+    t = np.array([1.5, -2.0, 0.5])
+    scene, d, infos = solve(model, plan_text(t=tuple(t), whole=True))
+    assert scene.free_vertex.all()
+    np.testing.assert_allclose(d, np.broadcast_to(t, d.shape), rtol=0, atol=1e-8)
+    assert all(r.startswith("CONVERGED") for info in infos for r in info["ksp_reason"])
+
+
+def test_plan_that_moves_nothing_gives_exactly_zero(model, tmp_path):
+    from facepetsc import texture
+    moving, _, _ = solve(model, plan_text())
+    bc = tmp_path / "bc.png"
+    texture.write_rgb(str(bc), texture.bc_template(moving.uv, moving.tris, moving.free_vertex, (400, 800)))
+    text = plan_text(t=(0.0, 0.0, 0.0), steps=2).replace('mode = "auto"', f'mode = "map"\nmap = "{bc}"')
+    scene, d, _ = solve(model, text)
+    assert scene.free_dofs > 1000
+    assert np.all(d == 0.0)
+
+
+def test_one_rank_and_all_ranks_agree(model):
+    _, all_ranks, _ = solve(model, plan_text(steps=2), comm=PETSc.COMM_WORLD)
+    _, one_rank, _ = solve(model, plan_text(steps=2), comm=PETSc.COMM_SELF)
+    assert np.abs(all_ranks - one_rank).max() <= 1e-7 * np.abs(one_rank).max()
