@@ -37,11 +37,17 @@ RESULT_DATASETS = {
     "initial/skull": ("mm", "skull attachment points before surgery"),
     "initial/dofs": ("mm", "initial DOF vector a_init, columns x, y, z (surface model)"),
     "free/vertex": ("1", "1 where the vertex has free DOFs (non-rigid)"),
+    "bone/vertices": ("mm", "bone surface vertices before surgery (copied from model.h5)"),
+    "bone/triangles": ("1", "bone surface triangles (indices into bone/vertices)"),
+    "bone/teeth": ("1", "1 where the bone vertex is tooth"),
+    "bone/segment": ("1", "index of the plan segment that carries the bone vertex, -1 = fixed bone"),
 }
 STEP_DATASETS = {
     "displacement": ("mm", "skin vertex displacement from the initial skin"),
     "skull": ("mm", "moved skull attachment points"),
     "dofs": ("mm", "C1 DOF vector after this step, columns x, y, z (surface model)"),
+    "segment_transforms": ("mm", "(nseg, 4, 4) rigid transform of each plan segment at this step: a bone "
+                                 "vertex of segment s moves to (T[s] @ (vertex, 1))[:3]"),
 }
 
 

@@ -131,7 +131,7 @@ def _steps(scene, model, plan, model_path, plan_path, out, resume, quiet, mpicom
         else:
             initial = {"mesh/uv": scene.uv, "mesh/triangles": scene.tris, "initial/skin": scene.skin0,
                        "initial/skull": scene.skull0, "initial/dofs": scene.a_init,
-                       "free/vertex": scene.free_vertex.astype(np.uint8)}
+                       "free/vertex": scene.free_vertex.astype(np.uint8), **(scene.bone or {})}
             frame = {k: model["attrs"][k] for k in FRAME_ATTRS if k in model["attrs"]}
             writer = ResultWriter.create(out, initial, {
                 **frame, "model_path": os.path.abspath(model_path), "model_sha256": sha256_file(model_path),
@@ -166,8 +166,9 @@ def _steps(scene, model, plan, model_path, plan_path, out, resume, quiet, mpicom
                 f"KSP {','.join(info['ksp_reason'])}")
             ksp = scene.system.ksp if scene.system is not None else None
             with log_stage("facepetsc: output"):
-                on_root(mpicomm, lambda: writer.write_step(k, {"displacement": skin - scene.skin0,
-                                                                "skull": skull, "dofs": a}, info))
+                transforms = scene.segment_transforms(info["fraction"])
+                on_root(mpicomm, lambda: writer.write_step(k, {"displacement": skin - scene.skin0, "skull": skull,
+                                                                "dofs": a, "segment_transforms": transforms}, info))
                 # the options as the solver set itself up (defaults included)
                 on_root(mpicomm, lambda: writer.set_attrs(petsc_options=options_in_effect(ksp)))
 

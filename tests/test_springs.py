@@ -1,6 +1,7 @@
 """Springs that decide the face: series stiffness through soft tissue only, the
 tissue model's block-3 springs (axial + transverse, sliding on teeth), and the
 invariants and sensitivities the prediction must show (issue 10)."""
+import h5py
 import numpy as np
 import pytest
 from petsc4py import PETSc
@@ -9,10 +10,12 @@ from facepetsc import cli, fem
 from facepetsc import mesh as meshlib
 from facepetsc.preprocess import springs, tissue
 from facepetsc.preprocess.phantom import HU
+from facepetsc.results import ResultFile
 from facepetsc.schema import read_model
 from facepetsc.solvers.assembly import FEMSystem
 from facepetsc.solvers.plan import parse_plan
 from facepetsc.solvers.scene import Scene
+from facepetsc.solvers.simulate import run_simulation
 from facepetsc.solvers.spring_system import BlockSpringSolver, spring_blocks, vertex_sums
 
 MID = np.array([-500.0, -90.0, -10.0, 65.0, 300.0])   # thresholds halfway between the phantom's HU levels
@@ -251,3 +254,31 @@ def test_one_rank_and_all_ranks_agree(model):
     _, all_ranks, _ = solve(model, plan_text(steps=2), comm=PETSc.COMM_WORLD)
     _, one_rank, _ = solve(model, plan_text(steps=2), comm=PETSc.COMM_SELF)
     assert np.abs(all_ranks - one_rank).max() <= 1e-7 * np.abs(one_rank).max()
+
+
+def test_result_carries_the_bone_and_its_transforms(model_path, model, tmp_path):
+    """result.h5: the bone surface, each bone vertex's segment, and per step the
+    segments' transforms that move the bone (CONTRACTS item 4)."""
+    plan = tmp_path / "plan.toml"
+    plan.write_text(plan_text(t=(0.0, -6.0, 2.0), steps=2))
+    out = str(tmp_path / "r.h5")
+    run_simulation(model_path, str(plan), out)
+    if PETSc.COMM_WORLD.rank != 0:
+        return
+    with ResultFile(out) as res:
+        skull0 = res.dataset("initial/skull")
+        step = res.step(2, skull=True)
+    with h5py.File(out) as h5:
+        bv, seg = h5["bone/vertices"][()], h5["bone/segment"][()]
+        assert h5["bone/triangles"].shape == model["bone/triangles"].shape
+        T = h5["steps/0002/segment_transforms"][()]
+        T1 = h5["steps/0001/segment_transforms"][()]
+    np.testing.assert_array_equal(bv, model["bone/vertices"])
+    parsed = parse_plan(plan.read_text())
+    inside = parsed.segments[0].contains(bv)
+    np.testing.assert_array_equal(seg == 0, inside)
+    assert T.shape == (1, 4, 4)
+    np.testing.assert_allclose(T1[0, :3, 3], [0.0, -3.0, 1.0])
+    moved = skull0 @ T[0, :3, :3].T + T[0, :3, 3]
+    members = parsed.segments[0].contains(skull0) & model["skull/hit"].astype(bool)
+    np.testing.assert_allclose(step["skull"][members], moved[members], atol=1e-12)
