@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import argparse
 
+import numpy as np
+
 from facepetsc.preprocess import pipeline
 from facepetsc.preprocess.defaults import PARAMETERS, flag, params_from_options, parse_numbers
 from facepetsc.preprocess.phantom import Phantom, write_phantom
@@ -20,6 +22,11 @@ def cmd_preprocess(args: argparse.Namespace) -> int:
           f"(deviation RMS {m['deviation_rms_mm']:.3f} mm, max {m['deviation_max_mm']:.3f} mm, "
           f"min angle {m['min_angle_deg']:.1f} deg), {len(model['springs/stiffness'])} springs, "
           f"{info['misses']} skull misses; {info['volume'].note}")
+    face = info["params"].get("face_range")
+    if face:
+        print(f"face range (automatic, from the frontal profile): nose tip at z = {face['nose_tip_z_mm']:.1f} mm, "
+              f"chin end {face['chin_end_z_mm']:.1f} mm, forehead end {face['forehead_end_z_mm']:.1f} mm "
+              f"({face['frame']}, {face['slices']} slices)")
     print("stage seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in info["times"].items()))
     return 0
 
@@ -27,6 +34,8 @@ def cmd_preprocess(args: argparse.Namespace) -> int:
 def cmd_phantom(args: argparse.Namespace) -> int:
     shape = [int(v) for v in parse_numbers(args.shape, 3, "--shape")]
     spacing = parse_numbers(args.spacing, 3, "--spacing")
+    # the volume and the float temporaries of its surfaces (~16 bytes a voxel)
+    pipeline.check_memory(16.0 * float(np.prod(np.asarray(shape, dtype=float))), f"--shape {args.shape}")
     write_phantom(args.out, Phantom(shape, spacing), noise_hu=args.noise, metal=args.metal, seed=args.seed)
     print(f"{args.out}: phantom {shape[0]}x{shape[1]}x{shape[2]} (z, y, x), spacing {spacing} mm, HU")
     return 0

@@ -122,6 +122,8 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
     if p["z_range_mm"] is None:
         lo, hi, nose = surface.face_z_range(skin_r, z_all[rows], theta, face_theta)
         zf = z_frame[rows]
+        face_range = {"nose_tip_z_mm": float(zf[nose]), "chin_end_z_mm": float(zf[hi]),
+                      "forehead_end_z_mm": float(zf[lo]), "frame": geo.frame, "slices": int(hi - lo + 1)}
         log.info("face range from the frontal profile: nose tip at z = %.1f mm, chin end at %.1f mm, forehead "
                  "end at %.1f mm (%s; %d of %d slices)", zf[nose], zf[hi], zf[lo], geo.frame, hi - lo + 1, len(rows))
         sl = slice(lo, hi + 1)
@@ -178,6 +180,8 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
     used = dict(p)
     used.update({"thresholds_used": thresholds, "stiffness_table": {n: table[n] for n in tissue.NAMES},
                  "ntheta": nt, "z_rows": [int(rows[0]), int(rows[-1])], **{k: v for k, v in gmm.items()}})
+    if p["z_range_mm"] is None:
+        used["face_range"] = face_range
     info = {"volume": vol, "geometry": geo, "times": times, "mesh": minfo, "axis_xy": axis_xy, "R": R,
             "theta_seam": theta_seam,
             "params": used, "spikes_replaced": int(spikes.sum()), "holes_kept": int(holes.sum()),

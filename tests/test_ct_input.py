@@ -1,5 +1,6 @@
 """CT as scanners and research tools write it (issue 11): DICOM geometry from the tags in every
 orientation and slice order, multi-frame and compressed DICOM, NIfTI and NRRD, bad inputs."""
+import json
 import os
 import shutil
 
@@ -260,6 +261,10 @@ def _assert_same_model(model, ref, affine):
     assert np.allclose(model["attrs"]["anterior"], [0, -1, 0]) and np.allclose(model["attrs"]["superior"], [0, 0, 1])
     assert np.allclose(m0["attrs"]["superior"], [0, 0, -1])
     assert np.allclose(model["attrs"]["ct_affine"], affine, atol=1e-9)
+    # the automatic face range, found in the internal frame, reported in each model's z
+    lps, idx = (json.loads(m["attrs"]["parameters"])["face_range"] for m in (model, m0))
+    for key in ("nose_tip_z_mm", "chin_end_z_mm", "forehead_end_z_mm"):
+        assert abs(lps[key] - (affine[2, 3] - idx[key])) < 1e-9, key
 
 
 @pytest.mark.parametrize("name", sorted(set(VARIANTS) - {"internal"}))
