@@ -1,4 +1,4 @@
-"""`facepetsc bench plate|system|preprocess|ct-read|surgery`: the benchmarks (facepetsc.bench),
+"""`facepetsc bench plate|system|preprocess|ct-read|surgery|volume`: the benchmarks (facepetsc.bench),
 speed against error, printed as tables and written as CSV (and PNG)."""
 from __future__ import annotations
 
@@ -31,6 +31,16 @@ def cmd_ct_read(args: argparse.Namespace) -> int:
 def cmd_surgery(args: argparse.Namespace) -> int:
     from facepetsc.bench.surgery import run_surgery
     return run_surgery(args)
+
+
+def cmd_calibrate_springs(args: argparse.Namespace) -> int:
+    from facepetsc.bench.calibrate_springs import run_calibrate
+    return run_calibrate(args)
+
+
+def cmd_volume(args: argparse.Namespace) -> int:
+    from facepetsc.bench.volume import run_volume
+    return run_volume(args)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -73,3 +83,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     surgery.add_argument("--quick", action="store_true", help="smaller budgets, for a look")
     surgery.add_argument("--scenes", nargs="+", default=["cthead", "phantom"], choices=["cthead", "phantom"])
     surgery.set_defaults(func=cmd_surgery)
+    calib = sub.add_parser("calibrate-springs", help="fit the tissue springs' k_c and transverse ratio against the "
+                           "volumetric reference (one CT plan), check on the other plan and the phantom")
+    calib.add_argument("--out", default="out/calibrate_springs")
+    calib.add_argument("--triangles", type=int, default=7000, help="surface mesh budget")
+    calib.add_argument("--voxel-mm", type=float, default=2.0, help="the reference's voxel size")
+    calib.add_argument("--teeth", choices=("bonded", "slip"), default="bonded",
+                       help="tissue on teeth in both models: bonded, or slip (the surface's sliding springs)")
+    calib.set_defaults(func=cmd_calibrate_springs)
+
+    volume = sub.add_parser("volume", help="the volumetric reference: convergence, sensitivity, speed, and the "
+                                           "surface model against it (runs its own mpirun jobs)")
+    volume.add_argument("--out", default="out/bench_volume")
+    volume.add_argument("--parts", nargs="+", default=["convergence", "sensitivity", "speed", "surface"],
+                        choices=["convergence", "sensitivity", "speed", "surface"])
+    volume.add_argument("--sizes", type=float, nargs="+", default=[4.0, 3.0, 2.0, 1.5],
+                        help="voxel sizes of the convergence study (mm, coarse to fine)")
+    volume.add_argument("--repeat", type=int, default=2, help="runs per solver configuration (medians)")
+    volume.set_defaults(func=cmd_volume)

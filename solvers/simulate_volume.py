@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import time
 
 import h5py
@@ -114,10 +115,12 @@ def write_volume(writer, scene, u):
     d.attrs.update({"units": "mm", "description": "node displacement of the last step, grid frame"})
     d = g.create_dataset("prescribed", data=scene.prescribed.astype(np.uint8), chunks=True, **opts)
     d.attrs.update({"units": "1", "description": "1 where the node's displacement is prescribed"})
+    d = g.create_dataset("carries", data=(scene.tissue_node | scene.bone_node).astype(np.uint8), chunks=True, **opts)
+    d.attrs.update({"units": "1", "description": "1 where the node touches tissue or bone (interpolation weights)"})
 
 
 def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45, margin_mm=None,
-                          teeth="bonded", moduli="table", quiet=True, comm=None):
+                          teeth="bonded", moduli="table", cut="fixed", quiet=True, comm=None):
     """The batch job; returns (skin displacement (nv, 3) after the last step, scene info) on every rank."""
 
     def say(message):
@@ -132,11 +135,13 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
     plan = collective(mpicomm, load_plan, plan_path)
     margin = plan.boundary["margin_mm"] if margin_mm is None else float(margin_mm)
     table = collective(mpicomm, young_moduli, model, moduli)
+    if cut not in ("fixed", "free"):
+        raise InputError(f"--cut must be 'fixed' or 'free', got {cut!r}")
     frame = CTFrame.from_attrs(model["attrs"])
     free = surface_free_vertices(model, plan)
     scene = collective(mpicomm, VolumeScene, labels, names, frame, plan, model["skin/vertices"], free,
                        voxel_mm=voxel_mm, poisson=poisson, margin_mm=margin, moduli=table, teeth=teeth,
-                       teeth_points=teeth_points, comm=pcomm)
+                       teeth_points=teeth_points, fixed_faces=cut == "fixed", comm=pcomm)
     t_scene = time.perf_counter() - t_start
     say(f"simulate (volume): {scene.young.shape[::-1]} voxels of {voxel_mm:g} mm from {scene.lo.round(1)} mm, "
         f"{scene.solver.nelements} tissue elements ({scene.dropped} unattached dropped), "
@@ -152,12 +157,12 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
                    "free/vertex": free.astype(np.uint8)}
         frame_attrs = {k: model["attrs"][k] for k in FRAME_ATTRS if k in model["attrs"]}
         params = {"plan": plan_path, "voxel_mm": voxel_mm, "poisson": poisson, "margin_mm": margin,
-                  "teeth": teeth, "moduli": moduli, "young_moduli": table}
+                  "teeth": teeth, "moduli": moduli, "cut": cut, "young_moduli": table}
         writer = ResultWriter.create(out, initial, {
             **frame_attrs, "model_path": os.path.abspath(model_path), "model_sha256": sha256_file(model_path),
             "plan": plan.text, "petsc_options": json.dumps(PETSc.Options().getAll()), "ranks": mpicomm.size,
             "steps": plan.loading["steps"], "voxel_mm": voxel_mm, "poisson": poisson, "margin_mm": margin,
-            "teeth": teeth, "moduli": moduli, "region_origin_mm": scene.lo,
+            "teeth": teeth, "moduli": moduli, "cut": cut, "region_origin_mm": scene.lo,
             "region_voxels": np.array(scene.young.shape[::-1]), "elements": scene.solver.nelements,
             "free_dofs": 3 * scene.nfree_nodes, "dropped_elements": scene.dropped,
             "scene_s": t_scene}, params, model="volume")
@@ -176,8 +181,11 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
                 f"{s.iterations} iterations ({s.reason}, true residual {s.residual:.1e}), assemble "
                 f"{info['assemble_s']:.2f} s, PC set-up {info['pc_setup_s']:.2f} s, solve {info['solve_s']:.2f} s")
             on_root(mpicomm, lambda: writer.write_step(k, {"displacement": skin}, info))
+        peak_mb = mpicomm.allgather(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
         on_root(mpicomm, lambda: (write_volume(writer, scene, u), volume_xdmf(out, writer.h5),
-                                  writer.set_attrs(total_s=time.perf_counter() - t_start), writer.finish()))
+                                  writer.set_attrs(total_s=time.perf_counter() - t_start,
+                                                   peak_rss_mb=np.array(peak_mb)),
+                                  writer.finish()))
     except Exception:
         if mpicomm.rank == 0 and writer is not None:
             with_h5 = getattr(writer, "h5", None)

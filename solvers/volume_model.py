@@ -284,27 +284,38 @@ class VolumeScene:
         u = self.solver.solve(self.prescribed, values, slip_values=values if self.teeth == "slip" else None)
         return u, self.skin_displacement(u)
 
-    def skin_displacement(self, u):
-        """(nv, 3) in the file's coordinates; 0 outside the region."""
-        g = (self.frame.to_grid(self.skin) - self.lo) / self.h
-        shape = np.array(self.young.shape[::-1])                     # nex, ney, nez
-        inside = np.all((g >= 0) & (g <= shape), axis=1)
-        cell = np.clip(np.floor(g).astype(np.int64), 0, shape - 1)
-        local = np.clip(g - cell, 0.0, 1.0)
-        w = hex8.interpolation_weights(local)                         # (nv, 8)
-        corners = cell[:, None, :] + hex8.CORNERS                     # (nv, 8, 3) x y z
-        zc, yc, xc = corners[..., 2], corners[..., 1], corners[..., 0]
-        carries = self.tissue_node[zc, yc, xc] | self.bone_node[zc, yc, xc]
-        w = np.where(carries, w, 0.0)
-        total = w.sum(axis=1, keepdims=True)
-        w = np.divide(w, total, out=np.zeros_like(w), where=total > 0)
-        out = np.einsum("na,nac->nc", w, u[zc, yc, xc]) @ self.frame.rotation.T
-        out[~inside] = 0.0
-        self.skin_inside = inside & (total[:, 0] > 0)
+    def skin_displacement(self, u, points=None):
+        """(nv, 3) in the file's coordinates at the skin vertices (or `points`); 0 outside the region."""
+        carries = self.tissue_node | self.bone_node
+        out, inside = interpolate_nodes(u, carries, self.lo, self.h, self.frame,
+                                        self.skin if points is None else points)
+        if points is None:
+            self.skin_inside = inside
         return out
 
     def destroy(self):
         self.solver.destroy()
+
+
+def interpolate_nodes(u, carries, lo, h, frame, points):
+    """Trilinear interpolation of a node field u (grid frame) at points (file frame).
+
+    The weights are renormalised over the nodes that carry material (carries);
+    returns (values (n, 3) in the file frame, inside (n,) bool); 0 outside the grid."""
+    g = (frame.to_grid(points) - lo) / h
+    shape = np.array(u.shape[:3][::-1]) - 1                       # voxels along x, y, z
+    inside = np.all((g >= 0) & (g <= shape), axis=1)
+    cell = np.clip(np.floor(g).astype(np.int64), 0, shape - 1)
+    w = hex8.interpolation_weights(np.clip(g - cell, 0.0, 1.0))    # (n, 8)
+    corners = cell[:, None, :] + hex8.CORNERS                      # (n, 8, 3) x y z
+    zc, yc, xc = corners[..., 2], corners[..., 1], corners[..., 0]
+    w = np.where(carries[zc, yc, xc], w, 0.0)
+    total = w.sum(axis=1, keepdims=True)
+    w = np.divide(w, total, out=np.zeros_like(w), where=total > 0)
+    out = np.einsum("na,nac->nc", w, u[zc, yc, xc]) @ frame.rotation.T
+    inside &= total[:, 0] > 0
+    out[~inside] = 0.0
+    return out, inside
 
 
 def surface_free_vertices(model, plan):
