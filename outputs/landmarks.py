@@ -475,7 +475,8 @@ def result_landmarks(path, step=None):
                     "segment": seg, "moved": moved_bone(bv, seg, transforms)}
     rows, prof, found = movement_rows(before, st["skin"], tri, frame, bone=bone, attach=attach)
     info = {"path": os.fspath(path), "step": st["step"], "fraction": st["fraction"], "frame": frame,
-            "bone_source": "bone surface" if bone else ("attachment points" if attach else "none"),
+            "bone_source": ("bone surface" if bone else "attachment points" if attach
+                            else "nowhere: the result stores no moved bone"),
             "profile": prof, "found": found}
     return rows, info
 

@@ -129,3 +129,87 @@ def profile_picture(path, out, step=None, size=(700, 900)):
     fig.tight_layout()
     save_figure(fig, out)
     return note
+
+
+def volume_slice(path, frame, lateral_origin, a_range, h_range, step_mm=1.0):
+    """(A, H, forward displacement (mm, NaN outside the tissue)) of a volumetric
+    result's node displacement (`/volume/displacement`, the last step) in the
+    plane lateral = lateral_origin, or (None, reason)."""
+    ant, sup, lat = frame
+    with open_h5(path) as h5:
+        if "volume/displacement" not in h5:
+            return None, "the result holds no volume displacement"
+        g = h5["volume"]
+        origin = np.asarray(g.attrs["origin_mm"], float)
+        voxel = float(g.attrs["voxel_mm"])
+        rot = np.asarray(g.attrs.get("rotation", np.eye(3)), float).reshape(3, 3)
+        shift = np.asarray(g.attrs.get("translation_mm", np.zeros(3)), float)
+        disp = g["displacement"]                      # (nk, nj, ni, 3) nodes, grid frame
+        A, H = np.meshgrid(np.arange(a_range[0], a_range[1], step_mm), np.arange(h_range[0], h_range[1], step_mm))
+        world = (A[..., None] * ant + H[..., None] * sup + lateral_origin * lat).reshape(-1, 3)
+        q = (world - shift) @ rot                     # q = R^T (p - t), row vectors
+        node = np.rint((q - origin) / voxel).astype(np.int64)[:, ::-1]       # (k, j, i)
+        cell = np.floor((q - origin) / voxel).astype(np.int64)[:, ::-1]
+        shape = np.array(disp.shape[:3])
+        ok = np.all((node >= 0) & (node < shape), axis=1) & np.all((cell >= 0) & (cell < shape - 1), axis=1)
+        value = np.full(len(world), np.nan)
+        if ok.any():
+            lo, hi = node[ok].min(axis=0), node[ok].max(axis=0) + 1
+            box = disp[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+            k = node[ok] - lo
+            d_world = box[k[:, 0], k[:, 1], k[:, 2]].astype(float) @ rot.T
+            tissue = np.ones(int(ok.sum()), bool)
+            if "element" in g:
+                clo, chi = cell[ok].min(axis=0), cell[ok].max(axis=0) + 1
+                ebox = g["element"][clo[0]:chi[0], clo[1]:chi[1], clo[2]:chi[2]]
+                c = cell[ok] - clo
+                tissue = ebox[c[:, 0], c[:, 1], c[:, 2]] > 0
+            value[np.flatnonzero(ok)[tissue]] = (d_world @ ant)[tissue]
+    return (A, H, value.reshape(A.shape)), None
+
+
+def volume_slice_picture(path, out, size=(800, 900)):
+    """PNG: the forward tissue displacement of a volumetric result through the
+    mid-sagittal plane (last step), the skin profile before/after and the
+    landmarks on top; returns None or the reason there is no picture."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from facepetsc.results import ResultFile
+
+    from .views import save_figure
+    rows, info = lm.result_landmarks(path)
+    prof = info["profile"]
+    a_range = (prof.a.min() - 90.0, prof.a.max() + 15.0)
+    h_range = (prof.h.min() - 40.0, prof.h.max() + 10.0)
+    sl, reason = volume_slice(path, info["frame"], prof.origin, a_range, h_range, step_mm=0.5)
+    if sl is None:
+        return reason
+    A, H, value = sl
+    with ResultFile(path) as res:
+        after = res.step(info["step"])["skin"]
+        last = res.steps[-1]
+    fig, ax = plt.subplots(figsize=(size[0] / 100, size[1] / 100), dpi=100)
+    vmax = max(float(np.nanmax(np.abs(value))) if np.isfinite(value).any() else 0.0, 1e-6)
+    mesh = ax.pcolormesh(A, H, np.ma.masked_invalid(value), cmap="RdBu_r", vmin=-vmax, vmax=vmax, shading="auto")
+    fig.colorbar(mesh, ax=ax, fraction=0.046, pad=0.02, label="tissue displacement forward (mm)")
+    ant, sup, _ = info["frame"]
+    ax.plot(prof.a, prof.h, color="#1f4fbf", lw=1.4, label="skin before")
+    p1 = prof.points(after)
+    ax.plot(p1 @ ant, p1 @ sup, color="0.1", lw=1.2, ls="--", label="skin after")
+    for row in rows:
+        if row["status"] == "ok":
+            p0 = np.array([row[f"before_{k}"] for k in "xyz"])
+            ax.plot(p0 @ ant, p0 @ sup, "o", color="#1f4fbf", ms=3)
+            ax.text(p0 @ ant + 2.0, p0 @ sup, SHORT[row["landmark"]], fontsize=7, va="center")
+    ax.set_aspect("equal")
+    ax.set_xlim(*a_range)
+    ax.set_ylim(*h_range)
+    ax.set_xlabel("anterior (mm)")
+    ax.set_ylabel("superior (mm)")
+    ax.legend(loc="upper left", fontsize=7)
+    ax.set_title(f"volumetric model: mid-sagittal slice, step {last}", fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, out)
+    return None

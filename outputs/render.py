@@ -175,7 +175,7 @@ def render_result(path: str | os.PathLike, out: str | os.PathLike, step: int | N
                          border=False, lighting="light_kit")
     plotter.set_background(BACKGROUND)
     titles = {"before": "before", "after": f"after, {stepname}",
-              "signed_distance": "signed distance, mm (+ forward)"}
+              "signed_distance": "signed distance mm, + forward"}
     kw = dict(smooth_shading=True, specular=0.25, specular_power=20, ambient=0.12, diffuse=0.85)
     for i, row in enumerate(rows):
         view = "profile" if row == "skull" else row

@@ -27,7 +27,7 @@ CSS = """
 body { font-family: sans-serif; margin: 24px; color: #222; max-width: 1400px; }
 h1 { font-size: 22px; } h2 { font-size: 17px; border-bottom: 1px solid #ccc; margin-top: 28px; }
 table { border-collapse: collapse; font-size: 12px; margin: 8px 0; }
-th, td { border: 1px solid #bbb; padding: 2px 6px; text-align: right; }
+th, td { border: 1px solid #bbb; padding: 2px 6px; text-align: right; white-space: nowrap; }
 th { background: #eee; } td.text, th.text { text-align: left; }
 img { max-width: 100%; border: 1px solid #ddd; margin: 4px 0; }
 .warn { color: #a04000; } .small { font-size: 12px; color: #555; }
@@ -67,15 +67,14 @@ def run_summary(path, step=None):
             g = res.h5[step_name(k)]
             a = {key: _json_attr(v) for key, v in g.attrs.items()}
             d = np.linalg.norm(g["displacement"][()], axis=1)
-            reasons = a.get("ksp_reason", [])
-            reasons = reasons if isinstance(reasons, list) else [reasons]
+            reasons = _as_list(a.get("ksp_reason", []))
             bad = [r for r in reasons if isinstance(r, str) and not r.startswith("CONVERGED")]
             bad += [r for r in reasons if isinstance(r, (int, float)) and r < 0]
             if bad:
                 warnings.append(f"step {k}: KSP did not converge ({', '.join(map(str, bad))})")
             steps.append({"step": k, "fraction": a.get("fraction"), "max_mm": float(d.max()),
                           "assemble_s": a.get("assemble_s"), "solve_s": a.get("solve_s"),
-                          "ksp": ",".join(map(str, a.get("ksp_iterations", []) or [])),
+                          "ksp": ",".join(map(str, _as_list(a.get("ksp_iterations", [])))),
                           "reason": ", ".join(sorted(set(map(str, reasons))))})
         info = {
             "file": os.path.abspath(path), "model kind": res.model_kind,
@@ -104,6 +103,15 @@ def run_summary(path, step=None):
     return info, steps, warnings
 
 
+def _as_list(value):
+    """An attribute as a list: JSON lists stay, arrays become lists, a scalar a one-item list."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return [value.item()]
+    return value if isinstance(value, list) else [value]
+
+
 def _img(png_path, caption):
     with open(png_path, "rb") as f:
         data = base64.b64encode(f.read()).decode()
@@ -124,13 +132,16 @@ def _table(table_id, header, rows, text_cols=(0,)):
 
 def build_report(path, out, reference=None, step=None, pictures=True):
     """Write the HTML report (atomically); returns its path."""
-    from .profile import profile_picture
+    from .profile import profile_picture, volume_slice_picture
     from .render import render_result
     rows, lm_info = lm.result_landmarks(path, step)
     info, steps, warnings = run_summary(path, step)
     with ResultFile(path) as res:
         plan_name, moves = compare.plan_summary(res.attrs.get("plan", ""))
         plan_text = _attr(res.attrs, "plan", "")
+        # the bone row when there is bone (or attachment points) to draw
+        skull = "bone/vertices" in res.h5 or ("initial/skull" in res.h5
+                                              and "skull" in res.h5[step_name(lm_info["step"])])
     for row in rows:
         if row["status"] != "ok":
             warnings.append(f"{row['label']}: {row['status']}")
@@ -144,12 +155,20 @@ def build_report(path, out, reference=None, step=None, pictures=True):
         if pictures:
             parts.append("<h2>Pictures</h2>")
             png = os.path.join(tmp, "prediction.png")
-            render_result(path, png, step=lm_info["step"], size=(1500, 1000), skull=True)
+            render_result(path, png, step=lm_info["step"], size=(1500, 1000), skull=skull)
             parts.append(_img(png, "before, after and the signed distance after - before (mm, + = forward/outward)"))
             png = os.path.join(tmp, "profile.png")
             note = profile_picture(path, png, step=lm_info["step"])
             parts.append(_img(png, "mid-sagittal profile, landmarks and their movement (mm, along the face direction)"
                               + (f"; {note}" if note else "")))
+            if info["model kind"] == "volume":
+                png = os.path.join(tmp, "slice.png")
+                reason = volume_slice_picture(path, png)
+                if reason is None:
+                    parts.append(_img(png, "volumetric model: forward tissue displacement through the "
+                                           "mid-sagittal plane (mm, last step)"))
+                else:
+                    warnings.append(f"no volume slice picture: {reason}")
         if reference is not None:
             comparison = compare.compare_results(path, reference, step, None)
             if pictures:

@@ -92,7 +92,7 @@ def bone_mesh(fr=None):
 
 def write_face_result(path, move_mm=8.0, steps=2, fr=None, soft_ratio=0.9, plan_name="synthetic advance",
                       model="surface", drop=0.0, with_skull=True, bone=False, dh=0.5, dl=2.0,
-                      shift=(0.0, 0.0, 0.0)):
+                      shift=(0.0, 0.0, 0.0), volume_field=False):
     """A result file of the analytic face: below LOWER_JAW_H the bone moves
     move_mm forward, the skin soft_ratio * move_mm times a smooth ramp in h
     and a falloff sideways. Returns the mesh and the per-vertex final
@@ -120,6 +120,8 @@ def write_face_result(path, move_mm=8.0, steps=2, fr=None, soft_ratio=0.9, plan_
         initial["initial/skull"] = skull
         initial["initial/dofs"] = np.zeros((nv, 3))
     w = ResultWriter.create(path, initial, root, {"plan": "synthetic"}, model=model)
+    if volume_field:
+        write_volume_field(w.h5, skin, fr)
     if bone:
         bv, bt, bs = bone_mesh(fr)
         for name, data, units in (("bone/vertices", bv, "mm"), ("bone/triangles", bt, "1"),
@@ -142,3 +144,24 @@ def write_face_result(path, move_mm=8.0, steps=2, fr=None, soft_ratio=0.9, plan_
     w.finish()
     return dict(skin=skin, tri=tri, hl=hl, displacement=(soft_ratio * move_mm * weight)[:, None] * ant,
                 frame=fr, jaw=jaw)
+
+
+def volume_field(points, fr):
+    """The synthetic tissue displacement: forward, 0.1 mm per mm below h = -20."""
+    ant, sup, _ = fr
+    return (0.1 * np.clip(-20.0 - points @ sup, 0.0, None))[:, None] * ant
+
+
+def write_volume_field(h5, skin, fr, voxel=2.0):
+    """/volume as the volumetric model writes it: node displacement on a grid
+    (node (k, j, i) at origin + (i, j, k) * voxel, identity rotation)."""
+    origin = skin.min(axis=0) - 20.0
+    n = np.ceil((skin.max(axis=0) + 20.0 - origin) / voxel).astype(int) + 1          # (ni, nj, nk)
+    k, j, i = np.meshgrid(np.arange(n[2]), np.arange(n[1]), np.arange(n[0]), indexing="ij")
+    nodes = origin + np.stack([i, j, k], axis=-1) * voxel
+    disp = volume_field(nodes.reshape(-1, 3), fr).reshape(nodes.shape)
+    g = h5.create_group("volume")
+    g.attrs.update({"origin_mm": origin, "voxel_mm": voxel, "rotation": np.eye(3), "translation_mm": np.zeros(3)})
+    for name, data, units in (("displacement", disp.astype(np.float32), "mm"),
+                              ("element", np.ones(tuple(n[::-1] - 1), np.uint8), "1")):
+        write_dataset(g, name, data, units=units, description=name)

@@ -63,7 +63,8 @@ def case(tmp_path_factory):
     folder = tmp_path_factory.mktemp("report")
     result, reference = str(folder / "face.h5"), str(folder / "volume.h5")
     sf.write_face_result(result, soft_ratio=0.9, bone=True, plan_name="chin forward 8 mm")
-    sf.write_face_result(reference, soft_ratio=0.7, model="volume", with_skull=False, dh=0.25, dl=1.0)
+    sf.write_face_result(reference, soft_ratio=0.7, model="volume", with_skull=False, dh=0.25, dl=1.0,
+                         volume_field=True)
     out = str(folder / "report.html")
     assert cli.main(["report", result, "--out", out, "--reference", reference]) == 0
     csv_path = str(folder / "landmarks.csv")
@@ -93,6 +94,31 @@ def test_report_is_self_contained_with_the_sections(case):
 def test_report_landmark_table_equals_the_csv(case):
     table = parse(open(case["html"]).read()).tables["landmarks"]
     assert table == _csv_rows(case["csv"])
+
+
+def test_report_of_a_volume_result_has_the_slice(case):
+    out = str(case["folder"] / "volume.html")
+    assert cli.main(["report", case["reference"], "--out", out]) == 0
+    p = parse(open(out).read())
+    assert dict(p.tables["summary"][1:])["model kind"] == "volume"
+    assert "mid-sagittal slice" in open(out).read() or len(p.images) == 3
+
+
+def test_volume_slice_equals_the_field(case):
+    from facepetsc.outputs import profile
+    fr = sf.frame()
+    ant, sup, lat = fr
+    skin, _, _ = sf.face_mesh(fr)
+    a_range = (float((skin @ ant).min()), float((skin @ ant).max()))
+    h_range = (float((skin @ sup).min()), float((skin @ sup).max()))
+    sl, reason = profile.volume_slice(case["reference"], fr, 100.0, a_range, h_range, step_mm=1.0)
+    assert reason is None
+    A, H, value = sl
+    world = (A[..., None] * ant + H[..., None] * sup + 100.0 * lat).reshape(-1, 3)
+    expected = sf.volume_field(world, fr) @ ant
+    ok = np.isfinite(value.ravel())
+    assert ok.mean() > 0.9
+    assert np.abs(value.ravel()[ok] - expected[ok]).max() <= 0.1 + 1e-6      # nearest node: 1 mm x 0.1 mm/mm
 
 
 def test_report_without_reference_and_bad_input(case, capsys):
