@@ -70,6 +70,24 @@ def young_moduli(model, kind):
     return {n: float(table[n]) for n in SOFT_CLASSES}
 
 
+def bone_surface(model, plan):
+    """The model's bone surface with each vertex's plan segment (-1 fixed), as the surface model copies it."""
+    if "bone/vertices" not in model or "bone/triangles" not in model:
+        return {}
+    vertices = np.asarray(model["bone/vertices"], float)
+    segment = np.full(len(vertices), -1, dtype=np.int64)
+    labels = model.get("bone/label")
+    for s, seg in enumerate(plan.segments):
+        if seg.label is not None and labels is None:
+            continue
+        segment[seg.contains(vertices, labels) & (segment < 0)] = s
+    out = {"bone/vertices": vertices, "bone/triangles": np.asarray(model["bone/triangles"], np.int64),
+           "bone/segment": segment}
+    if "bone/teeth" in model:
+        out["bone/teeth"] = np.asarray(model["bone/teeth"]).astype(np.uint8)
+    return out
+
+
 def volume_xdmf(path, h5):
     """XDMF (3DCoRectMesh) of /volume beside `path`: labels per voxel, displacement per node."""
     g = h5["volume"]
@@ -141,7 +159,9 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
     free = surface_free_vertices(model, plan)
     scene = collective(mpicomm, VolumeScene, labels, names, frame, plan, model["skin/vertices"], free,
                        voxel_mm=voxel_mm, poisson=poisson, margin_mm=margin, moduli=table, teeth=teeth,
-                       teeth_points=teeth_points, fixed_faces=cut == "fixed", comm=pcomm)
+                       teeth_points=teeth_points, fixed_faces=cut == "fixed",
+                       segment_labels=model.get("labels/volume"), comm=pcomm)
+    bone = bone_surface(model, plan)
     t_scene = time.perf_counter() - t_start
     say(f"simulate (volume): {scene.young.shape[::-1]} voxels of {voxel_mm:g} mm from {scene.lo.round(1)} mm, "
         f"{scene.solver.nelements} tissue elements ({scene.dropped} unattached dropped), "
@@ -154,7 +174,7 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
         nonlocal writer
         initial = {"mesh/uv": model["mesh/uv"], "mesh/triangles": model["mesh/triangles"],
                    "initial/skin": model["skin/vertices"], "initial/skull": model["skull/vertices"],
-                   "free/vertex": free.astype(np.uint8)}
+                   "free/vertex": free.astype(np.uint8), **bone}
         frame_attrs = {k: model["attrs"][k] for k in FRAME_ATTRS if k in model["attrs"]}
         params = {"plan": plan_path, "voxel_mm": voxel_mm, "poisson": poisson, "margin_mm": margin,
                   "teeth": teeth, "moduli": moduli, "cut": cut, "young_moduli": table}
@@ -180,7 +200,9 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
             say(f"  step {k}/{steps}: max skin displacement {np.linalg.norm(skin, axis=1).max():.3f} mm, "
                 f"{s.iterations} iterations ({s.reason}, true residual {s.residual:.1e}), assemble "
                 f"{info['assemble_s']:.2f} s, PC set-up {info['pc_setup_s']:.2f} s, solve {info['solve_s']:.2f} s")
-            on_root(mpicomm, lambda: writer.write_step(k, {"displacement": skin}, info))
+            transforms = np.array([seg.matrix(k / steps) for seg in plan.segments]).reshape(-1, 4, 4)
+            on_root(mpicomm, lambda: writer.write_step(k, {"displacement": skin, "segment_transforms": transforms},
+                                                       info))
         peak_mb = mpicomm.allgather(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
         on_root(mpicomm, lambda: (write_volume(writer, scene, u), volume_xdmf(out, writer.h5),
                                   writer.set_attrs(total_s=time.perf_counter() - t_start,

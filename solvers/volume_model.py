@@ -153,7 +153,8 @@ class VolumeScene:
     """The voxel model of a plan on a model's label volume, identical on every rank."""
 
     def __init__(self, labels, names, frame, plan, skin, free_vertex, voxel_mm=2.0, poisson=0.45,
-                 margin_mm=20.0, moduli=None, teeth="bonded", teeth_points=None, fixed_faces=True, comm=None):
+                 margin_mm=20.0, moduli=None, teeth="bonded", teeth_points=None, fixed_faces=True,
+                 segment_labels=None, comm=None):
         if not voxel_mm > 0:
             raise InputError(f"--voxel-mm must be > 0, got {voxel_mm}")
         if voxel_mm < frame.spacing.min() - 1e-9:
@@ -162,6 +163,7 @@ class VolumeScene:
         if margin_mm < 0:
             raise InputError("--margin-mm must be >= 0")
         self.plan, self.frame, self.h = plan, frame, float(voxel_mm)
+        self.segment_labels = segment_labels    # the model's label map (/labels/volume) for `label = N` segments
         self.skin = np.asarray(skin, dtype=float)
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in names]
         self.moduli = dict(moduli) if moduli is not None else {n: 1.0 for n in SOFT_CLASSES}
@@ -186,12 +188,21 @@ class VolumeScene:
         self.solver = VoxelElasticity(self.young, (self.h,) * 3, self.lo, poisson=poisson, comm=comm)
         self.solver.set_loads(slip_normals=self.slip_normals)
 
+    def _labels_at(self, points):
+        """The label map's value at the CT voxel nearest each point (None without a map)."""
+        if self.segment_labels is None:
+            return None
+        idx = np.rint(self.frame.to_grid(points) / self.frame.spacing).astype(np.int64)[:, ::-1]   # z y x
+        idx = np.clip(idx, 0, np.array(self.segment_labels.shape) - 1)
+        return self.segment_labels[idx[:, 0], idx[:, 1], idx[:, 2]]
+
     def _segment_of(self, points):
         """Index of the first moving segment containing each point, -1 for none."""
         seg = np.full(len(points), -1, dtype=np.int64)
+        labels = self._labels_at(points)
         for s, segment in enumerate(self.plan.segments):
             if segment.moves():
-                seg[(seg < 0) & segment.contains(points)] = s
+                seg[(seg < 0) & segment.contains(points, labels)] = s
         return seg
 
     def _region(self, labels, names, free_vertex, margin):
@@ -202,8 +213,9 @@ class VolumeScene:
         moving = self._segment_of(p_bone) >= 0
         if not moving.any():   # a plan that moves nothing: the model of its segments (its answer is zero)
             moving = np.zeros(len(q_bone), dtype=bool)
+            labels = self._labels_at(p_bone)
             for segment in self.plan.segments:
-                moving |= segment.contains(p_bone)
+                moving |= segment.contains(p_bone, labels)
         pts = [q_bone[moving]]
         if free_vertex.any():
             pts.append(frame.to_grid(self.skin[free_vertex]))
@@ -334,9 +346,10 @@ def surface_free_vertices(model, plan):
                                      np.asarray(model["mesh/uv"], dtype=float))
     skull = np.asarray(model["skull/vertices"], dtype=float)
     hit = np.asarray(model.get("skull/hit", np.ones(len(skull))), dtype=bool)
+    skull_label = model.get("skull/label")
     member = np.full(len(skull), -1, dtype=np.int64)
     for s, seg in enumerate(plan.segments):
-        member[seg.contains(skull) & hit & (member < 0)] = s
+        member[seg.contains(skull, skull_label) & hit & (member < 0)] = s
     moving = np.isin(member, [s for s, seg in enumerate(plan.segments) if seg.moves()])
     si = np.asarray(model["springs/skin_vertex"], dtype=np.int64)
     sj = np.asarray(model["springs/skull_vertex"], dtype=np.int64)
