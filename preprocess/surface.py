@@ -345,8 +345,8 @@ def face_z_range(skin, z, theta, face_theta, sector_deg=25.0, up_mm=None, down_m
     axis; the chin is the last slice before the frontal profile falls for good
     more than `neck_drop_mm` below the nose tip (the neck); the forehead lies
     `up_ratio` times as far above the nose tip as the chin lies below it,
-    clipped to the scan. Assumes z grows towards the neck (as in the shipped
-    CT); otherwise give the z-range.
+    clipped to the scan. z grows towards the neck: the internal frame
+    (orientation.py) every input is read into.
     """
     d = np.angle(np.exp(1j * (theta - face_theta)))
     sector = np.abs(d) <= np.radians(sector_deg)
