@@ -126,7 +126,7 @@ def _skull_row(data, stepname):
         b = data["bone"]
         moved = np.linalg.norm(b["moved"] - b["vertices"], axis=1)
         return (b["vertices"], b["moved"], b["triangles"], b["segment"], moved,
-                {"before": "bone before", "after": f"bone after, {stepname} (moving segments coloured)",
+                {"before": "bone before", "after": f"bone after, {stepname}, moving in colour",
                  "signed_distance": f"bone displacement, max {moved.max():.2f} mm"})
     smag = np.linalg.norm(data["skull_after"] - data["skull_before"], axis=1)
     return (data["skull_before"], data["skull_after"], data["triangles"], None, smag,
@@ -161,11 +161,12 @@ def render_result(path: str | os.PathLike, out: str | os.PathLike, step: int | N
     stepname = f"step {data['step']}"
     if data.get("fraction") is not None:
         stepname += f" ({float(data['fraction']):.0%})"
-    geom = [data["skin_before"], data["skin_after"]]
+    # each row framed on what it shows (skin rows on the skin, the bone row on the bone)
+    framed = {"profile": np.vstack([data["skin_before"], data["skin_after"]])}
+    framed["frontal"] = framed["profile"]
     if skull:
         sk_before, sk_after, sk_tri, sk_seg, sk_mag, sk_titles = _skull_row(data, stepname)
-        geom += [sk_before, sk_after]
-    allpts = np.vstack(geom)
+        framed["skull"] = np.vstack([sk_before, sk_after])
     x0, y0, x1, y1 = layout.panels[(rows[0], COLUMNS[0])]
     pw, ph = x1 - x0, y1 - y0
     aspect = pw / ph
@@ -180,6 +181,7 @@ def render_result(path: str | os.PathLike, out: str | os.PathLike, step: int | N
     for i, row in enumerate(rows):
         view = "profile" if row == "skull" else row
         direction, up = frame_axes(frame, view)
+        allpts = framed[row]
         focal0, right, up, half = _camera(allpts, direction, up, aspect)
         for j, col in enumerate(COLUMNS):
             # the coloured panel: zoomed out 1.25x, the object centred at 40 % of the width,
