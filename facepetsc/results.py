@@ -229,34 +229,56 @@ class ResultWriter:
 
 
 def write_xdmf(path: str | os.PathLike, h5: h5py.File) -> None:
-    """XDMF 3 temporal collection of the steps (step 0 = initial) beside `path`.
+    """XDMF 3 temporal collection of the skin beside `path`, for ParaView.
 
-    A step's geometry is the XDMF function initial skin + displacement."""
+    Time 0 is the initial skin with a zero displacement; each finished step
+    follows at its `fraction` of the planned move (k / steps when a step
+    lacks it). A step's geometry is the XDMF function initial skin +
+    displacement. Point fields on every time: `displacement_mm`, `free` (1 =
+    non-rigid) when /free/vertex is stored, `skull_displacement_mm` (the
+    attachment points' movement) when the steps store the attachment points."""
     nt = h5["mesh/triangles"].shape[0]
     nv = h5["initial/skin"].shape[0]
     fname = os.path.basename(os.fspath(path))
     done = int(h5.attrs["steps_done"])
+    planned = int(h5.attrs.get("steps", done) or done or 1)
 
-    def item(name):
-        return (f'<DataItem Dimensions="{nv} 3" NumberType="Float" Precision="8" Format="HDF">'
-                f'{fname}:/{name}</DataItem>')
+    def item(name, dims=f"{nv} 3", kind='NumberType="Float" Precision="8"'):
+        return f'<DataItem Dimensions="{dims}" {kind} Format="HDF">{fname}:/{name}</DataItem>'
 
+    def function(expr, *items):
+        return f'<DataItem ItemType="Function" Function="{expr}" Dimensions="{nv} 3">{"".join(items)}</DataItem>'
+
+    def vector(name, data):
+        return f'<Attribute Name="{name}" AttributeType="Vector" Center="Node">{data}</Attribute>'
+
+    steps = [step_name(k) for k in range(1, done + 1)]
+    skull = "initial/skull" in h5 and all(f"{s}/skull" in h5 for s in steps)
+    free = ""
+    if "free/vertex" in h5:
+        free = ('<Attribute Name="free" AttributeType="Scalar" Center="Node">'
+                + item("free/vertex", str(nv), 'NumberType="UChar" Precision="1"') + "</Attribute>")
+    zero = function("0 * $0", item("initial/skin"))
     grids = []
     for k in range(done + 1):
         if k == 0:
-            geom, attr = item("initial/skin"), ""
+            time, geom, disp = 0.0, item("initial/skin"), zero
+            skull_disp = function("0 * $0", item("initial/skull")) if skull else ""
         else:
-            disp = f"{step_name(k)}/displacement"
-            geom = (f'<DataItem ItemType="Function" Function="$0 + $1" Dimensions="{nv} 3">'
-                    f'{item("initial/skin")}{item(disp)}</DataItem>')
-            attr = (f'<Attribute Name="displacement_mm" AttributeType="Vector" Center="Node">'
-                    f'{item(disp)}</Attribute>')
+            g = h5[steps[k - 1]]
+            time = float(g.attrs.get("fraction", k / planned))
+            disp = item(f"{steps[k - 1]}/displacement")
+            geom = function("$0 + $1", item("initial/skin"), disp)
+            skull_disp = function("$1 - $0", item("initial/skull"), item(f"{steps[k - 1]}/skull")) if skull else ""
+        fields = vector("displacement_mm", disp) + free
+        if skull:
+            fields += vector("skull_displacement_mm", skull_disp)
         grids.append(
-            f'<Grid Name="step{k}" GridType="Uniform"><Time Value="{k}"/>'
+            f'<Grid Name="step{k}" GridType="Uniform"><Time Value="{time:.17g}"/>'
             f'<Topology TopologyType="Triangle" NumberOfElements="{nt}">'
             f'<DataItem Dimensions="{nt} 3" NumberType="Int" Precision="8" Format="HDF">'
             f'{fname}:/mesh/triangles</DataItem>'
-            f'</Topology><Geometry GeometryType="XYZ">{geom}</Geometry>{attr}</Grid>')
+            f'</Topology><Geometry GeometryType="XYZ">{geom}</Geometry>{fields}</Grid>')
     text = ('<?xml version="1.0" ?>\n<Xdmf Version="3.0"><Domain>'
             '<Grid Name="skin" GridType="Collection" CollectionType="Temporal">'
             + "".join(grids) + "</Grid></Domain></Xdmf>\n")

@@ -254,7 +254,9 @@ def test_export_prefix_default_and_errors(result, tmp_path, capsys):
 
 
 def test_xdmf_opens_in_vtk(result):
-    """The XDMF beside the result (written by ResultWriter) is what ParaView reads."""
+    """The XDMF beside the result is what ParaView reads: vtkXdmfReader (the reader behind
+    ParaView's "XDMF Reader") gives time 0 with zero displacement and each step at its
+    fraction of the planned move, with every field at every time."""
     import vtk
     from vtkmodules.util.numpy_support import vtk_to_numpy
     from vtkmodules.vtkCommonExecutionModel import vtkStreamingDemandDrivenPipeline as SDDP
@@ -262,14 +264,21 @@ def test_xdmf_opens_in_vtk(result):
     reader = vtk.vtkXdmfReader()
     reader.SetFileName(os.path.splitext(path)[0] + ".xdmf")
     reader.UpdateInformation()
-    assert tuple(reader.GetOutputInformation(0).Get(SDDP.TIME_STEPS())) == (0.0, 1.0, 2.0)
-    reader.UpdateTimeStep(2.0)
-    grid = reader.GetOutputDataObject(0)
-    assert grid.GetNumberOfCells() == len(info["tri"])
-    disp = np.zeros_like(info["skin"])
-    disp[:, 1] = -AMP * info["bump"]
-    np.testing.assert_allclose(vtk_to_numpy(grid.GetPoints().GetData()), info["skin"] + disp, atol=1e-9)
-    np.testing.assert_allclose(vtk_to_numpy(grid.GetPointData().GetArray("displacement_mm")), disp, atol=1e-9)
+    assert tuple(reader.GetOutputInformation(0).Get(SDDP.TIME_STEPS())) == (0.0, 0.5, 1.0)
+    for time, frac in ((0.0, 0.0), (0.5, 0.5), (1.0, 1.0)):
+        reader.UpdateTimeStep(time)
+        grid = reader.GetOutputDataObject(0)
+        assert grid.GetNumberOfCells() == len(info["tri"])
+        disp = np.zeros_like(info["skin"])
+        disp[:, 1] = -AMP * frac * info["bump"]
+        pd = grid.GetPointData()
+        assert {pd.GetArrayName(i) for i in range(pd.GetNumberOfArrays())} == {
+            "displacement_mm", "free", "skull_displacement_mm"}, time
+        np.testing.assert_allclose(vtk_to_numpy(grid.GetPoints().GetData()), info["skin"] + disp, atol=1e-9)
+        np.testing.assert_allclose(vtk_to_numpy(pd.GetArray("displacement_mm")), disp, atol=1e-9)
+        np.testing.assert_array_equal(vtk_to_numpy(pd.GetArray("free")), info["free"].astype(np.uint8))
+        skull = np.outer(info["jaw"], [0.0, -AMP * frac, 0.0])
+        np.testing.assert_allclose(vtk_to_numpy(pd.GetArray("skull_displacement_mm")), skull, atol=1e-9)
 
 
 def test_inspect_result_summary(result, capsys):
