@@ -213,9 +213,9 @@ class VolumeScene:
         moving = self._segment_of(p_bone) >= 0
         if not moving.any():   # a plan that moves nothing: the model of its segments (its answer is zero)
             moving = np.zeros(len(q_bone), dtype=bool)
-            labels = self._labels_at(p_bone)
+            segment_labels = self._labels_at(p_bone)
             for segment in self.plan.segments:
-                moving |= segment.contains(p_bone, labels)
+                moving |= segment.contains(p_bone, segment_labels)
         pts = [q_bone[moving]]
         if free_vertex.any():
             pts.append(frame.to_grid(self.skin[free_vertex]))
