@@ -22,7 +22,7 @@ from facepetsc.schema import sha256_file
 from .dicom import read_dicom
 from .formats import EXTENSIONS as ITK_EXTENSIONS
 from .formats import is_itk_volume, read_itk_volume
-from .labels import check_labels
+from .labels import check_labels, place_on_grid
 from .orientation import InternalGeometry, describe, index_mm_geometry, to_internal
 
 
@@ -188,6 +188,8 @@ def read_labels(path, volume):
                               f"(DICOM, NIfTI or NRRD); for an .npz/.h5 CT give the labels as .npz")
         labels, geo, _ = to_internal(raw, affine, path)
         if labels.shape != volume.shape or not np.allclose(geo.ct_affine, volume.geometry.ct_affine, atol=1e-3):
+            labels = place_on_grid(labels, geo.ct_affine, volume.geometry.ct_affine, volume.shape, f"--labels {path}")
+        if labels is None:
             raise VolumeError(f"--labels {path}: not on the CT's grid (shape {raw.shape} at {describe(affine)}, "
                               f"origin {np.round(affine[:3, 3], 3).tolist()}; the CT: "
                               f"shape {volume.shape} origin {np.round(volume.source_affine[:3, 3], 3).tolist()})")

@@ -39,6 +39,29 @@ def check_labels(values, path) -> np.ndarray:
     return arr.astype(np.uint16)
 
 
+def place_on_grid(labels, label_affine, ct_affine, ct_shape, path):
+    """A label map on a sub-grid of the CT (same spacing and directions, the origin a whole number of
+    voxels away: 3D Slicer's cropped exports) placed on the CT's grid; None when the grids differ."""
+    la, ca = np.asarray(label_affine, float), np.asarray(ct_affine, float)
+    if not np.allclose(la[:3, :3], ca[:3, :3], atol=1e-4):
+        return None
+    start = np.linalg.solve(ca[:3, :3], la[:3, 3] - ca[:3, 3])
+    if np.abs(start - np.rint(start)).max() > 1e-3:
+        return None
+    start = np.rint(start).astype(int)
+    stop = start + np.array(labels.shape)
+    lo, hi = np.maximum(start, 0), np.minimum(stop, ct_shape)
+    out = np.zeros(ct_shape, labels.dtype)
+    if np.any(hi <= lo):
+        raise LabelError(f"{path}: the label map lies outside the CT")
+    src = tuple(slice(a - s, b - s) for a, b, s in zip(lo, hi, start))
+    inner = labels[src]
+    if np.count_nonzero(inner) != np.count_nonzero(labels):
+        raise LabelError(f"{path}: labelled voxels lie outside the CT")
+    out[tuple(slice(a, b) for a, b in zip(lo, hi))] = inner
+    return out
+
+
 def label_points(labels, spacing, points_mm, reach_voxels=REACH_VOXELS) -> np.ndarray:
     """Label (n,) of each internal-mm point: the nearest labelled voxel within reach, else 0."""
     p = np.asarray(points_mm, float).reshape(-1, 3)

@@ -211,3 +211,28 @@ def test_npz_model_keeps_its_frame(tmp_path):
     assert np.allclose(m["range_attrs"]["to_model_frame"], np.eye(4))
     assert np.allclose(to_lps(m["skin/vertices"], phantom_affine(SPACING), SPACING)[:, 2],
                        PHANTOM_ORIGIN[2] - z)
+
+
+def test_cropped_label_map_is_placed_on_the_ct_grid(case, tmp_path, capsys):
+    """A label map cut to its labels' extent (as 3D Slicer exports segmentations) lands where it belongs;
+    one half a voxel off is refused."""
+    f = case["folder"]
+    a0 = case["a0"]
+    labels_stored, a = variant(case["labels"], a0, (0, 1, 2), (0, 2))
+    nz = np.flatnonzero(labels_stored.any(axis=(1, 2)))
+    ny = np.flatnonzero(labels_stored.any(axis=(0, 2)))
+    k0, j0 = nz[0], ny[0]
+    crop = labels_stored[k0:nz[-1] + 1, j0:ny[-1] + 1, :]
+    a_crop = a.copy()
+    a_crop[:3, 3] = a[:3, :3] @ [k0, j0, 0] + a[:3, 3]
+    write_itk_volume(tmp_path / "crop.nrrd", crop, a_crop)
+    out = tmp_path / "m.h5"
+    assert cli.main(["preprocess", str(f / "ct"), "--out", str(out), "--labels", str(tmp_path / "crop.nrrd"),
+                     "--triangles", "600"]) == 0
+    assert np.array_equal(read_model(out)["labels/volume"], case["labels"])
+    a_off = a_crop.copy()
+    a_off[:3, 3] += 0.5 * a[:3, 0]
+    write_itk_volume(tmp_path / "off.nrrd", crop, a_off)
+    rc = cli.main(["preprocess", str(f / "ct"), "--out", str(tmp_path / "n.h5"), "--labels",
+                   str(tmp_path / "off.nrrd")])
+    assert rc == 2 and "not on the CT's grid" in capsys.readouterr().err
