@@ -325,7 +325,10 @@ def read_dicom(folder, slice_tol=0.01, series=None, modalities=("CT",)) -> Dicom
         datasets[full], raws[full] = ds, raw
         planes.extend(image_planes(ds, full))
     if not planes:
-        raise DicomError(f"{folder}: no DICOM image files found")
+        subs = [n for n in names if os.path.isdir(os.path.join(folder, n))]
+        hint = (f" (sub-folders are not searched; give the series' own folder, e.g. {os.path.join(folder, subs[0])})"
+                if subs else "")
+        raise DicomError(f"{folder}: no DICOM image files found{hint}")
     planes = _check_series(planes, folder, series, tuple(modalities), datasets)
     planes, affine = _geometry(planes, folder, slice_tol, datasets, skipped)
     rows, cols = planes[0].shape

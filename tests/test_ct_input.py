@@ -372,3 +372,21 @@ def test_not_hu_nifti_needs_offset(tmp_path, capsys, small):
     vol, a0 = small
     write_itk_volume(tmp_path / "raw.nii", (vol + 1024).astype(np.int16), a0)
     _cli_refuses(tmp_path, capsys, [tmp_path / "raw.nii"], "--intensity-offset")
+
+
+def test_signed_pixels_and_nested_folder(tmp_path, small):
+    """Signed stored values (HU stored directly, intercept 0) read the same; a parent folder is named."""
+    import pydicom
+    vol, a0 = small
+    folder = _series(tmp_path / "study", vol, a0)
+    for name in os.listdir(folder):
+        path = os.path.join(folder, name)
+        ds = pydicom.dcmread(path)
+        ds.PixelRepresentation = 1
+        ds.RescaleIntercept = 0
+        ds.PixelData = vol[int(ds.InstanceNumber) - 1].astype("<i2").tobytes()
+        ds.save_as(path)
+    data, _, _ = _read_internal(folder)
+    assert np.array_equal(data, vol.astype(np.float32))
+    with pytest.raises(DicomError, match="sub-folders are not searched"):
+        read_dicom(tmp_path / "study")
