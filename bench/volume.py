@@ -31,7 +31,7 @@ CT = os.environ.get("FACEPETSC_CT", os.path.join(os.path.dirname(__file__), ".."
 PLANS = {"cthead_mandible_8mm": "cthead", "cthead_maxilla_5mm": "cthead", "phantom_mandible_8mm": "phantom"}
 BUDGETS = (2500, 7000, 39000)
 TEETH_RAW = 2800      # cthead raw intensity above which bone is enamel/dentine (HU ~1780; docs/surgery.md)
-LIP_Z = (158.0, 172.0)
+LIP_Z = (158.0, 172.0)   # cthead: the lower lip's band (the mouth slit at ~156 mm, 6 mm above it counted too)
 
 
 def sh(cmd, ranks=1, env=None):
@@ -46,13 +46,16 @@ def sh(cmd, ranks=1, env=None):
     return time.perf_counter() - t0
 
 
+REUSE = False   # --reuse: results already on disk are read, not run again (tables and pictures only)
+
+
 def volume_run(model, plan, out, ranks=2, petsc=(), **options):
     """One volume job; returns its figures."""
     cmd = ["facepetsc", "simulate", model, "--plan", plan, "--model", "volume", "--out", out, "--overwrite"]
     for key, value in options.items():
         cmd += [f"--{key.replace('_', '-')}", str(value)]
     load = os.getloadavg()[0]
-    wall = sh(cmd + list(petsc), ranks)
+    wall = float("nan") if REUSE and os.path.exists(out) else sh(cmd + list(petsc), ranks)
     with h5py.File(out) as h5:
         a = h5.attrs
         step = h5["steps/0001"].attrs
@@ -147,10 +150,15 @@ def part_convergence(out, models, plan, sizes):
         row = volume_run(models[("cthead", 7000)], plan, path, voxel_mm=h)
         rows.append({"voxel_mm": h, **row})
         paths[h] = path
-    skin, finest, free = skin_of(paths[min(sizes)])
-    ref2 = skin_of(paths[2.0])[1] if 2.0 in paths else None
+    # the skin displacement from each stored field (one interpolation rule for all)
+    skin, _, free = skin_of(paths[min(sizes)])
+    lips = free & (skin[:, 2] >= LIP_Z[0] - 6.0) & (skin[:, 2] <= LIP_Z[1])
+    field = {h: at_points(volume_field(p), skin) for h, p in paths.items()}
+    finest = field[min(sizes)]
+    ref2 = field.get(2.0)
     for row in rows:
-        d = skin_of(paths[row["voxel_mm"]])[1]
+        d = field[row["voxel_mm"]]
+        row.update({f"vs_finest_off_lips_{k}": v for k, v in difference(d, finest, free & ~lips).items()})
         row.update({f"vs_finest_{k}": v for k, v in difference(d, finest, free).items()})
         if ref2 is not None:
             row.update({f"vs_2mm_{k}": v for k, v in difference(d, ref2, free).items()})
@@ -164,13 +172,14 @@ def part_sensitivity(out, models, plan, base):
                 ("margin 10 mm", {"margin_mm": 10}, ()), ("margin 40 mm", {"margin_mm": 40}, ()),
                 ("cut faces free", {"cut": "free"}, ()),
                 ("rtol 1e-4", {}, ("-ksp_rtol", "1e-4")), ("rtol 1e-8", {}, ("-ksp_rtol", "1e-8"))]
-    skin, d0, free = skin_of(base)
-    lips = free & (skin[:, 2] >= LIP_Z[0]) & (skin[:, 2] <= LIP_Z[1])
+    skin, _, free = skin_of(base)
+    d0 = at_points(volume_field(base), skin)
+    lips = free & (skin[:, 2] >= LIP_Z[0] - 6.0) & (skin[:, 2] <= LIP_Z[1])
     rows = []
     for name, options, petsc in variants:
         path = os.path.join(out, f"sens_{name.replace(' ', '_')}.h5")
         row = volume_run(models[("cthead", 7000)], plan, path, petsc=petsc, voxel_mm=2.0, **options)
-        d = skin_of(path)[1]
+        d = at_points(volume_field(path), skin)
         rows.append({"variant": name, **difference(d, d0, free),
                      **{f"lips_{k}": v for k, v in difference(d, d0, lips).items()},
                      "iterations": row["iterations"], "total_s": row["total_s"]})
@@ -179,7 +188,7 @@ def part_sensitivity(out, models, plan, base):
     volume_run(models["teeth"], plan, bonded, voxel_mm=2.0)
     slip = os.path.join(out, "sens_teeth_slip.h5")
     row = volume_run(models["teeth"], plan, slip, voxel_mm=2.0, teeth="slip")
-    db, ds = skin_of(bonded)[1], skin_of(slip)[1]
+    db, ds = at_points(volume_field(bonded), skin), at_points(volume_field(slip), skin)
     rows.append({"variant": "teeth slip (vs bonded)", **difference(ds, db, free),
                  **{f"lips_{k}": v for k, v in difference(ds, db, lips).items()},
                  "iterations": row["iterations"], "total_s": row["total_s"]})
@@ -220,7 +229,8 @@ def surface_runs(out, model, plan_path, scene, tag, field, budget):
         with open(plan, "w") as f:
             f.write(t)
         res = os.path.join(out, f"surf_{tag}_{budget}_{spring}_{margin:g}_{steps}.h5")
-        wall = sh(["facepetsc", "simulate", model, "--plan", plan, "--out", res, "--overwrite"], ranks=2)
+        wall = float("nan") if REUSE and os.path.exists(res) else sh(
+            ["facepetsc", "simulate", model, "--plan", plan, "--out", res, "--overwrite"], ranks=2)
         skin, d, free = skin_of(res)
         with h5py.File(res) as h5:
             total = float(h5.attrs["total_s"])
@@ -295,6 +305,8 @@ def pictures(out, conv, surf, base):
 
 
 def run_volume(args):
+    global REUSE
+    REUSE = args.reuse
     out = args.out
     os.makedirs(out, exist_ok=True)
     models = prepare(out)

@@ -100,4 +100,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     volume.add_argument("--sizes", type=float, nargs="+", default=[4.0, 3.0, 2.0, 1.5],
                         help="voxel sizes of the convergence study (mm, coarse to fine)")
     volume.add_argument("--repeat", type=int, default=2, help="runs per solver configuration (medians)")
+    volume.add_argument("--reuse", action="store_true",
+                        help="read the results already in --out instead of running them again (tables, pictures)")
     volume.set_defaults(func=cmd_volume)

@@ -27,7 +27,8 @@ normal component of the teeth's motion (penalty, solvers/volume.py).
 The skin displacement at a surface vertex is the trilinear interpolation of
 the node field inside its voxel, the weights renormalised over nodes that
 carry tissue or bone (a vertex in an air voxel next to the skin is not pulled
-towards the zero of empty nodes).
+towards the zero of empty nodes); a vertex whose voxel has no such node takes
+the nearest one within 2 voxels.
 """
 import numpy as np
 from scipy import ndimage
@@ -324,7 +325,19 @@ def interpolate_nodes(u, carries, lo, h, frame, points):
     w = np.where(carries[zc, yc, xc], w, 0.0)
     total = w.sum(axis=1, keepdims=True)
     w = np.divide(w, total, out=np.zeros_like(w), where=total > 0)
-    out = np.einsum("na,nac->nc", w, u[zc, yc, xc]) @ frame.rotation.T
+    values = np.einsum("na,nac->nc", w, u[zc, yc, xc])
+    # a point whose voxel has no material at its corners (skin bridging a gap
+    # of air, e.g. the mouth slit): the nearest node with material, within 2 voxels
+    lost = np.flatnonzero(inside & (total[:, 0] == 0))
+    if lost.size:
+        dist, nearest = ndimage.distance_transform_edt(~carries, return_indices=True)
+        node = np.clip(np.rint(g[lost]).astype(np.int64), 0, shape)[:, ::-1]            # z y x
+        kz, ky, kx = node[:, 0], node[:, 1], node[:, 2]
+        near = dist[kz, ky, kx] <= 2.0
+        at = nearest[:, kz, ky, kx]
+        values[lost[near]] = u[at[0, near], at[1, near], at[2, near]]
+        total[lost[near]] = 1.0
+    out = values @ frame.rotation.T
     inside &= total[:, 0] > 0
     out[~inside] = 0.0
     return out, inside
