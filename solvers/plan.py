@@ -31,8 +31,8 @@ Example (run/plans/*.toml)::
     [loading]
     steps = 1
     spring_model = "tissue"    # or "coupled" (isotropic, the previous default), "paper" (the seed's one-way forces)
-    force_scale = 1e-5         # k_c (default per model: DEFAULT_FORCE_SCALE)
-    transverse_ratio = 0.35    # tissue: transverse / axial spring stiffness
+    force_scale = 5e-5         # k_c (default per model: DEFAULT_FORCE_SCALE)
+    transverse_ratio = 0.1     # tissue: transverse / axial spring stiffness
     sliding_teeth = true       # tissue: springs ending on teeth act only along the tooth's normal
     stiffening = 1.0           # strain stiffening of the surface between steps
     initialisation = "lsq"     # or "seed", "range"
@@ -64,19 +64,19 @@ TOP_KEYS = {"segment", "teeth", "boundary", "material", "loading"}
 SPRING_MODELS = ("tissue", "coupled", "paper")
 
 # k_c. tissue: a spring's axial stiffness is k_c (k_i / n_i) c / l, l its soft
-# length; k_c = 1e-5 makes the springs under a vertex (c ~ 25, l ~ 10 mm)
-# about as stiff as alpha = 0.01 over a patch of the tissue's thickness: the
-# skin's transition between moving and fixed bone is about as wide as the
-# tissue is thick (docs/surgery.md; bench/calibrate_springs.py fits it against
-# the volumetric reference).
+# length. Calibrated against the volumetric reference (2 mm voxels, bonded
+# teeth) on the shipped CT's 8 mm lower-jaw plan: 1.55 mm RMS over the free
+# skin; checks: the 5 mm upper-jaw plan 0.86 mm, the phantom 1.76 mm
+# (`facepetsc bench calibrate-springs`, docs/surgery.md).
 # coupled: the springs dominate alpha, beta = 0.01, 0.02 by orders of
 # magnitude, so k_c = 1 pins the skin to the bone where springs attach.
 # paper: forces ~ k_c c |t| per unit area against K ~ alpha: calibrated on the
 # shipped CT (7k triangles, one step) so that the soft-tissue chin follows an
 # 8 mm advance 1:1; on the phantom the same k_c gives 0.25 (docs/surgery.md).
-DEFAULT_FORCE_SCALE = {"tissue": 1e-5, "coupled": 1.0, "paper": 8.2e-8}
-# tissue: transverse / axial stiffness of a spring, G / E = 1 / (2 (1 + nu)) at nu = 0.45
-DEFAULT_TRANSVERSE_RATIO = 0.35
+DEFAULT_FORCE_SCALE = {"tissue": 5e-5, "coupled": 1.0, "paper": 8.2e-8}
+# tissue: transverse / axial stiffness of a spring; fitted with k_c (0.35 and 1 fit worse). It is
+# G / M of a laterally confined layer, (1 - 2 nu) / (2 (1 - nu)) = 0.09 at nu = 0.45.
+DEFAULT_TRANSVERSE_RATIO = 0.1
 
 
 class Segment:

@@ -13,7 +13,7 @@ from facepetsc.preprocess.phantom import HU
 from facepetsc.results import ResultFile
 from facepetsc.schema import read_model
 from facepetsc.solvers.assembly import FEMSystem
-from facepetsc.solvers.plan import parse_plan
+from facepetsc.solvers.plan import DEFAULT_FORCE_SCALE, parse_plan
 from facepetsc.solvers.scene import Scene
 from facepetsc.solvers.simulate import run_simulation
 from facepetsc.solvers.spring_system import BlockSpringSolver, spring_blocks, vertex_sums
@@ -178,7 +178,7 @@ def test_softer_springs_let_the_skin_lag_behind(model):
     bone lag further behind it (the isotropic springs stiff against the
     surface did not: their skin interpolated the bone whatever k_c)."""
     scene, base, _ = solve(model, plan_text())
-    _, half, _ = solve(model, plan_text(loading="force_scale = 5e-6"))
+    _, half, _ = solve(model, plan_text(loading=f"force_scale = {0.5 * DEFAULT_FORCE_SCALE['tissue']}"))
     softer = dict(model)
     softer["springs/stiffness"] = 0.5 * model["springs/stiffness"]
     _, soft_tissue, _ = solve(softer, plan_text())
