@@ -282,3 +282,21 @@ def test_result_carries_the_bone_and_its_transforms(model_path, model, tmp_path)
     moved = skull0 @ T[0, :3, :3].T + T[0, :3, 3]
     members = parsed.segments[0].contains(skull0) & model["skull/hit"].astype(bool)
     np.testing.assert_allclose(step["skull"][members], moved[members], atol=1e-12)
+
+
+def test_default_prediction_against_the_volumetric_reference(model_path, model, tmp_path):
+    """The phantom at 4 mm voxels (a small, fast reference): the default tissue
+    springs lie within 2 mm RMS of the volumetric model over the free skin and
+    much closer than the isotropic springs did (the issue's target, 1 mm, is
+    not met yet: docs/surgery.md)."""
+    from facepetsc.solvers.simulate_volume import run_volume_simulation
+    plan = tmp_path / "plan.toml"
+    plan.write_text(plan_text())
+    ref, _ = run_volume_simulation(model_path, str(plan), str(tmp_path / "volume.h5"), voxel_mm=4.0)
+    scene, tissue_d, _ = solve(model, plan_text())
+    _, coupled_d, _ = solve(model, plan_text(model="coupled"))
+    free = scene.free_vertex
+    rms = lambda d: float(np.sqrt(np.mean(np.sum((d - ref)[free] ** 2, axis=1))))  # noqa: E731
+    assert free.sum() > 100
+    assert rms(tissue_d) < 2.0, rms(tissue_d)
+    assert rms(tissue_d) < 0.75 * rms(coupled_d), (rms(tissue_d), rms(coupled_d))
