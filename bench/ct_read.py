@@ -7,6 +7,12 @@ and as NIfTI, then times the whole read into the internal frame
 (facepetsc.preprocess.ct_io.read_volume: tags, checks, decode, HU, hash,
 reorientation). Prints the median of the repeats; the target for the
 512 x 512 x 300 series is under 5 s.
+
+`--cthead` instead checks issue 11's headline case: the shipped CT written
+as a CT series in true HU, slices ordered with +z towards the head (the
+usual DICOM order), columns towards the patient's left, file names
+shuffled; preprocessed with the defaults beside the .npz, it must give the
+same face range and vertex count.
 """
 from __future__ import annotations
 
@@ -20,9 +26,15 @@ import time
 import numpy as np
 
 from facepetsc.preprocess.ct_io import read_volume
+from facepetsc.preprocess.defaults import default_params
 from facepetsc.preprocess.dicom import write_dicom
 from facepetsc.preprocess.formats import write_itk_volume
+from facepetsc.preprocess.orientation import internal_affine
 from facepetsc.preprocess.phantom import Phantom
+from facepetsc.preprocess.pipeline import run_pipeline
+
+# the shipped CT beside the checkout (../shared/data); FACEPETSC_CT overrides
+CTHEAD = os.environ.get("FACEPETSC_CT", os.path.join(os.getcwd(), "..", "shared", "data", "cthead.npz"))
 
 
 def synthetic_ct(shape):
@@ -50,8 +62,52 @@ def _size_mb(path):
     return sum(os.path.getsize(os.path.join(path, n)) for n in os.listdir(path)) / 1e6
 
 
+def run_cthead(args: argparse.Namespace) -> int:
+    """The shipped CT as .npz and as a usual-order DICOM series: the same model (issue 11)."""
+    npz = read_volume(CTHEAD)
+    hu = np.clip(np.round(npz.data), -1024, 3071).astype(np.int16)
+    # internal frame -> slices feet to head (k -> S), columns to the patient's left (i -> L)
+    stored = np.ascontiguousarray(hu[::-1, :, ::-1])
+    flip = np.array([[-1.0, 0, 0, hu.shape[0] - 1], [0, 1, 0, 0], [0, 0, -1, hu.shape[2] - 1], [0, 0, 0, 1]])
+    affine = internal_affine(npz.spacing, (-75.7, -179.0, -158.0)) @ flip
+    names = [f"IM{v:05d}" for v in np.random.default_rng(0).permutation(hu.shape[0])]
+    work = tempfile.mkdtemp(prefix="facepetsc-cthead-dicom-")
+    rows = []
+    try:
+        folder = write_dicom(os.path.join(work, "series"), stored, affine, names=names)
+        for label, source in (("cthead.npz", CTHEAD), ("DICOM series (+z to the head, shuffled)", folder)):
+            t = time.perf_counter()
+            model, info = run_pipeline(source, default_params())
+            face = info["params"]["face_range"]
+            z = model["skin/vertices"][:, 2]     # run_pipeline's positions are internal (head to neck)
+            rows.append({"input": label, "frame": info["geometry"].frame, "vertices": len(model["skin/vertices"]),
+                         "face_z_mm": round(float(np.ptp(z)), 1), "nose_tip_z_mm": face["nose_tip_z_mm"],
+                         "chin_end_z_mm": face["chin_end_z_mm"], "forehead_end_z_mm": face["forehead_end_z_mm"],
+                         "seconds": round(time.perf_counter() - t, 1)})
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    _table(rows, args.csv)
+    return 0
+
+
+def _table(rows, path):
+    head = list(rows[0])
+    print("  ".join(f"{h:>17s}" for h in head))
+    for r in rows:
+        print("  ".join(f"{str(r[h]):>17s}" for h in head))
+    if path:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=head)
+            w.writeheader()
+            w.writerows(rows)
+        print(f"wrote {path}")
+
+
 def run_ct_read(args: argparse.Namespace) -> int:
     from pydicom.uid import JPEGLSLossless
+    if args.cthead:
+        return run_cthead(args)
     shape = tuple(int(v) for v in args.shape.split(","))
     vol = synthetic_ct(shape)
     # the reader sees the usual scanner order: feet-to-head slices
@@ -89,15 +145,5 @@ def run_ct_read(args: argparse.Namespace) -> int:
             shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    head = ["case", "shape", "files", "size_mb", "write_s", "read_median_s", "read_min_s", "mb_per_s"]
-    print("  ".join(f"{h:>17s}" for h in head))
-    for r in rows:
-        print("  ".join(f"{str(r[h]):>17s}" for h in head))
-    if args.csv:
-        os.makedirs(os.path.dirname(os.path.abspath(args.csv)), exist_ok=True)
-        with open(args.csv, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-        print(f"wrote {args.csv}")
+    _table(rows, args.csv)
     return 0

@@ -75,6 +75,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ct_read.add_argument("--shape", default="300,512,512", help="nz,ny,nx")
     ct_read.add_argument("--repeat", type=int, default=3)
     ct_read.add_argument("--all", action="store_true", help="also JPEG-LS compressed and NIfTI")
+    ct_read.add_argument("--cthead", action="store_true",
+                         help="instead: the shipped CT as a usual-order DICOM series against the .npz (same model)")
     ct_read.add_argument("--csv", default="out/bench_ct_read.csv")
     ct_read.set_defaults(func=cmd_ct_read)
 
