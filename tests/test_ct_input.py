@@ -390,3 +390,18 @@ def test_signed_pixels_and_nested_folder(tmp_path, small):
     assert np.array_equal(data, vol.astype(np.float32))
     with pytest.raises(DicomError, match="sub-folders are not searched"):
         read_dicom(tmp_path / "study")
+
+
+def test_tiny_obliquity_kept_exactly(tmp_path, small):
+    """Direction cosines a hair off the axes (rounding in real headers) are accepted, and the map to LPS
+    is the file's own affine, not the snapped one."""
+    vol, a0 = small
+    a = _rotated(a0, 0.05)
+    got = read_dicom(write_dicom(tmp_path / "s", vol, a))
+    data, geo, _ = to_internal(got.data, got.affine)
+    assert np.array_equal(data, vol.astype(np.float32))
+    idx = np.array([[3.0, 5.0, 7.0], [9.0, 27.0, 1.0]])
+    mm = idx[:, ::-1] * np.array(SPACING)[::-1]
+    np.testing.assert_allclose(geo.to_frame(mm), idx @ a[:3, :3].T + a[:3, 3], atol=1e-9)
+    with pytest.raises(OrientationError, match="oblique"):
+        to_internal(got.data, _rotated(a0, 0.2))
