@@ -236,3 +236,45 @@ def test_cropped_label_map_is_placed_on_the_ct_grid(case, tmp_path, capsys):
     rc = cli.main(["preprocess", str(f / "ct"), "--out", str(tmp_path / "n.h5"), "--labels",
                    str(tmp_path / "off.nrrd")])
     assert rc == 2 and "not on the CT's grid" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def npz_model(case):
+    """The same phantom as .npz (CT-index-mm), preprocessed with the same options."""
+    folder = case["folder"]
+    np.savez(folder / "ct.npz", volume=case["vol"], spacing_mm=SPACING, intensity_offset=0.0)
+    assert cli.main(["preprocess", str(folder / "ct.npz"), "--out", str(folder / "npz.h5"),
+                     "--triangles", "1200"]) == 0
+    return read_model(folder / "npz.h5")
+
+
+def _run(model, text):
+    scene = Scene(model, parse_plan(text))
+    nv = len(scene.uv)
+    d, skull, factor = np.zeros((scene.dofmap.ndof, 3)), scene.skull0.copy(), None
+    for k in range(1, scene.plan.loading["steps"] + 1):
+        d, skull, factor, _ = scene.run_step(k, d, skull, factor)
+    return scene, d[0:3 * nv:3]
+
+
+@pytest.mark.parametrize("init, springs", [("lsq", "coupled"), ("seed", "paper"), ("range", "coupled")])
+def test_surgery_is_the_same_in_patient_coordinates(case, npz_model, init, springs):
+    """The solve in LPS (range-map surface evaluated through to_model_frame) equals the solve in
+    CT-index-mm mapped by the rotation between them: the same plan, written in each frame."""
+    m, m0, ph = case["model"], npz_model, case["phantom"]
+    rot = m["range_attrs"]["to_model_frame"][:3, :3]
+    assert np.allclose(rot, np.diag([-1.0, 1.0, -1.0]))
+    z_int = ph.z_jaw + ph.jaw_gap / 2
+    body = ("translation_mm = [{t}]\n[boundary]\nmode = \"auto\"\nmargin_mm = 10.0\n[loading]\nsteps = 2\n"
+            f"initialisation = \"{init}\"\nspring_model = \"{springs}\"\n")
+    plan_npz = ("[[segment]]\nname = \"jaw\"\nbox_min_mm = [-1e4, -1e4, %r]\nbox_max_mm = [1e4, 1e4, 1e4]\n" % z_int
+                + body.format(t="1.0, -4.0, 2.0"))
+    plan_lps = ("[[segment]]\nname = \"jaw\"\nbox_min_mm = [-1e4, -1e4, -1e4]\nbox_max_mm = [1e4, 1e4, %r]\n"
+                % (PHANTOM_ORIGIN[2] - z_int) + body.format(t="-1.0, -4.0, -2.0"))
+    s0, d0 = _run(m0, plan_npz)
+    s1, d1 = _run(m, plan_lps)
+    assert np.array_equal(s0.moving_skull, s1.moving_skull) and s0.moving_skull.any()
+    for name in s0.init_report:
+        np.testing.assert_allclose(s1.init_report[name], s0.init_report[name], rtol=1e-9, atol=1e-12)
+    assert np.abs(d0).max() > 0.5
+    np.testing.assert_allclose(d1, d0 @ rot.T, rtol=0, atol=1e-8 * np.abs(d0).max())
