@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from facepetsc.outputs import compare, landmarks, report
+from facepetsc.outputs.render import parse_size
 from facepetsc.schema import atomic_write_text
 
 
@@ -28,7 +29,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    report.build_report(args.file, args.out, reference=args.reference, step=args.step)
+    report.build_report(args.file, args.out, reference=args.reference, step=args.step, size=parse_size(args.size))
     return 0
 
 
@@ -53,6 +54,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("file", help="result.h5")
     p.add_argument("--out", required=True, help="HTML file to write (e.g. report.html)")
     p.add_argument("--step", type=int, default=None, help="step K (1-based; default the last)")
+    p.add_argument("--size", default="1500x1000", help="prediction picture WIDTHxHEIGHT (default 1500x1000)")
     p.add_argument("--reference", default=None,
                    help="a second result (e.g. the volumetric one) to compare with: adds the comparison table")
     p.set_defaults(func=cmd_report)

@@ -10,6 +10,7 @@ skin, profile and frontal, each with its colour bar.
 """
 import json
 import os
+import re
 
 import numpy as np
 
@@ -37,7 +38,15 @@ def plan_summary(text):
         text = text.decode(errors="replace")
     text = str(text or "")
     lines = [s.strip() for s in text.splitlines()]
-    name = next((s.lstrip("# ").strip() for s in lines if s.startswith("#")), "") or "unnamed plan"
+    # the name: the first sentence of the comment block the plan starts with
+    head = []
+    for line in lines:
+        if not line.startswith("#"):
+            if head or line:
+                break
+            continue
+        head.append(line.lstrip("#").strip())
+    name = re.split(r"[.:;](?:\s|$)", " ".join(head))[0].strip() or "unnamed plan"
     moves = []
     try:
         import tomllib
@@ -66,10 +75,10 @@ def closest_point_weights(points, triangles, targets):
     loc = vtkStaticCellLocator()
     loc.SetDataSet(mesh)
     loc.BuildLocator()
+    from vtkmodules.vtkCommonCore import reference
     cell = np.empty(len(targets), np.int64)
     closest = np.empty((len(targets), 3))
-    import vtk
-    cid, sub, d2 = vtk.reference(0), vtk.reference(0), vtk.reference(0.0)
+    cid, sub, d2 = reference(0), reference(0), reference(0.0)
     c = [0.0, 0.0, 0.0]
     for i, p in enumerate(np.asarray(targets, float)):     # VTK's locator answers one point per call
         loc.FindClosestPoint(p, c, cid, sub, d2)

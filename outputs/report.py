@@ -130,8 +130,8 @@ def _table(table_id, header, rows, text_cols=(0,)):
     return "".join(out)
 
 
-def build_report(path, out, reference=None, step=None, pictures=True):
-    """Write the HTML report (atomically); returns its path."""
+def build_report(path, out, reference=None, step=None, pictures=True, size=(1500, 1000)):
+    """Write the HTML report (atomically); returns its path. size: of the prediction picture."""
     from .profile import profile_picture, volume_slice_picture
     from .render import render_result
     rows, lm_info = lm.result_landmarks(path, step)
@@ -155,15 +155,15 @@ def build_report(path, out, reference=None, step=None, pictures=True):
         if pictures:
             parts.append("<h2>Pictures</h2>")
             png = os.path.join(tmp, "prediction.png")
-            render_result(path, png, step=lm_info["step"], size=(1500, 1000), skull=skull)
+            render_result(path, png, step=lm_info["step"], size=size, skull=skull)
             parts.append(_img(png, "before, after and the signed distance after - before (mm, + = forward/outward)"))
             png = os.path.join(tmp, "profile.png")
-            note = profile_picture(path, png, step=lm_info["step"])
+            note = profile_picture(path, png, step=lm_info["step"], size=(int(0.47 * size[0]), int(0.9 * size[1])))
             parts.append(_img(png, "mid-sagittal profile, landmarks and their movement (mm, along the face direction)"
                               + (f"; {note}" if note else "")))
             if info["model kind"] == "volume":
                 png = os.path.join(tmp, "slice.png")
-                reason = volume_slice_picture(path, png)
+                reason = volume_slice_picture(path, png, size=(int(0.53 * size[0]), int(0.9 * size[1])))
                 if reason is None:
                     parts.append(_img(png, "volumetric model: forward tissue displacement through the "
                                            "mid-sagittal plane (mm, last step)"))
@@ -173,7 +173,7 @@ def build_report(path, out, reference=None, step=None, pictures=True):
             comparison = compare.compare_results(path, reference, step, None)
             if pictures:
                 png = os.path.join(tmp, "difference.png")
-                compare.render_difference(comparison, png)
+                compare.render_difference(comparison, png, size=(size[0], int(0.47 * size[1])))
                 parts.append(_img(png, f"|d - d_reference| against {os.path.basename(os.fspath(reference))}"))
         parts.append("<h2>Landmarks</h2>")
         parts.append(f'<p class="small">mm; d_anterior is the movement along the face direction; bone movement '

@@ -130,7 +130,8 @@ def render_scalar_panels(out, points, triangles, values, frame, size=(1500, 700)
         sm = plt.cm.ScalarMappable(norm=Normalize(*clim), cmap=cmap)
         fig.colorbar(sm, ax=ax, fraction=0.046, pad=0.02, label=bar_title)
     if title:
-        fig.suptitle(title, fontsize=11)
+        fig.suptitle(title, fontsize=10)
+        fig.subplots_adjust(top=1.0 - 0.05 * (title.count("\n") + 2) * 700 / size[1])
     save_figure(fig, out)
 
 
