@@ -25,9 +25,9 @@ Everything is measured in the anatomical frame of the file (root attributes
 - soft-tissue pogonion: the chin, the third prominence (the second when the
   lips are not resolved); undefined at the end of the profile (the chin
   continues outside the mesh);
-- soft-tissue menton: the lowest profile point below the pogonion in front
-  of the coronal plane through B'; undefined when the mesh stops before the
-  chin turns under.
+- soft-tissue menton: where the chin turns under, the first point below the
+  pogonion where the profile runs back faster than 45 degrees; undefined
+  when the mesh stops before that.
 
 Bone landmarks (when the result holds the bone surface, `hard_landmarks`)
 come from the bone's profile in the same plane, in height windows set by the
@@ -287,15 +287,18 @@ def soft_landmarks(profile, prominence=MIN_PROMINENCE_MM, smooth=SMOOTH_MM):
     if pog >= n - edge:
         return undefined("soft_pogonion", "the profile ends (edge of the mesh) at the chin")
     out["soft_pogonion"] = (pog, None)
-    # menton: the lowest point below Pog' still in front of the coronal plane through B'
-    bp = out["soft_b_point"][0]
-    behind = np.flatnonzero(a[pog:] < a[bp])
-    if behind.size == 0 or pog + behind[0] - 1 >= n - edge:
+    # menton: where the chin turns under, the first point below Pog' where the
+    # profile runs back faster than 45 degrees (the submental surface)
+    under = np.flatnonzero(slope[pog:] <= -1.0)
+    if under.size == 0 or pog + under[0] >= n - edge:
         out["soft_menton"] = (None, "the mesh stops before the chin turns under")
-    elif behind[0] - 1 < edge:
-        out["soft_menton"] = (None, "the profile recedes from the pogonion without a chin underside")
     else:
-        out["soft_menton"] = (pog + int(behind[0]) - 1, None)
+        # the corner itself: the first sample whose step to the next (unsmoothed) is that steep
+        k0 = pog + int(under[0])
+        lo, hi = max(k0 - window, pog), min(k0 + window, n - 1)
+        step = np.diff(a[lo:hi + 1]) / np.maximum(np.diff(-h[lo:hi + 1]), 1e-12)
+        steep_step = np.flatnonzero(step <= -1.0)
+        out["soft_menton"] = ((lo + int(steep_step[0])) if steep_step.size else k0, None)
     return out
 
 
