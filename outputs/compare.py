@@ -21,12 +21,24 @@ from . import landmarks as lm
 from .regions import LABELS as REGION_LABELS
 from .regions import REGIONS, face_regions
 
+# the volumetric model's choices that move its skin by 0.2-0.6 mm RMS each (DESIGN 2.7): shown beside a comparison
+VOLUME_SETTINGS = ("voxel_mm", "poisson", "margin_mm", "moduli", "teeth", "cut")
+
+
+def _plain(value):
+    if isinstance(value, bytes):
+        return value.decode(errors="replace")
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
 
 def read_skin(path, step=None):
     """What compare needs from one result: skin before, triangles, displacement, free, frame."""
     with ResultFile(path) as res:
         st = res.step(step)
-        return {"path": os.fspath(path), "kind": res.model_kind, "step": st["step"],
+        settings = {k: _plain(res.attrs[k]) for k in VOLUME_SETTINGS if k in res.attrs}
+        return {"path": os.fspath(path), "kind": res.model_kind, "step": st["step"], "settings": settings,
                 "skin": res.initial_skin, "triangles": res.triangles, "displacement": st["displacement"],
                 "free": res.free, "frame": lm.anatomical_frame(res.attrs),
                 "plan": plan_summary(res.attrs.get("plan", ""))}
@@ -135,8 +147,10 @@ def compare_results(path_a, path_b, step_a=None, step_b=None):
         m = masks[name] & free
         regions[name] = dict(stats(length[m]), mean_a_mm=float(np.linalg.norm(a["displacement"][m], axis=1).mean())
                              if m.any() else None)
-    out = {"a": {"path": a["path"], "model": a["kind"], "step": a["step"], "plan": a["plan"][0]},
-           "b": {"path": b["path"], "model": b["kind"], "step": b["step"], "plan": b["plan"][0]},
+    out = {"a": {"path": a["path"], "model": a["kind"], "step": a["step"], "plan": a["plan"][0],
+                 "settings": a["settings"]},
+           "b": {"path": b["path"], "model": b["kind"], "step": b["step"], "plan": b["plan"][0],
+                 "settings": b["settings"]},
            "free_skin": dict(stats(length[free]),
                              mean_a_mm=float(np.linalg.norm(a["displacement"][free], axis=1).mean())
                              if free.any() else None),
@@ -163,13 +177,19 @@ COLUMNS = ("region", "vertices", "RMS mm", "p90 mm", "max mm", "mean |d_A| mm")
 
 def text_table(result):
     a, b = result["a"], result["b"]
-    lines = [f"A: {a['path']} ({a['model']}, step {a['step']}, plan: {a['plan']})",
-             f"B: {b['path']} ({b['model']}, step {b['step']}, plan: {b['plan']})",
+    lines = [f"A: {a['path']} ({a['model']}, step {a['step']}, plan: {a['plan']}){settings_text(a)}",
+             f"B: {b['path']} ({b['model']}, step {b['step']}, plan: {b['plan']}){settings_text(b)}",
              "|d_A - d_B| over A's free skin vertices, mm:",
              "  " + "".join(f"{c:>14}" if i else f"{c:<12}" for i, c in enumerate(COLUMNS))]
     for row in comparison_rows(result):
         lines.append("  " + "".join(f"{c:>14}" if i else f"{c:<12}" for i, c in enumerate(row)))
     return "\n".join(lines)
+
+
+def settings_text(side):
+    """'; voxel_mm 2, poisson 0.45 ...' for a volumetric result, '' otherwise."""
+    items = side.get("settings") or {}
+    return ("; " + ", ".join(f"{k} {v}" for k, v in items.items())) if items else ""
 
 
 def json_text(result):

@@ -185,9 +185,12 @@ def build_report(path, out, reference=None, step=None, pictures=True, size=(1500
                      + _table("landmarks", lm.CSV_COLUMNS, lm.table_cells(rows), text_cols) + "</div>")
         if comparison is not None:
             parts.append("<h2>Comparison with the reference</h2>")
-            parts.append(f'<p class="small">reference: {html.escape(comparison["b"]["path"])} '
-                         f'({html.escape(comparison["b"]["model"])}, step {comparison["b"]["step"]}); '
-                         f'|d - d_reference| over the free skin and per region (regions from the landmarks).</p>')
+            ref = comparison["b"]
+            parts.append(f'<p class="small">reference: {html.escape(ref["path"])} '
+                         f'({html.escape(ref["model"])}, step {ref["step"]}{html.escape(compare.settings_text(ref))}); '
+                         f'|d - d_reference| over the free skin and per region (regions from the landmarks). '
+                         f'The volumetric reference has its own uncertainty: its voxel size, where its region is '
+                         f'cut, Poisson ratio and stiffness map each move the skin by 0.2-0.6 mm RMS.</p>')
             parts.append(_table("comparison", compare.COLUMNS, compare.comparison_rows(comparison)))
     parts.append("<h2>Model and solver</h2>")
     parts.append(_table("summary", ("item", "value"), list(info.items()), text_cols=(0, 1)))
