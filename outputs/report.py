@@ -180,9 +180,11 @@ def build_report(path, out, reference=None, step=None, pictures=True, size=(1500
                      f'from {html.escape(lm_info["bone_source"])}; ratio = soft / bone movement along the face '
                      f'direction, undefined when the bone moved less than {lm.MIN_BONE_MOVE_MM:g} mm. '
                      f'Definitions: docs/outputs.md.</p>')
+        parts.append(_table("landmark_summary", SUMMARY_COLUMNS, summary_rows(rows), text_cols=(0, 6)))
         text_cols = (0, 1, lm.CSV_COLUMNS.index("bone_source"))
-        parts.append('<div style="overflow-x:auto">'
-                     + _table("landmarks", lm.CSV_COLUMNS, lm.table_cells(rows), text_cols) + "</div>")
+        parts.append('<details><summary>all columns (the CSV: positions before and after, every component)'
+                     '</summary><div style="overflow-x:auto">'
+                     + _table("landmarks", lm.CSV_COLUMNS, lm.table_cells(rows), text_cols) + "</div></details>")
         if comparison is not None:
             parts.append("<h2>Comparison with the reference</h2>")
             ref = comparison["b"]
@@ -204,6 +206,25 @@ def build_report(path, out, reference=None, step=None, pictures=True, size=(1500
            f"<title>facepetsc report: {html.escape(plan_name)}</title><style>{CSS}</style></head><body>"
            + "\n".join(parts) + "</body></html>\n")
     atomic_write_text(out, doc)
+    return out
+
+
+SUMMARY_COLUMNS = ("landmark", "forward mm", "up mm", "|d| mm", "bone forward mm", "soft/bone", "note")
+
+
+def summary_rows(rows):
+    """The short landmark table: movement along the face direction first."""
+    out = []
+    for row in rows:
+        if row["status"] != "ok":
+            out.append((row["label"], "", "", "", "", "", row["status"]))
+            continue
+        bone = "bone_d_anterior" in row
+        note = (f"bone moved < {lm.MIN_BONE_MOVE_MM:g} mm" if bone and row.get("ratio") is None
+                else "" if bone else "no bone counterpart" if lm.HARD_COUNTERPART[row["landmark"]] is None
+                else "no bone movement stored")
+        out.append((row["label"], lm.fmt(row["d_anterior"]), lm.fmt(row["d_superior"]), lm.fmt(row["d_norm"]),
+                    lm.fmt(row["bone_d_anterior"]) if bone else "", lm.fmt(row.get("ratio")) if bone else "", note))
     return out
 
 
