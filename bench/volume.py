@@ -260,7 +260,9 @@ def pictures(out, conv, surf, base):
     fig, axes = plt.subplots(1, 3, figsize=(16, 4.8))
     if conv:
         h = [r["voxel_mm"] for r in conv[:-1]]
-        for key, label in (("vs_finest_rms_mm", "RMS"), ("vs_finest_p90_mm", "p90"), ("vs_finest_max_mm", "max")):
+        for key, label in (("vs_finest_rms_mm", "RMS, free skin"), ("vs_finest_p90_mm", "p90, free skin"),
+                           ("vs_finest_off_lips_rms_mm", "RMS, off the lips"),
+                           ("vs_finest_off_lips_p90_mm", "p90, off the lips")):
             axes[0].loglog(h, [r[key] for r in conv[:-1]], "o-", label=label)
         axes[0].set_xlabel("voxel size (mm)")
         axes[0].set_ylabel(f"skin displacement vs {conv[-1]['voxel_mm']:g} mm (mm)")

@@ -34,7 +34,10 @@ from facepetsc.errors import InputError, NumericalError
 from .assembly import KSP_REASONS, mpi_comm
 
 DEFAULT_RTOL = 1e-6
-SLIP_PENALTY = 1e4      # times the mean diagonal: normal constraint met to ~1e-4 relative
+# slip penalty, times a typical diagonal entry: the normal constraint is met to ~1/penalty
+# relative. 1e2 moves the shipped CT's skin by < 0.01 mm against 1e4 while CG needs 3x
+# fewer iterations (191 against 539 at 4 mm; bonded: 25) -- docs/surgery.md
+SLIP_PENALTY = 1e2
 CHUNK = 8192            # elements per insertion call (bounds the memory of element matrices)
 
 
@@ -46,7 +49,8 @@ class VoxelElasticity:
     Arrays are global (every rank passes the same); each rank reads only its part.
     """
 
-    def __init__(self, young, spacing, origin=(0.0, 0.0, 0.0), poisson=0.45, full_integration=False, comm=None):
+    def __init__(self, young, spacing, origin=(0.0, 0.0, 0.0), poisson=0.45, full_integration=False, comm=None,
+                 slip_penalty=SLIP_PENALTY):
         self.comm, self.mpicomm = mpi_comm(comm)
         t0 = time.perf_counter()
         young = np.asarray(young, dtype=float)
@@ -61,6 +65,7 @@ class VoxelElasticity:
             raise InputError(f"voxel spacing must be 3 positive numbers, got {spacing}")
         self.origin = np.asarray(origin, dtype=float)
         self.poisson = float(poisson)
+        self.slip_penalty = float(slip_penalty)
         self.element_shape = young.shape                       # (nez, ney, nex)
         self.node_shape = tuple(n + 1 for n in young.shape)    # (nnz, nny, nnx)
         self.nelements = int(np.count_nonzero(young))
@@ -250,11 +255,11 @@ class VoxelElasticity:
         return total[0] / max(total[1], 1.0)
 
     def _add_slip_penalty(self, mat, mu, kappa):
-        """Penalty P n n^T on each owned free slip node's block; P = SLIP_PENALTY x a
+        """Penalty P n n^T on each owned free slip node's block; P = slip_penalty x a
         typical diagonal entry (8 mean elements around a node)."""
         diag = np.diag(self.k_dev).mean(), np.diag(self.k_vol).mean()
         sums = self.mpicomm.allreduce(np.array([(mu * diag[0] + kappa * diag[1]).sum(), len(mu)]))
-        self.penalty = SLIP_PENALTY * 8.0 * sums[0] / max(sums[1], 1.0)
+        self.penalty = self.slip_penalty * 8.0 * sums[0] / max(sums[1], 1.0)
         own = self.slip_normals[self.owned_nodes()].reshape(-1, 3)
         at = np.flatnonzero((np.linalg.norm(own, axis=1) > 0) & self._free_own)
         n = own[at]

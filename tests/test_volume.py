@@ -258,11 +258,14 @@ def test_geometric_multigrid_gives_the_same_field():
     assert np.abs(u_mg - u_gamg).max() <= 1e-7 * np.abs(u_gamg).max()
 
 
-def test_slip_prescribes_only_the_normal_component():
+@pytest.mark.parametrize("penalty, tolerance", [(1e4, 1e-3), (None, 0.01 * 0.2)], ids=["1e4", "default"])
+def test_slip_prescribes_only_the_normal_component(penalty, tolerance):
     """A block on a plane z = 0 that slips: pushed tangentially at its top, its
-    bottom slides (tangential motion), but keeps the prescribed normal motion."""
+    bottom slides (tangential motion), but keeps the prescribed normal motion
+    (to ~1/penalty of it: the default meets it to 1 %)."""
     shape, spacing = (4, 5, 5), (1.0, 1.0, 1.0)
-    model = VoxelElasticity(np.ones(shape), spacing, poisson=0.3)
+    extra = {} if penalty is None else {"slip_penalty": penalty}
+    model = VoxelElasticity(np.ones(shape), spacing, poisson=0.3, **extra)
     normals = np.zeros(shape_nodes(shape) + (3,))
     normals[0] = [0.0, 0.0, 1.0]
     model.set_loads(slip_normals=normals)
@@ -276,7 +279,7 @@ def test_slip_prescribes_only_the_normal_component():
         u = model.solve(prescribed, values, slip_values=slip_values)
     model.destroy()
     bottom = u[0]
-    assert np.abs(bottom[..., 2] + 0.2).max() < 1e-3
+    assert np.abs(bottom[..., 2] + 0.2).max() < tolerance
     assert bottom[..., 0].mean() > 0.3       # slides along x with the top
     # bonded (all three components prescribed) the bottom would not move along x
     assert np.abs(bottom[..., 1]).max() < 0.2
