@@ -196,23 +196,23 @@ def part_sensitivity(out, models, plan, base):
     return rows
 
 
-def part_speed(out, models, plan, repeat):
-    """GAMG (compact layout) against geometric MG (DMDA grid layout), 1 and 2 ranks, 2 mm."""
+def part_speed(out, models, plan, repeat, voxel_mm=2.0):
+    """GAMG (compact layout) against geometric MG (DMDA grid layout), 1 and 2 ranks."""
     mg = ("-pc_type", "mg", "-pc_mg_levels", "4", "-pc_mg_galerkin", "both", "-mg_levels_ksp_type", "chebyshev",
           "-mg_levels_pc_type", "jacobi", "-mg_coarse_pc_type", "gamg")
     configs = [("gamg", 2, ()), ("mg", 2, mg), ("gamg", 1, ())]
     rows = []
     for _ in range(repeat):       # interleaved, so that the load of the shared machine hits all alike
         for name, ranks, petsc in configs:
-            path = os.path.join(out, f"speed_{name}_{ranks}.h5")
-            rows.append({"solver": name, **volume_run(models[("cthead", 7000)], plan, path, ranks, petsc,
-                                                      voxel_mm=2.0)})
+            path = os.path.join(out, f"speed_{name}_{ranks}_{voxel_mm:g}mm_{_}.h5")
+            rows.append({"solver": name, "voxel_mm": voxel_mm,
+                         **volume_run(models[("cthead", 7000)], plan, path, ranks, petsc, voxel_mm=voxel_mm)})
     medians = []
     for name, ranks, _ in configs:
         sel = [r for r in rows if r["solver"] == name and r["ranks"] == ranks]
         med = {k: float(np.median([r[k] for r in sel])) for k in sel[0] if isinstance(sel[0][k], (int, float))}
         medians.append({"solver": name, **med, "runs": len(sel)})
-    emit(medians, os.path.join(out, "speed.csv"), f"2 mm reference, medians of {repeat}")
+    emit(medians, os.path.join(out, f"speed_{voxel_mm:g}mm.csv"), f"{voxel_mm:g} mm reference, medians of {repeat}")
     return medians
 
 
@@ -322,7 +322,7 @@ def run_volume(args):
     if "sensitivity" in args.parts:
         part_sensitivity(out, models, plan, base)
     if "speed" in args.parts:
-        part_speed(out, models, plan, args.repeat)
+        part_speed(out, models, plan, args.repeat, args.speed_mm)
     if "surface" in args.parts:
         surf = part_surface(out, models)
     pictures(out, conv, surf, base)

@@ -102,6 +102,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     volume.add_argument("--sizes", type=float, nargs="+", default=[4.0, 3.0, 2.0, 1.5],
                         help="voxel sizes of the convergence study (mm, coarse to fine)")
     volume.add_argument("--repeat", type=int, default=2, help="runs per solver configuration (medians)")
+    volume.add_argument("--speed-mm", type=float, default=2.0, help="voxel size of the solver comparison")
     volume.add_argument("--reuse", action="store_true",
                         help="read the results already in --out instead of running them again (tables, pictures)")
     volume.set_defaults(func=cmd_volume)

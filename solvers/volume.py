@@ -33,7 +33,7 @@ from facepetsc.errors import InputError, NumericalError
 
 from .assembly import KSP_REASONS, mpi_comm
 
-DEFAULT_RTOL = 1e-6
+DEFAULT_RTOL = 1e-4   # chosen from what it buys: the skin within 0.05 mm of rtol 1e-8 (docs/benchmarks.md)
 # slip penalty, times a typical diagonal entry: the normal constraint is met to ~1/penalty
 # relative. 1e2 moves the shipped CT's skin by < 0.01 mm against 1e4 while CG needs 3x
 # fewer iterations (191 against 539 at 4 mm; bonded: 25) -- docs/surgery.md
