@@ -14,6 +14,7 @@ result files (bone counterparts on the bone surface).
 """
 import argparse
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -189,7 +190,9 @@ def timed(cmd, out, repeat):
         subprocess.run(cmd + ["--out", out, "--overwrite"], check=True, capture_output=True, env=dict(os.environ))
         with h5py.File(out) as h5:
             a = h5["steps/0001"].attrs
-            vals.append((float(a["assemble_s"]), float(a["solve_s"]), int(np.sum(a["ksp_iterations"]))))
+            its = a["ksp_iterations"]
+            its = json.loads(its) if isinstance(its, (str, bytes)) else its
+            vals.append((float(a["assemble_s"]), float(a["solve_s"]), int(np.sum(its))))
     med = np.median(np.array(vals), axis=0)
     return {"assemble_s": med[0], "solve_s": med[1], "step_s": med[0] + med[1], "cg_iterations": int(med[2])}
 
