@@ -104,7 +104,9 @@ def test_label_segment_moves_exactly_the_bone_it_labels(case, tmp_path):
         plan.write_text(PLAN.format(region=region))
         results[name] = run_simulation(case["model_path"], str(plan), str(tmp_path / f"{name}.h5"))
     assert np.abs(results["label"]).max() > 1.0
-    np.testing.assert_allclose(results["label"], results["box"], rtol=0, atol=1e-12)
+    # the same scene solved twice: equal to the solver's rounding (a parallel MUMPS solve and the
+    # spring CG are not bit-reproducible across runs on 2 ranks)
+    np.testing.assert_allclose(results["label"], results["box"], rtol=0, atol=1e-9)
 
 
 def test_label_segment_without_label_map_refused(case, tmp_path):
