@@ -15,6 +15,7 @@ result (solvers.volume_model.interpolate_nodes).
 import csv
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -30,6 +31,7 @@ CT = os.environ.get("FACEPETSC_CT", os.path.join(os.path.dirname(__file__), ".."
                                                  "cthead.npz"))
 PLANS = {"cthead_mandible_8mm": "cthead", "cthead_maxilla_5mm": "cthead", "phantom_mandible_8mm": "phantom"}
 BUDGETS = (2500, 7000, 39000)
+SPRING_MODELS = ("tissue", "coupled", "paper")
 TEETH_RAW = 2800      # cthead raw intensity above which bone is enamel/dentine (HU ~1780; docs/surgery.md)
 LIP_Z = (158.0, 172.0)   # cthead: the lower lip's band (the mouth slit at ~156 mm, 6 mm above it counted too)
 
@@ -219,13 +221,16 @@ def part_speed(out, models, plan, repeat, voxel_mm=2.0):
 def surface_runs(out, model, plan_path, scene, tag, field, budget):
     rows = []
     text = open(plan_path).read()
-    cases = [("coupled", 20.0, 1), ("paper", 20.0, 1)]
+    cases = [(spring, 20.0, 1) for spring in SPRING_MODELS]
     if budget == 7000:
-        cases += [("coupled", 10.0, 1), ("coupled", 40.0, 1), ("coupled", 20.0, 4), ("paper", 20.0, 4)]
+        cases += [("tissue", 10.0, 1), ("tissue", 40.0, 1), ("tissue", 20.0, 4), ("paper", 20.0, 4)]
     for spring, margin, steps in cases:
         plan = os.path.join(out, f"plan_{tag}_{spring}_{margin:g}_{steps}.toml")
-        t = text.replace('spring_model = "coupled"', f'spring_model = "{spring}"')
-        t = t.replace("margin_mm = 20.0", f"margin_mm = {margin}").replace("steps = 1", f"steps = {steps}")
+        t = re.sub(r'spring_model\s*=\s*"[^"]*"', f'spring_model = "{spring}"', text)
+        t = re.sub(r"margin_mm\s*=\s*[0-9.]+", f"margin_mm = {margin}", t)
+        t = re.sub(r"(?m)^steps\s*=\s*\d+", f"steps = {steps}", t)
+        if f'spring_model = "{spring}"' not in t or f"steps = {steps}" not in t:
+            raise RuntimeError(f"{plan_path}: cannot set spring_model/steps (needs [loading] with both)")
         with open(plan, "w") as f:
             f.write(t)
         res = os.path.join(out, f"surf_{tag}_{budget}_{spring}_{margin:g}_{steps}.h5")
@@ -271,7 +276,7 @@ def pictures(out, conv, surf, base):
         axes[0].grid(True, which="both", alpha=0.3)
     if surf:
         for tag, marker in zip(PLANS, "os^"):
-            for spring, colour in (("coupled", "C0"), ("paper", "C3")):
+            for spring, colour in (("tissue", "C2"), ("coupled", "C0"), ("paper", "C3")):
                 sel = [r for r in surf if r["plan"] == tag and r["spring_model"] == spring]
                 axes[1].scatter([r["total_s"] for r in sel], [r["rms_mm"] for r in sel], marker=marker,
                                 color=colour, label=f"{tag} {spring}")
