@@ -35,7 +35,7 @@ def read_last_step(path):
         steps = [r.step(k) for k in r.steps]
         return {"mesh/uv": r.dataset("mesh/uv"), "mesh/triangles": r.triangles,
                 "initial/skin": r.initial_skin, "initial/dofs": r.dataset("initial/dofs"),
-                "attrs": r.attrs, "steps": steps}
+                "attrs": r.attrs, "element": r.element, "steps": steps}
 
 PLANS = {
     # mandible boxes: cthead (University of North Carolina) and the phantom of preprocess/phantom.py
@@ -78,7 +78,7 @@ def displacement_at(result, points):
     dm = fem.DofMap(uv, tris)
     d = result["steps"][-1]["dofs"] - result["initial/dofs"]
     tri, lam = locate(uv, tris, points)
-    geo = fem.Geometry(dm, "paper", cells=tri)
+    geo = fem.Geometry(dm, result["element"], cells=tri)  # the element the result was computed with
     el = geo.element
     val, _, _ = el.span(lam)                            # (n, 12)
     coef = np.einsum("nij,njc->nic", geo.transform, d[dm.cell_dofs[tri]])

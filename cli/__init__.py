@@ -170,6 +170,8 @@ def _error_line(command: str, exc: BaseException) -> str:
         return f"facepetsc {command}: interrupted"
     if isinstance(exc, FacepetscError):
         return f"facepetsc {command}: error: {exc}"
+    if isinstance(exc, MemoryError):
+        return f"facepetsc {command}: error: not enough memory ({exc})"
     if isinstance(exc, OSError) and exc.strerror:
         where = f"{exc.filename}: " if exc.filename else ""
         return f"facepetsc {command}: error: {where}{exc.strerror}"
@@ -184,7 +186,8 @@ def _say(line: str) -> None:
 class FailureGuard:
     """Ends a collective job on every rank when it fails on some (see the module docstring)."""
 
-    def __init__(self, collective: bool):
+    def __init__(self, collective: bool, verbose: bool = False):
+        self.verbose = verbose
         self.comm = None
         if collective:
             from mpi4py import MPI
@@ -195,20 +198,24 @@ class FailureGuard:
     def fail(self, command: str, exc: BaseException) -> int:
         code = EXIT_INTERRUPT if isinstance(exc, KeyboardInterrupt) else EXIT_ERROR
         line = _error_line(command, exc)
-        internal = not isinstance(exc, (FacepetscError, KeyboardInterrupt, OSError))
+        # a bug: its traceback with --verbose (after the line: the line stays the first thing said)
+        internal = not isinstance(exc, (FacepetscError, KeyboardInterrupt, OSError, MemoryError))
+        show_trace = internal and self.verbose
+        if internal and not show_trace:
+            line += " (--verbose shows the traceback)"
         if self.comm is None:
-            if internal:
-                traceback.print_exc()
             _say(line)
+            if show_trace:
+                traceback.print_exc()
             return code
         request = self.comm.Ibarrier()
         deadline = time.monotonic() + FAILURE_WAIT_S
         while not request.Test():
             if time.monotonic() > deadline:
                 # the others are busy or stuck in a collective: end the job from here
-                if internal:
-                    traceback.print_exc()
                 _say(f"{line} (rank {self.comm.rank}; ending the job)")
+                if show_trace:
+                    traceback.print_exc()
                 results.close_open_writers()
                 from mpi4py import MPI
                 MPI.COMM_WORLD.Abort(code)
@@ -216,9 +223,9 @@ class FailureGuard:
         # every rank failed: the same error, said once
         codes = self.comm.allgather(code)
         if self.comm.rank == 0:
-            if internal:
-                traceback.print_exc()
             _say(line)
+            if show_trace:
+                traceback.print_exc()
         return max(codes)
 
     def close(self) -> None:
@@ -245,11 +252,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_ERROR
     unknown = [a for a in rest if a.startswith("--")]
     if unknown:
-        parser.error(f"unrecognised arguments: {' '.join(unknown)}")
+        parser.exit(EXIT_ERROR, f"facepetsc {args.command}: error: unrecognised arguments: {' '.join(unknown)} "
+                                f"(see facepetsc {args.command} --help)\n")
     args.petsc_args = rest + petsc_help
     log.configure_from_args(args)
     before = init_petsc(args.petsc_args)
-    guard = FailureGuard(getattr(args, "collective", False))
+    guard = FailureGuard(getattr(args, "collective", False), verbose=bool(getattr(args, "verbose", False)))
     try:
         check_outputs(args)
         return args.func(args) or 0

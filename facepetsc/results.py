@@ -25,6 +25,7 @@ from typing import Any, Mapping
 import h5py
 import numpy as np
 
+from .element import ELEMENTS
 from .errors import InputError
 from .schema import RESULT_FORMAT, atomic_write_text, check_format, open_h5, write_dataset, write_root_attrs
 
@@ -152,14 +153,28 @@ class ResultWriter:
         return cls(path, h5)
 
     @classmethod
-    def resume(cls, path: str | os.PathLike, steps: int | None = None) -> tuple[ResultWriter, int]:
+    def resume(cls, path: str | os.PathLike, steps: int | None = None,
+               expect: Mapping[str, Any] | None = None) -> tuple[ResultWriter, int]:
         """Re-open `<path>.partial`; returns (writer, steps_done). steps: the plan's
-        step count (steps_done beyond it is refused)."""
+        step count (steps_done beyond it is refused); expect: root attributes that
+        must match (the model's checksum, the plan). Checked read-only first: a
+        refused resume leaves the file untouched."""
         tmp = partial_path(path)
         if not os.path.exists(tmp):
             raise InputError(f"--resume: no unfinished run at {tmp}")
+        cls._check_resumable(tmp, steps, expect or {})
+        h5 = h5py.File(tmp, "a")
+        done = int(h5.attrs["steps_done"])
+        # a step group beyond steps_done was cut short: drop it
+        for key in list(h5["steps"].keys()):
+            if not key.isdigit() or int(key) > done:
+                del h5["steps"][key]
+        return cls(path, h5), done
+
+    @staticmethod
+    def _check_resumable(tmp: str, steps: int | None, expect: Mapping[str, Any]) -> None:
         try:
-            h5 = h5py.File(tmp, "a")
+            h5 = h5py.File(tmp, "r")
         except OSError as exc:
             raise InputError(f"--resume: {tmp} is damaged and cannot be continued ({exc}); "
                              "start again with --overwrite") from None
@@ -179,14 +194,11 @@ class ResultWriter:
             if missing:
                 raise InputError(f"--resume: {tmp} says {done} steps are done but step {missing[0]} is "
                                  "missing; start again with --overwrite")
-            # a step group beyond steps_done was cut short: drop it
-            for key in list(h5["steps"].keys()):
-                if not key.isdigit() or int(key) > done:
-                    del h5["steps"][key]
-        except BaseException:
+            for key, value in expect.items():
+                if h5.attrs.get(key) != value:
+                    raise InputError(f"--resume: {tmp} was started from another model or plan ({key} differs)")
+        finally:
             h5.close()
-            raise
-        return cls(path, h5), done
 
     def last_step(self) -> tuple[np.ndarray, np.ndarray]:
         """(dofs, skull) of the last finished step, or of the initial state (surface model)."""
@@ -304,6 +316,11 @@ class ResultFile:
             kind = kind.decode() if isinstance(kind, bytes) else str(kind)
             # before the surface/volume convention `model` held the model file's path
             self.model_kind = kind if kind in MODEL_KINDS else "surface"
+            # the C1 element the DOFs belong to: evaluate them with its basis, nothing else
+            element = self.attrs.get("element", "paper")
+            self.element = element.decode() if isinstance(element, bytes) else str(element)
+            if self.model_kind == "surface" and self.element not in ELEMENTS:
+                raise InputError(f"{self.path}: element {self.element!r} is not one of {sorted(ELEMENTS)}")
             self.initial_skin = self.h5["initial/skin"][()].astype(float)
             self.triangles = self.h5["mesh/triangles"][()].astype(np.int64)
             nv = len(self.initial_skin)

@@ -5,6 +5,7 @@ the same defaults through default_params(): a default changes in one place.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
@@ -124,11 +125,33 @@ def parse_text(name: str, text: str) -> Any:
     raise InputError(f"preprocess: {name} is not a text parameter")
 
 
+# lengths, steps and counts: > 0 (POSITIVE) or >= 0 (NON_NEGATIVE); a bad one is named before any work
+POSITIVE = ("dtheta_deg", "spike_mm", "max_deviation_mm", "coarse", "max_spring_length_mm", "trace_step_mm",
+            "stiffness_step_mm", "slice_tol")
+NON_NEGATIVE = ("body_opening_mm", "face_reconstruct_mm", "metal_min_voxels", "teeth_depth_mm")
+
+
+def check_ranges(values: Mapping[str, Any]) -> None:
+    """InputError for a NaN/Inf number or one outside its range (POSITIVE, NON_NEGATIVE, --triangles >= 2)."""
+    for name, v in values.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            continue
+        if not math.isfinite(v):
+            raise InputError(f"{flag(name)}: must be a finite number, got {v}")
+        if name in POSITIVE and not v > 0:
+            raise InputError(f"{flag(name)}: must be > 0, got {v:g}")
+        if name in NON_NEGATIVE and not v >= 0:
+            raise InputError(f"{flag(name)}: must be >= 0, got {v:g}")
+        if name == "triangles" and v < 2:
+            raise InputError(f"{flag(name)}: a triangle budget must be >= 2, got {v}")
+
+
 def params_from_options(options: Mapping[str, Any]) -> dict[str, Any]:
     """Parameters from command-line values (None = not given: the default)."""
     given = {name: options[name] for name in PARAMETERS if options.get(name) is not None}
     if "triangles" in given and "max_deviation_mm" in given:
         raise InputError("give either --max-deviation-mm or --triangles, not both")
+    check_ranges(given)
     over = {name: parse_text(name, v) if PARAMETERS[name].text else v for name, v in given.items()}
     if over.get("thresholds") is not None:
         over["bone_threshold"] = float(over["thresholds"][-1])

@@ -39,6 +39,26 @@ log = get_logger(__name__)
 COMPRESSED = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
 
 
+def available_memory() -> float:
+    """Bytes this process could allocate now (MemAvailable; the physical memory otherwise)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+
+
+def check_memory(need_bytes: float, what: str) -> None:
+    """InputError with the estimate when `what` would need more memory than there is."""
+    have = available_memory()
+    if need_bytes > have:
+        raise InputError(f"{what} would need ~{need_bytes / 2 ** 30:.3g} GiB, more than the "
+                         f"{have / 2 ** 30:.3g} GiB available")
+
+
 def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> tuple[dict, dict]:
     """Everything up to the file write; returns (model dict, info dict).
 
@@ -73,6 +93,11 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
                  "top of the head %s in %s", describe(vol.source_affine), np.round(geo.anterior, 3).tolist(),
                  np.round(geo.superior, 3).tolist(), geo.frame)
     face_theta = FACE_DIRECTIONS[p["face_direction"]]
+    px = float(min(sp[1], sp[2]))
+    for key in ("body_opening_mm", "face_reconstruct_mm"):
+        side = 2 * int(np.ceil(p[key] / px)) + 1  # the morphology kernel, pixels per side
+        check_memory(float(side) ** 2, f"the {key.replace('_mm', '').replace('_', ' ')} ({p[key]:g} mm at "
+                                      f"{px:g} mm pixels: a {side}x{side} kernel; is the spacing in mm?)")
     mask = surface.body_mask(hu, sp, p["air_threshold"], p["body_opening_mm"], face_theta, p["face_reconstruct_mm"])
     lap("body_mask")
     if p["thresholds"] is not None:
@@ -92,7 +117,10 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
     else:
         nt = int(np.ceil(2 * np.pi * r_est * 1.3 / sp[2]))
     if nt < 16:
-        raise InputError(f"angular step too coarse: {nt} rays")
+        raise InputError(f"--dtheta-deg: angular step too coarse: {nt} rays (at least 16)")
+    # the range maps and their filtered copies: ~12 (slices x rays) float arrays; each ray's samples
+    check_memory(12 * 8.0 * hu.shape[0] * nt + 32.0 * nt * (hu.shape[1] + hu.shape[2]),
+                 f"{nt} rays x {hu.shape[0]} slices (--dtheta-deg {360.0 / nt:.3g})")
     theta = theta_seam + np.arange(nt) * (2 * np.pi / nt)
     z_all = np.arange(hu.shape[0]) * sp[0]
     # the model's z of each internal slice (the frame's third coordinate; internal z for npz/h5)

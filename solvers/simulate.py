@@ -117,12 +117,8 @@ def _steps(scene, model, plan, model_path, plan_path, out, resume, quiet, mpicom
     def open_writer():
         nonlocal writer, done, d, skull
         if resume:
-            writer, done = ResultWriter.resume(out, steps)
-            same = (writer.h5.attrs.get("model_sha256") == sha256_file(model_path)
-                    and writer.h5.attrs.get("plan") == plan.text)
-            if not same:
-                writer.close()
-                raise InputError(f"--resume: {out}.partial was started from another model or plan")
+            writer, done = ResultWriter.resume(out, steps, expect={"model_sha256": sha256_file(model_path),
+                                                                   "plan": plan.text})
             dofs, skull = writer.last_step()
             if dofs.shape != scene.a_init.shape or skull.shape != scene.skull0.shape:
                 writer.close()
@@ -180,6 +176,13 @@ def _steps(scene, model, plan, model_path, plan_path, out, resume, quiet, mpicom
                 writer.close()
         with log_stage("facepetsc: output"):
             on_root(mpicomm, finish)
+    except BaseException:
+        # nothing finished yet in a fresh run: no half-written output left behind
+        fresh = writer is not None and not resume and writer.h5.id.valid and int(writer.h5.attrs["steps_done"]) == 0
+        if fresh:
+            writer.close()
+            os.remove(partial_path(out))
+        raise
     finally:
         if writer is not None:
             writer.close()
