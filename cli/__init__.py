@@ -74,6 +74,9 @@ class Parser(argparse.ArgumentParser):
     """argparse with one-line usage errors (`facepetsc CMD: error: ...`, exit 2)."""
 
     def error(self, message):
+        # a collective command's usage error: every rank has it, rank 0 says it
+        if self.get_default("collective") and log.rank() != 0:
+            self.exit(EXIT_ERROR)
         self.exit(EXIT_ERROR, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
@@ -252,6 +255,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_ERROR
     unknown = [a for a in rest if a.startswith("--")]
     if unknown:
+        if getattr(args, "collective", False) and log.rank() != 0:
+            parser.exit(EXIT_ERROR)
         parser.exit(EXIT_ERROR, f"facepetsc {args.command}: error: unrecognised arguments: {' '.join(unknown)} "
                                 f"(see facepetsc {args.command} --help)\n")
     args.petsc_args = rest + petsc_help
