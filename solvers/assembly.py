@@ -85,18 +85,26 @@ def on_root(mpicomm, func, *args, **kwargs):
     return collective(mpicomm, func if mpicomm.rank == 0 else (lambda *a, **k: None), *args, **kwargs)
 
 
-def default_options():
-    """Robust direct Cholesky unless the options database says otherwise."""
-    opts = PETSc.Options()
-    if not opts.hasName("ksp_type"):
-        opts.setValue("ksp_type", "preonly")
-    if not opts.hasName("pc_type"):
-        opts.setValue("pc_type", "cholesky")
-    if opts.getString("pc_type") in ("cholesky", "lu") and not opts.hasName("pc_factor_mat_solver_type"):
-        opts.setValue("pc_factor_mat_solver_type", "mumps")
-        if not opts.hasName("mat_mumps_icntl_7"):
-            # approximate minimum fill: on these C1 systems faster than METIS (measured)
-            opts.setValue("mat_mumps_icntl_7", 2)
+def set_default_solver(ksp):
+    """Robust direct Cholesky by MUMPS, set on the KSP before its setFromOptions():
+    the options database overrides any of it, and is left as the user gave it
+    (other solvers in the process, e.g. the volumetric one, see only their options)."""
+    ksp.setType("preonly")
+    pc = ksp.getPC()
+    pc.setType("cholesky")
+    pc.setFactorSolverType("mumps")
+
+
+def tune_factor(ksp):
+    """After setFromOptions(): MUMPS with approximate minimum fill (-mat_mumps_icntl_7 2, on these
+    C1 systems faster than METIS, measured) unless the options say otherwise."""
+    pc = ksp.getPC()
+    if pc.getType() not in ("cholesky", "lu") or pc.getFactorSolverType() != "mumps":
+        return
+    if PETSc.Options().hasName("mat_mumps_icntl_7"):
+        return
+    pc.setFactorSetUpSolverType()
+    pc.getFactorMatrix().setMumpsIcntl(7, 2)
 
 
 class FEMSystem:
@@ -313,12 +321,13 @@ class FEMSystem:
         t0 = time.perf_counter()
         with log_stage("facepetsc: factorisation"):
             if self.ksp is None:
-                default_options()
                 check_solver_options(self.size)
                 self.ksp = PETSc.KSP().create(self.comm)
                 self.ksp.setOperators(self.mat)
+                set_default_solver(self.ksp)
                 try:
                     self.ksp.setFromOptions()
+                    tune_factor(self.ksp)
                 except PETSc.Error as exc:
                     raise InputError(f"the PETSc solver options were refused (PETSc error {exc.ierr}); "
                                      "check -ksp_type, -pc_type and their sub-options") from None

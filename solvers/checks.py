@@ -51,15 +51,9 @@ MONITOR_OPTIONS = ("ksp_monitor", "ksp_monitor_true_residual", "ksp_converged_re
 
 
 def check_options() -> dict[str, float]:
-    """The check tolerances, from the options database (defaults written into it,
-    so the options a result records include them)."""
+    """The check tolerances: the options database's, else CHECK_DEFAULTS."""
     opts = PETSc.Options()
-    out = {}
-    for key, default in CHECK_DEFAULTS.items():
-        if not opts.hasName(key):
-            opts.setValue(key, default)
-        out[key] = opts.getReal(key)
-    return out
+    return {key: opts.getReal(key, default) for key, default in CHECK_DEFAULTS.items()}
 
 
 # ------------------------------------------------------------ structure
@@ -422,8 +416,9 @@ def check_solver_options(size: int) -> None:
                 raise InputError(f"-{key} {value}: not a PETSc {key.split('_')[0].upper()} type "
                                  f"(e.g. {', '.join(sorted(_type_names(cls))[:8])} ...)")
     if size > 1:
-        package = opts.getString("pc_factor_mat_solver_type", "")
-        if opts.getString("pc_type", "") in ("cholesky", "lu") and package in SEQUENTIAL_SOLVERS:
+        # the defaults of assembly.set_default_solver where not given
+        package = opts.getString("pc_factor_mat_solver_type", "mumps")
+        if opts.getString("pc_type", "cholesky") in ("cholesky", "lu") and package in SEQUENTIAL_SOLVERS:
             raise InputError(f"-pc_factor_mat_solver_type {package} factors on one rank only and this job has "
                              f"{size}: run it without mpirun (or -n 1), or use mumps under mpirun")
         pc = opts.getString("pc_type", "")
@@ -434,7 +429,8 @@ def check_solver_options(size: int) -> None:
 
 def options_in_effect(ksp=None) -> dict[str, str]:
     """The options database plus the KSP's settings as set up (types, tolerances)."""
-    out = {k: str(v) for k, v in PETSc.Options().getAll().items()}
+    out = {k: str(v) for k, v in check_options().items()}
+    out.update({k: str(v) for k, v in PETSc.Options().getAll().items()})
     if ksp is not None:
         pc = ksp.getPC()
         rtol, atol, dtol, max_it = ksp.getTolerances()
@@ -443,6 +439,8 @@ def options_in_effect(ksp=None) -> dict[str, str]:
         if pc.getType() in ("cholesky", "lu", "icc", "ilu"):
             try:
                 out["pc_factor_mat_solver_type"] = pc.getFactorSolverType()
+                if out["pc_factor_mat_solver_type"] == "mumps":
+                    out["mat_mumps_icntl_7"] = str(pc.getFactorMatrix().getMumpsIcntl(7))
             except PETSc.Error:  # pragma: no cover - a PC without a factor package
                 pass
     return dict(sorted(out.items()))

@@ -19,7 +19,7 @@ from facepetsc.paths import check_output
 from facepetsc.results import OutputLock, ResultWriter, partial_path
 from facepetsc.schema import read_model, sha256_file
 
-from .assembly import collective, default_options, log_stage, on_root
+from .assembly import collective, log_stage, on_root
 from .checks import check_solver_options, options_in_effect
 from .inputs import validate_model
 from .plan import load_plan
@@ -75,7 +75,6 @@ def run_simulation(model_path: str, plan_path: str, out: str, resume: bool = Fal
     model = collective(mpicomm, read_model, model_path)
     collective(mpicomm, validate_model, model, model_path)
     plan = collective(mpicomm, load_plan, plan_path)
-    default_options()
     collective(mpicomm, check_solver_options, mpicomm.size)
     lock = on_root(mpicomm, prepare_output, out, [model_path, plan_path], resume, overwrite)
     try:
