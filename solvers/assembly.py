@@ -96,15 +96,17 @@ def set_default_solver(ksp):
 
 
 def tune_factor(ksp):
-    """After setFromOptions(): MUMPS with approximate minimum fill (-mat_mumps_icntl_7 2, on these
-    C1 systems faster than METIS, measured) unless the options say otherwise."""
+    """After setFromOptions(): MUMPS with approximate minimum fill (ICNTL(7) = 2, on these
+    C1 systems faster than METIS, measured) unless the options say otherwise. MUMPS reads
+    it from the options database at the symbolic factorisation: set there for this
+    KSPSetUp only; returns True when it was added (remove it after the set-up)."""
     pc = ksp.getPC()
-    if pc.getType() not in ("cholesky", "lu") or pc.getFactorSolverType() != "mumps":
-        return
-    if PETSc.Options().hasName("mat_mumps_icntl_7"):
-        return
-    pc.setFactorSetUpSolverType()
-    pc.getFactorMatrix().setMumpsIcntl(7, 2)
+    opts = PETSc.Options()
+    if (pc.getType() not in ("cholesky", "lu") or pc.getFactorSolverType() != "mumps"
+            or opts.hasName("mat_mumps_icntl_7")):
+        return False
+    opts.setValue("mat_mumps_icntl_7", 2)
+    return True
 
 
 class FEMSystem:
@@ -327,16 +329,19 @@ class FEMSystem:
                 set_default_solver(self.ksp)
                 try:
                     self.ksp.setFromOptions()
-                    tune_factor(self.ksp)
                 except PETSc.Error as exc:
                     raise InputError(f"the PETSc solver options were refused (PETSc error {exc.ierr}); "
                                      "check -ksp_type, -pc_type and their sub-options") from None
             else:
                 self.ksp.setOperators(self.mat)
+            added = tune_factor(self.ksp)
             try:
                 self.ksp.setUp()
             except PETSc.Error as exc:
                 raise NumericalError(f"solver set-up failed: {self._setup_failure(exc)}") from None
+            finally:
+                if added:
+                    PETSc.Options().delValue("mat_mumps_icntl_7")
             self._check_pc()
         self.timings["factor_s"] = time.perf_counter() - t0
 
