@@ -26,6 +26,18 @@ def petsc_options(**values):
             opts.delValue(key)
 
 
+@pytest.fixture(autouse=True)
+def no_surface_solver_defaults():
+    """The surface model writes its defaults (preonly, cholesky, mumps) into the
+    global options database (solvers.assembly.default_options); a test run after
+    one in the same process would inherit them. These tests set what they need."""
+    opts = PETSc.Options()
+    for key in ("ksp_type", "pc_type", "pc_factor_mat_solver_type", "mat_mumps_icntl_7"):
+        if opts.hasName(key):
+            opts.delValue(key)
+    yield
+
+
 def node_grid(shape, spacing, origin=(0.0, 0.0, 0.0)):
     """Node coordinates (nnz, nny, nnx, 3) in (x, y, z) of an element grid."""
     nz, ny, nx = (n + 1 for n in shape)
