@@ -71,7 +71,7 @@ def plan_file(out, tag, name, **loading):
 
 
 def simulate(model, plan, out):
-    run_simulation(model, plan, out)
+    run_simulation(model, plan, out, overwrite=True)  # a re-run of the bench replaces its own results
     return out
 
 

@@ -103,7 +103,7 @@ def run(model, text, out, tag):
         f.write(text)
     path = out + f".{tag}.h5"
     t0 = time.perf_counter()
-    run_simulation(model, plan, path)
+    run_simulation(model, plan, path, overwrite=True)  # a re-run of the bench replaces its own results
     wall = time.perf_counter() - t0
     res = read_last_step(path)
     st = [s["attrs"] for s in res["steps"]]
