@@ -21,7 +21,11 @@ SIZE = COMM.size if COMM is not None else 1
 
 def pytest_configure(config):
     if SIZE > 1 and not config.option.basetemp:
-        config.option.basetemp = f"/tmp/facepetsc-pytest-{os.getuid()}-np{SIZE}-rank{RANK}"
+        # one folder per rank and per job (rank 0 makes it, every rank learns its name), so two
+        # mpirun pytest jobs on one machine never delete each other's files
+        import tempfile
+        job = COMM.bcast(tempfile.mkdtemp(prefix=f"facepetsc-pytest-np{SIZE}-") if RANK == 0 else None, root=0)
+        config.option.basetemp = os.path.join(job, f"rank{RANK}")
     if SIZE > 1:
         # Destroying a parallel PETSc object is collective. Python's cyclic
         # collector runs at moments that differ between ranks, so a PETSc object
