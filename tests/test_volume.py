@@ -28,9 +28,9 @@ def petsc_options(**values):
 
 @pytest.fixture(autouse=True)
 def no_surface_solver_defaults():
-    """The surface model writes its defaults (preonly, cholesky, mumps) into the
-    global options database (solvers.assembly.default_options); a test run after
-    one in the same process would inherit them. These tests set what they need."""
+    """Solver-type options another test of the same process may have left in the
+    global database (the surface model once wrote its preonly + Cholesky defaults
+    there) would turn these CG + GAMG solves into something else."""
     opts = PETSc.Options()
     for key in ("ksp_type", "pc_type", "pc_factor_mat_solver_type", "mat_mumps_icntl_7"):
         if opts.hasName(key):
