@@ -40,9 +40,11 @@ COMMAND_MODULES = (
     cmd_bench,        # bench plate|system|preprocess|surgery
 )
 
+# the commands that run PETSc and so take PETSc options (-ksp_type ..., -log_view, -help)
+PETSC_COMMANDS = ("simulate", "bench")
 # how long ranks that failed wait for the others before aborting the job
 FAILURE_WAIT_S = 5.0
-EXIT_ERROR, EXIT_INTERRUPT = 2, 130
+EXIT_ERROR, EXIT_INTERRUPT, EXIT_BROKEN_PIPE = 2, 130, 141
 _NEGATIVE_VALUE = re.compile(r"^-(\d|\.\d)")
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
@@ -261,11 +263,23 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 f"(see facepetsc {args.command} --help)\n")
     args.petsc_args = rest + petsc_help
     log.configure_from_args(args)
-    before = init_petsc(args.petsc_args)
+    before = None
+    if args.command in PETSC_COMMANDS:
+        before = init_petsc(args.petsc_args)
+    elif args.petsc_args:
+        # the other commands never start PETSc (its signal handlers would turn a closed pipe,
+        # `facepetsc inspect f.h5 | head`, into a PETSc abort), so PETSc options mean nothing to them
+        parser.exit(EXIT_ERROR, f"facepetsc {args.command}: error: unrecognised arguments: "
+                                f"{' '.join(args.petsc_args)} (PETSc options go to simulate and bench)\n")
     guard = FailureGuard(getattr(args, "collective", False), verbose=bool(getattr(args, "verbose", False)))
     try:
         check_outputs(args)
         return args.func(args) or 0
+    except BrokenPipeError:
+        # the reader went away (`facepetsc inspect f.h5 | head`): stop quietly, as a
+        # command killed by SIGPIPE does; stdout to /dev/null so the exit's flush cannot fail again
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
     except (Exception, KeyboardInterrupt) as exc:
         return guard.fail(args.command, exc)
     finally:

@@ -36,3 +36,31 @@ def test_inspect_any_hdf5_and_errors(tmp_path, capsys):
     assert cli.main(["inspect", str(bad)]) != 0
     assert "not a readable HDF5" in capsys.readouterr().err
     assert cli.main(["inspect", str(tmp_path / "missing.h5")]) != 0
+
+
+
+def _big_result(tmp_path, ndatasets=2000):
+    """A file whose summary is far longer than a pipe's buffer (64 KiB)."""
+    p = tmp_path / "result.h5"
+    with h5py.File(p, "w") as h5:
+        write_root_attrs(h5, RESULT_FORMAT, {"steps": 1}, model="m.h5", ranks=1)
+        for k in range(ndatasets):
+            write_dataset(h5, f"extra/d{k:05d}", np.zeros(3), units="mm", description="x" * 40)
+    return p
+
+
+def test_inspect_into_a_closed_pipe_stops_quietly(tmp_path):
+    """`facepetsc inspect f.h5 | head -c 10`: no PETSc signal abort, no error line, SIGPIPE's exit code."""
+    import subprocess
+    p = _big_result(tmp_path)
+    proc = subprocess.run(["bash", "-c", f"facepetsc inspect {p} | head -c 10 >/dev/null; "
+                                         "echo rc=${PIPESTATUS[0]} >&2"], capture_output=True, text=True, timeout=120)
+    assert proc.stderr.strip() == "rc=141", proc.stderr
+
+
+def test_petsc_options_refused_by_commands_without_petsc(tmp_path):
+    import pytest
+    p = _big_result(tmp_path, ndatasets=1)
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["inspect", str(p), "-ksp_type", "cg"])
+    assert exit_info.value.code == 2
