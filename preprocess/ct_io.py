@@ -94,7 +94,10 @@ def _resolve_offset(given, stored, sha, path):
 
 def _check_array(vol, spacing, path):
     vol = np.asarray(vol)
-    spacing = np.asarray(spacing, dtype=float).ravel()
+    try:
+        spacing = np.asarray(spacing, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise VolumeError(f"{path}: spacing_mm must be 3 positive numbers (z, y, x), got {spacing!r}") from None
     if vol.ndim != 3 or min(vol.shape) < 2:
         raise VolumeError(f"{path}: volume must be 3-D (z, y, x) with at least 2 voxels per axis, "
                           f"got shape {vol.shape}")

@@ -174,6 +174,7 @@ CASES = {
     "ct-spacing-tiny": lambda w: (pre(w, ct=w.ct_like(spacing_mm=np.full(3, 1e-6))),
                                   r"kernel; is the spacing in mm\?\) would need ~[\d.e+]+ GiB"),
     "ct-spacing-nan": lambda w: (pre(w, ct=w.ct_like(spacing_mm=np.array([1, np.nan, 1]))), r"spacing"),
+    "ct-spacing-strings": lambda w: (pre(w, ct=w.ct_like(spacing_mm=np.array(["2mm", "1", "1"]))), r"spacing_mm"),
     "ct-h5-no-volume": lambda w: (pre(w, ct=w.model), r"volume|CT"),
     "ct-out-is-input": lambda w: (pre(w, out=w.ct), r"input of this command"),
     "ct-out-is-folder": lambda w: (pre(w, out=str(w.dir)), r"existing folder"),
