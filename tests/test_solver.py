@@ -1,13 +1,10 @@
 """The distributed assembler and solver: patch tests, plate convergence,
 rank independence, and the errors numerical trouble must raise."""
-import contextlib
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 from petsc4py import PETSc
+from petsc_testing import boundary_dofs, petsc_options, run_on_three_ranks
 from test_element import random_mesh
 
 from facepetsc import fem, mesh
@@ -17,23 +14,6 @@ from facepetsc.solvers.assembly import FEMSystem
 
 ELEMENTS = ["paper", "hct"]
 PLATE_REFERENCE = 0.001265319064  # clamped square plate, centre, q a^4 / D
-
-
-@contextlib.contextmanager
-def petsc_options(**values):
-    opts = PETSc.Options()
-    for key, value in values.items():
-        opts.setValue(key, value)
-    try:
-        yield
-    finally:
-        for key in values:
-            opts.delValue(key)
-
-
-def boundary_dofs(dm):
-    bv, be = dm.boundary()
-    return np.concatenate([dm.vertex_dofs(bv), dm.edge_dofs(be)])
 
 
 def plate(level, element, comm=None):
@@ -102,19 +82,8 @@ def test_one_rank_and_all_ranks_agree(element, comm):
 
 @pytest.mark.skipif(PETSc.COMM_WORLD.size > 1, reason="starts its own mpirun; run from the 1-rank pass")
 def test_three_ranks_oversubscribed_agree_with_one(tmp_path):
-    out = tmp_path / "plate3.npy"
-    script = (
-        "import sys, numpy as np\n"
-        f"sys.path.insert(0, {os.path.dirname(__file__)!r})\n"
-        "from test_solver import plate\n"
-        "from petsc4py import PETSc\n"
-        "a, _ = plate(3, 'hct')\n"
-        f"PETSc.COMM_WORLD.rank == 0 and np.save({str(out)!r}, a)\n")
-    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
-    subprocess.run(["mpirun", "--oversubscribe", "-n", "3", sys.executable, "-c", script],
-                   check=True, env=env, timeout=300, stdout=subprocess.DEVNULL)
+    a_three = run_on_three_ranks("test_solver", "plate(3, 'hct')[0]", tmp_path / "plate3.npy")
     a_one, _ = plate(3, "hct", comm=PETSc.COMM_SELF)
-    a_three = np.load(out)
     assert np.abs(a_three - a_one).max() <= 1e-10 * np.abs(a_one).max()
 
 

@@ -1,13 +1,13 @@
 """The solver's honesty (issue 12): singular systems refused and named, accurate
 solutions of ill-conditioned ones accepted, the true residual checked after
 every KSP, solver options named, PETSc's monitors on the direct path."""
-import contextlib
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spl
 from petsc4py import PETSc
+from petsc_testing import boundary_dofs, petsc_options
 from scipy.spatial import Delaunay
 
 from facepetsc import fem, mesh
@@ -17,23 +17,6 @@ from facepetsc.solvers.assembly import FEMSystem
 from facepetsc.solvers.checks import options_in_effect, unconstrained_motions
 
 ELEMENTS = ["paper", "hct"]
-
-
-@contextlib.contextmanager
-def petsc_options(**values):
-    opts = PETSc.Options()
-    for key, value in values.items():
-        opts.setValue(key, value)
-    try:
-        yield
-    finally:
-        for key in values:
-            opts.delValue(key)
-
-
-def boundary_dofs(dm):
-    bv, be = dm.boundary()
-    return np.concatenate([dm.vertex_dofs(bv), dm.edge_dofs(be)])
 
 
 def grid_with_sliver_column(n=8, aspect=1e3):

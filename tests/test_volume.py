@@ -1,29 +1,15 @@
 """The volumetric reference: the hex8 element, the distributed voxel solver
 and the model built from tissue labels and a plan."""
-import contextlib
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 from petsc4py import PETSc
+from petsc_testing import petsc_options, run_on_three_ranks
 
 from facepetsc import hex8
 from facepetsc.errors import InputError, NumericalError
 from facepetsc.solvers.volume import VoxelElasticity
-
-
-@contextlib.contextmanager
-def petsc_options(**values):
-    opts = PETSc.Options()
-    for key, value in values.items():
-        opts.setValue(key, value)
-    try:
-        yield
-    finally:
-        for key in values:
-            opts.delValue(key)
 
 
 @pytest.fixture(autouse=True)
@@ -239,19 +225,9 @@ def test_one_rank_and_all_ranks_agree():
 
 @pytest.mark.skipif(PETSc.COMM_WORLD.size > 1, reason="starts its own mpirun; run from the 1-rank pass")
 def test_three_ranks_agree_with_one(tmp_path):
-    out = tmp_path / "u3.npy"
-    script = (
-        "import sys, numpy as np\n"
-        f"sys.path.insert(0, {os.path.dirname(__file__)!r})\n"
-        "from test_volume import shear_problem\n"
-        "from petsc4py import PETSc\n"
-        "u = shear_problem()\n"
-        f"PETSc.COMM_WORLD.rank == 0 and np.save({str(out)!r}, u)\n")
-    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
-    subprocess.run(["mpirun", "--oversubscribe", "-n", "3", sys.executable, "-c", script],
-                   check=True, env=env, timeout=300, stdout=subprocess.DEVNULL)
+    u_three = run_on_three_ranks("test_volume", "shear_problem()", tmp_path / "u3.npy")
     u_one = shear_problem(PETSc.COMM_SELF)
-    assert np.abs(np.load(out) - u_one).max() <= 1e-8 * np.abs(u_one).max()
+    assert np.abs(u_three - u_one).max() <= 1e-8 * np.abs(u_one).max()
 
 
 def test_stiffer_layer_changes_the_answer():
