@@ -13,7 +13,6 @@ Landmarks and their soft/hard ratios come from outputs/landmarks.py on the
 result files (bone counterparts on the bone surface).
 """
 import argparse
-import csv
 import json
 import os
 import subprocess
@@ -33,6 +32,7 @@ from facepetsc.solvers.simulate import run_simulation
 
 from .preprocess import CTHEAD
 from .surgery import displacement_at, read_last_step
+from .tables import write_rows as emit
 
 PLANS_DIR = os.path.join(os.path.dirname(__file__), "..", "run", "plans")
 PLANS = ("cthead_mandible_8mm", "cthead_maxilla_5mm")
@@ -73,19 +73,6 @@ def plan_file(out, tag, name, **loading):
 def simulate(model, plan, out):
     run_simulation(model, plan, out, overwrite=True)  # a re-run of the bench replaces its own results
     return out
-
-
-def emit(rows, path, title):
-    keys = list(dict.fromkeys(k for r in rows for k in r))
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
-    print(f"\n## {title} ({path})")
-    print(" | ".join(keys))
-    for r in rows:
-        print(" | ".join(f"{r[k]:.3g}" if isinstance(r.get(k), float) else str(r.get(k, "")) for k in keys))
-    sys.stdout.flush()
 
 
 def part_anatomy(out):

@@ -3,6 +3,7 @@ import csv
 import json
 import os
 import statistics
+import sys
 
 from mpi4py import MPI
 from petsc4py import PETSc  # initialised by facepetsc.cli with the command line's PETSc options
@@ -58,3 +59,19 @@ def fem_rows(args, sizes, run):
             row["ranks"] = comm.size
             rows.append(row)
     return comm, elements, rows
+
+
+def write_rows(rows, path, title):
+    """Rows (dicts; keys in first-seen order) to a CSV at `path` and a `|` table on stdout (one process)."""
+    if not rows:
+        return
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    print(f"\n## {title} ({path})")
+    print(" | ".join(keys))
+    for r in rows:
+        print(" | ".join(f"{r[k]:.3g}" if isinstance(r.get(k), float) else str(r.get(k, "")) for k in keys))
+    sys.stdout.flush()

@@ -12,13 +12,11 @@ mesh compared): RMS, 90th percentile and max of |d_A - d_B| per vertex. The
 volume field is interpolated at any mesh's vertices from `/volume` of its
 result (solvers.volume_model.interpolate_nodes).
 """
-import csv
 import json
 import os
 import re
 import shutil
 import subprocess
-import sys
 import time
 
 import h5py
@@ -26,6 +24,8 @@ import numpy as np
 
 from facepetsc.results import ResultFile
 from facepetsc.solvers.volume_model import CTFrame, interpolate_nodes
+
+from .tables import write_rows as emit
 
 CT = os.environ.get("FACEPETSC_CT", os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data",
                                                  "cthead.npz"))
@@ -94,21 +94,6 @@ def difference(a, b, mask):
     d = np.linalg.norm(a - b, axis=1)[mask]
     return {"rms_mm": float(np.sqrt(np.mean(d ** 2))), "p90_mm": float(np.percentile(d, 90)),
             "max_mm": float(d.max())}
-
-
-def emit(rows, path, title):
-    if not rows:
-        return
-    keys = list(dict.fromkeys(k for r in rows for k in r))
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
-    print(f"\n## {title} ({path})")
-    print(" | ".join(keys))
-    for r in rows:
-        print(" | ".join(f"{r[k]:.3g}" if isinstance(r.get(k), float) else str(r.get(k, "")) for k in keys))
-    sys.stdout.flush()
 
 
 def prepare(out):
