@@ -44,6 +44,8 @@ COMMAND_MODULES = (
 PETSC_COMMANDS = ("simulate", "bench")
 # how long ranks that failed wait for the others before aborting the job
 FAILURE_WAIT_S = 5.0
+# how long a rank that aborts the job lets mpirun forward its error line first
+ABORT_FORWARD_S = 0.5
 EXIT_ERROR, EXIT_INTERRUPT, EXIT_BROKEN_PIPE = 2, 130, 141
 _NEGATIVE_VALUE = re.compile(r"^-(\d|\.\d)")
 
@@ -222,6 +224,9 @@ class FailureGuard:
                 if show_trace:
                     traceback.print_exc()
                 results.close_open_writers()
+                # mpirun forwards a rank's stderr asynchronously and prints its own abort banner at
+                # once: give the forwarding a moment, so the one-line error is the first thing said
+                time.sleep(ABORT_FORWARD_S)
                 from mpi4py import MPI
                 MPI.COMM_WORLD.Abort(code)
             time.sleep(0.01)
