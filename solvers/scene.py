@@ -222,12 +222,17 @@ class Scene:
         kappa = np.bincount(self.si, weights=weight, minlength=nv)
         total = skull_new[self.sj] - self.skull0[self.sj]
         load = np.stack([np.bincount(self.si, weights=weight * total[:, c], minlength=nv) for c in range(3)], 1)
-        ndof = self.dofmap.ndof
+        return (*self.on_value_dofs(kappa, load), None)
+
+    def on_value_dofs(self, stiffness, load):
+        """Per-vertex spring stiffness (nv,) and load (nv, 3) placed on the vertices' value DOFs:
+        nodal stiffness (ndof,) and nodal load (ndof, 3), zero on the derivative DOFs."""
+        nv, ndof = len(self.uv), self.dofmap.ndof
         ns = np.zeros(ndof)
-        ns[0:3 * nv:3] = kappa
+        ns[0:3 * nv:3] = stiffness
         nl = np.zeros((ndof, 3))
         nl[0:3 * nv:3] = load
-        return ns, nl, None
+        return ns, nl
 
     def tissue_stiffness(self, kw):
         """Axial stiffness of every spring: k_c (k_i / n_i) c / l."""
@@ -254,12 +259,7 @@ class Scene:
         S, load = vertex_sums(self.si, blocks, np.einsum("nij,nj->ni", blocks, total), nv)
         shift = np.trace(S, axis1=1, axis2=2) / 3.0
         self.vertex_blocks = (S, shift)
-        ndof = self.dofmap.ndof
-        ns = np.zeros(ndof)
-        ns[0:3 * nv:3] = shift
-        nl = np.zeros((ndof, 3))
-        nl[0:3 * nv:3] = load
-        return ns, nl, None
+        return (*self.on_value_dofs(shift, load), None)
 
     def run_step(self, k, d_prev, skull_prev, factor_prev):
         """One loading step; returns (d, skull, factor, info)."""
