@@ -48,7 +48,7 @@ from facepetsc.errors import InputError
 from .assembly import FEMSystem, check_structure, collective, mpi_comm
 from .initialisation import init_lsq, init_range, init_seed, surface_distance
 from .maps import read_map, variation_factor
-from .spring_system import BlockSpringSolver, spring_blocks, vertex_sums
+from .spring_system import BlockSpringSolver, spring_blocks
 from .tissue_rays import cast_rays, class_tables
 from .volume_model import CTFrame
 
@@ -89,7 +89,7 @@ class Scene:
         self.moving_skull = moving
         self.free_vertex = self._free_vertices(model)
         self.rays = self.tissue_rays(mpi_comm(comm)[1])  # set-up, not part of a step's time
-        self.ray_sums = self._ray_sums() if self.rays is not None else None
+        self.spring_sums = self._spring_sums() if plan.loading["spring_model"] == "tissue" else None
         rigid = ~self.free_vertex
         ev = self.dofmap.edge_vertices
         fixed_edges = np.flatnonzero(rigid[ev[:, 0]] & rigid[ev[:, 1]])
@@ -218,7 +218,7 @@ class Scene:
         weight = kc * kw[self.si] * self.sc
         self.vertex_blocks = None
         if self.plan.loading["spring_model"] == "tissue":
-            return self.tissue_terms(kw, skull_new, fraction)
+            return self.tissue_terms(kw, fraction)
         if self.plan.loading["spring_model"] == "paper":
             # eq. 20 weights by k_i and eq. 22 integrates over the area again;
             # k_i relative to its mean keeps the seed's area weighting without
@@ -248,18 +248,18 @@ class Scene:
         nl[0:3 * nv:3] = load
         return ns, nl
 
-    def tissue_stiffness(self, kw):
-        """Axial stiffness of the main springs and struts: k_c (k_i / n_i) c / l, times
-        1 - s at a vertex with rays (s = ray_share)."""
+    def main_stiffness_per_area(self):
+        """Axial stiffness of the main springs and struts per unit of their vertex's
+        area weight k_i: k_c c / (n_i l), times 1 - s at a vertex with rays (s = ray_share)."""
         ld = self.plan.loading
         active = self.sc > 0
         count = np.bincount(self.si[active], minlength=len(self.uv))
-        share = kw[self.si] / np.maximum(count[self.si], 1)
-        k = np.where(active, ld["force_scale"] * share * self.sc / np.maximum(self.slen, MIN_SPRING_LENGTH_MM), 0.0)
+        w = np.where(active, ld["force_scale"] * self.sc / np.maximum(count[self.si], 1)
+                     / np.maximum(self.slen, MIN_SPRING_LENGTH_MM), 0.0)
         if self.rays is not None:
             n_rays = np.bincount(self.rays["vertex"], minlength=len(self.uv))
-            k = np.where(n_rays[self.si] > 0, (1.0 - ld["ray_share"]) * k, k)
-        return k
+            w = np.where(n_rays[self.si] > 0, (1.0 - ld["ray_share"]) * w, w)
+        return w
 
     def ray_stiffness_per_area(self):
         """Each ray's axial stiffness per unit of its vertex's area weight k_i:
@@ -310,16 +310,39 @@ class Scene:
         r.update(segment=segment, teeth=teeth, normal=normal if normal is not None else -r["direction"])
         return r
 
-    def _ray_sums(self):
-        """The rays summed per vertex once. A ray's tangent is k_i w B (w its stiffness
-        per area weight, B its fixed shape), so per vertex sum(w B) and, per moving
-        segment, sum(w B) and sum(w B (x) p) (p the bone end) give every step's blocks
-        and loads from k_i and the segments' affine maps without visiting the rays."""
-        ld, r, nv = self.plan.loading, self.rays, len(self.uv)
-        sliding = r["teeth"] if ld["sliding_teeth"] and r["teeth"].any() else None
-        wb = spring_blocks(-r["direction"], self.ray_stiffness_per_area(), ld["transverse_ratio"], sliding,
+    def tissue_springs(self):
+        """The tissue model's springs, main springs and struts then rays, as arrays:
+        vertex, per_area (stiffness per area weight), direction (unit), sliding and
+        normal (a spring on teeth acts along the bone normal), point (bone end) and
+        segment (the point's, -1 fixed)."""
+        ld = self.plan.loading
+        direction = self.skin0[self.si] - self.skull0[self.sj]
+        direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
+        normal = self.skull_normal[self.sj] if self.skull_normal is not None else direction
+        springs = {"vertex": self.si, "per_area": self.main_stiffness_per_area(), "direction": direction,
+                   "sliding": self.skull_teeth[self.sj], "normal": normal, "point": self.skull0[self.sj],
+                   "segment": self.member[self.sj]}
+        r = self.rays
+        if r is not None:
+            rays = {"vertex": r["vertex"], "per_area": self.ray_stiffness_per_area(), "direction": -r["direction"],
+                    "sliding": r["teeth"], "normal": r["normal"], "point": r["point"], "segment": r["segment"]}
+            springs = {key: np.concatenate([springs[key], rays[key]]) for key in springs}
+        if not ld["sliding_teeth"]:
+            springs["sliding"] = np.zeros(len(springs["vertex"]), bool)
+        return springs
+
+    def _spring_sums(self):
+        """The tissue springs summed per vertex once. A spring's tangent is k_i w B
+        (w its stiffness per area weight, B its fixed shape), so per vertex sum(w B)
+        and, per moving segment, sum(w B) and sum(w B (x) p) (p the bone end) give
+        every step's blocks and loads from k_i and the segments' affine maps without
+        visiting the springs."""
+        ld, r, nv = self.plan.loading, self.tissue_springs(), len(self.uv)
+        sliding = r["sliding"] if r["sliding"].any() else None
+        wb = spring_blocks(r["direction"], r["per_area"], ld["transverse_ratio"], sliding,
                            r["normal"] if sliding is not None else None)
-        def per_vertex(sel, values):  # sums over the rays `sel` of each vertex, one sparse product
+
+        def per_vertex(sel, values):  # sums over the springs `sel` of each vertex, one sparse product
             rows = r["vertex"][sel]
             incidence = sp.csr_matrix((np.ones(len(rows)), (rows, np.arange(len(rows)))), shape=(nv, len(rows)))
             return np.asarray(incidence @ values.reshape(len(rows), -1))
@@ -335,33 +358,20 @@ class Scene:
                 moving.append((seg, sums[:, :9].reshape(nv, 3, 3), sums[:, 9:].reshape(nv, 3, 3, 3)))
         return blocks, moving
 
-    def ray_terms(self, kw, fraction):
-        """The rays' blocks (nv, 3, 3) and loads (nv, 3) at `fraction` of the plan:
-        sum_r k_i w_r B_r (T(p_r) - p_r), T(p) = M p + m the segment's affine map."""
-        blocks, moving = self.ray_sums
+    def summed_terms(self, kw, fraction):
+        """The tissue springs' blocks (nv, 3, 3) and loads (nv, 3) at `fraction` of the
+        plan: sum k_i w B (T(p) - p), T(p) = M p + m the segment's affine map."""
+        blocks, moving = self.spring_sums
         load = np.zeros((len(self.uv), 3))
         for seg, b_s, g_s in moving:
             affine = seg.matrix(fraction)
             load += np.einsum("vabc,bc->va", g_s, affine[:3, :3] - np.eye(3)) + b_s @ affine[:3, 3]
         return kw[:, None, None] * blocks, kw[:, None] * load
 
-    def tissue_terms(self, kw, skull_new, fraction=1.0):
+    def tissue_terms(self, kw, fraction=1.0):
         """The tissue model's nodal shift s_bar (ndof,) and load (ndof, 3); the
         vertex blocks go to the block solver (self.vertex_blocks)."""
-        ld = self.plan.loading
-        nv = len(self.uv)
-        direction = self.skin0[self.si] - self.skull0[self.sj]
-        direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
-        total = skull_new[self.sj] - self.skull0[self.sj]
-        teeth = self.skull_teeth[self.sj]
-        normal = self.skull_normal[self.sj] if self.skull_normal is not None else direction
-        sliding = teeth if ld["sliding_teeth"] and teeth.any() else None
-        blocks = spring_blocks(direction, self.tissue_stiffness(kw), ld["transverse_ratio"], sliding,
-                               normal if sliding is not None else None)
-        S, load = vertex_sums(self.si, blocks, np.einsum("nij,nj->ni", blocks, total), nv)
-        if self.rays is not None:
-            ray_blocks, ray_load = self.ray_terms(kw, fraction)
-            S, load = S + ray_blocks, load + ray_load
+        S, load = self.summed_terms(kw, fraction)
         shift = np.trace(S, axis1=1, axis2=2) / 3.0
         self.vertex_blocks = (S, shift)
         return (*self.on_value_dofs(shift, load), None)
@@ -380,8 +390,12 @@ class Scene:
         changed = np.flatnonzero(factor != factor_prev) if factor_prev is not None else None
         ns, nl, fv = self.spring_terms(skin, skull_prev, skull_new, k / n)
         alpha, beta = self.alpha0 * factor[:, None], self.beta0 * factor[:, None]
-        if self.system.ke is None:
+        if self.system.ke is None:  # once, before the first assembly: set-up, not the step's time
+            t_check = time.perf_counter()
             check_structure(self.system, alpha, beta, ns)
+            t_check = time.perf_counter() - t_check
+            self.system.timings["setup_s"] += t_check
+            t0 += t_check
         recomputed = self.system.assemble(alpha, beta, nodal_stiffness=ns, changed_cells=changed)
         rhs = collective(self.system.mpicomm, self.system.rhs, None, None, fv, nl, 3)
         t1 = time.perf_counter()

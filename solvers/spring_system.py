@@ -18,18 +18,34 @@ three coordinates, each iteration is one triangular solve with three columns
 (MatMatSolve) and one product with three columns (MatMatMult). For isotropic
 springs (tau = 1, no teeth) P (x) I_3 is the exact inverse and CG stops at
 once; otherwise the iteration count follows the blocks' eigenvalue spread
-about s_bar (the preconditioned spectrum lies in about [0.45, 1.86] on the
-seed's scene at tau = 0.1, measured without the rays; with them, 18
-iterations at the default rtol 1e-5 on the true residual, which leaves
-< 1e-3 mm in the displacement, measured). In a stepped job each step starts
-from the last step's answer scaled to the new fraction (7-8 iterations) and,
-unless ``-spring_reuse_factor false``, keeps the first step's factor.
+about s_bar. The default rtol 1e-5 on the true residual leaves < 1e-3 mm in
+the displacement (measured). In a stepped job each step starts from the last
+step's answer scaled to the new fraction and, unless
+``-spring_reuse_factor false``, keeps the first step's factor.
+
+The spectrum's outliers are local (each eigenvector on about ten DOFs, at
+vertices whose block is nearly rank one: springs that mostly slide on the
+teeth, or all pull along one line) and the surface is stiff against the springs
+elsewhere, so no smooth coarse space helps; those vertices do. Their value
+DOFs (block's smallest / largest eigenvalue below ``-spring_local_ratio``,
+default 0.15; 0 turns it off) form a second level solved exactly, in the
+balancing preconditioner
+
+    M = Q + (I - Q A) P^-1 (I - A Q),   Q = Z (Z^T A Z)^-1 Z^T,
+
+Z their unit vectors (three components each): symmetric positive definite,
+so CG keeps its guarantees. Measured: the seed's scene 46 of 1444 spring
+vertices, 18 -> 11 iterations; the 39k face 480 of 19.7k, 18 -> 14.
+
 Building the 3N x 3N matrix and factoring it instead costs 6-8 times the
 scalar factorisation (measured: 8.2 s against 1.3 s on the 39k-triangle face,
 0.19-0.33 s against 0.035 s on the seed's scene, one rank).
 """
 import numpy as np
+import scipy.sparse as sp
+from mpi4py import MPI
 from petsc4py import PETSc
+from scipy.sparse.linalg import splu
 
 from facepetsc.errors import NumericalError
 
@@ -38,6 +54,7 @@ from .assembly import KSP_REASONS
 PREFIX = "spring_"
 DEFAULT_RTOL = 1e-5
 RESIDUAL_TOL = 1e-6
+LOCAL_RATIO = 0.15
 
 
 def spring_blocks(direction, stiffness, transverse_ratio, sliding=None, normal=None):
@@ -85,13 +102,14 @@ class _Operator:
 
 
 class _Preconditioner:
-    """Shell PC: y = (P (x) I_3)^-1 x, three columns through the scalar factor."""
+    """Shell PC: y = (P (x) I_3)^-1 x, three columns through the scalar factor,
+    balanced by the strongly anisotropic vertices (LocalLevel)."""
 
     def __init__(self, solver):
         self.solver = solver
 
     def apply(self, pc, x, y):
-        self.solver.apply_scalar_inverse(x, y)
+        self.solver.apply_preconditioner(x, y)
 
 
 class BlockSpringSolver:
@@ -127,6 +145,9 @@ class BlockSpringSolver:
         # -spring_reuse_factor: keep the first step's scalar factor for the later steps
         # (CG still solves the current system; only its iteration count can change)
         self.reuse_factor = PETSc.Options().getBool(PREFIX + "reuse_factor", True)
+        # -spring_local_ratio: the second level's vertices (0: none)
+        self.local_ratio = PETSc.Options().getReal(PREFIX + "local_ratio", LOCAL_RATIO)
+        self.local = None
         self.factored_once = False
         # (nlocal, 3) column-major buffers and dense matrices on them; the operator's
         # product P X is PETSc's own (MatMatMult reuses it), read through a view
@@ -151,6 +172,7 @@ class BlockSpringSolver:
         self.rows, vert = rows[with_springs], vert[with_springs]
         self.blocks = vertex_blocks[vert]
         self.excess = self.blocks - shift[vert][:, None, None] * np.eye(3)
+        self.local = LocalLevel.build(sys_, self.rows, self.blocks, self.excess, self.local_ratio)
 
     # ------------------------------------------------------------ the two shells
 
@@ -170,15 +192,26 @@ class BlockSpringSolver:
         Y[self.rows] += np.einsum("nij,nj->ni", self.excess, self.x_columns[self.rows])
         y.array[:] = Y.T.ravel()
 
-    def apply_scalar_inverse(self, x, y):
-        """y = (P (x) I_3)^-1 x (PETSc Vecs)."""
+    def apply_preconditioner(self, x, y):
+        """y = M x (PETSc Vecs): (P (x) I_3)^-1, balanced by the second level if any."""
         self.x_columns.T[...] = x.getArray(readonly=True).reshape(3, -1)
+        local = self.local
+        if local is None:
+            self._scalar_inverse()
+        else:
+            c = local.solve(local.restrict(self.x_columns))      # Q r = Z c
+            local.subtract_product(self.x_columns, c)           # r - A Z c
+            self._scalar_inverse()                              # w = P^-1 (r - A Q r)
+            local.balance(self.y_columns, c)                    # Z c + w - Q A w
+        y.array[:] = self.y_columns.T.ravel()
+
+    def _scalar_inverse(self):
+        """y_columns = (P (x) I_3)^-1 x_columns."""
         factor = self._direct_factor()
         if factor is None:  # an iterative scalar solver: its own KSP, column by column
             self.y_columns[...] = self.system.solve(self.x_columns)
         else:
             factor.matSolve(self.x_dense, self.y_dense)
-        y.array[:] = self.y_columns.T.ravel()
 
     def _direct_factor(self):
         """The scalar system's Cholesky/LU factor when it is a plain direct solve, else None."""
@@ -248,7 +281,80 @@ class BlockSpringSolver:
                                  f"(allowed {limit:.0e}): the system is singular or badly conditioned")
 
     def destroy(self):
+        self.local = None
         for obj in (self.ksp, self.mat, self.x_dense, self.y_dense, self.product):
             if obj is not None:
                 obj.destroy()
         self.ksp = self.mat = self.x_dense = self.y_dense = self.product = None
+
+
+class LocalLevel:
+    """The second level of the block preconditioner: the value DOFs of the
+    spring vertices whose block's smallest/largest eigenvalue ratio is below
+    `ratio`, all three components, with Z^T A Z solved exactly (it is small:
+    tens to hundreds of vertices, the same on every rank)."""
+
+    def __init__(self, mpicomm, local_rows, excess, columns, coarse):
+        self.mpicomm = mpicomm
+        self.local_rows = local_rows       # owned rows (positions) of this rank's level DOFs
+        self.excess = excess               # their S - s_bar I blocks
+        self.columns = columns             # P[owned, J], the level's columns of the scalar matrix
+        self.columns_t = columns.T.tocsr()
+        self.offset = 0                    # where this rank's level DOFs start among all m
+        self.coarse = coarse               # factor of Z^T A Z, interleaved (3 j + component)
+        self.m = columns.shape[1]
+
+    @classmethod
+    def build(cls, system, rows, blocks, excess, ratio):
+        """None when no vertex qualifies on any rank (or ratio <= 0)."""
+        comm = system.mpicomm
+        pick = np.zeros(len(rows), bool)
+        if ratio > 0 and len(rows):
+            ev = np.linalg.eigvalsh(blocks)
+            pick = ev[:, 0] < ratio * np.maximum(ev[:, 2], 1e-300)
+        local_rows = rows[pick]
+        counts = comm.allgather(len(local_rows))
+        if sum(counts) == 0:
+            return None
+        J = np.concatenate(comm.allgather(system.rstart + local_rows))   # rank order: increasing
+        ai, aj, av = system.mat.getValuesCSR()
+        P_local = sp.csr_matrix((av, aj, ai), shape=(system.nlocal, system.nfree))
+        columns = P_local[:, J].tocsr()
+        P_JJ = sp.vstack(comm.allgather(columns[local_rows])).tocsr()
+        E_J = np.concatenate(comm.allgather(excess[pick]))
+        m = len(J)
+        block_diag = sp.bsr_matrix((E_J, np.arange(m), np.arange(m + 1)), shape=(3 * m, 3 * m))
+        coarse = splu(sp.csc_matrix(sp.kron(P_JJ, sp.identity(3)) + block_diag))
+        level = cls(comm, local_rows, excess[pick], columns, coarse)
+        level.offset = int(sum(counts[:comm.rank]))
+        return level
+
+    def _own(self):
+        return slice(self.offset, self.offset + len(self.local_rows))
+
+    def restrict(self, X):
+        """Z^T X: (m, 3) on every rank from the owned rows X (nlocal, 3)."""
+        out = np.zeros((self.m, 3))
+        out[self._own()] = X[self.local_rows]
+        return self._sum(out)
+
+    def solve(self, r):
+        """(Z^T A Z)^-1 r, r (m, 3)."""
+        return self.coarse.solve(np.ascontiguousarray(r).ravel()).reshape(-1, 3)
+
+    def subtract_product(self, X, c):
+        """X -= A Z c on the owned rows (in place)."""
+        X -= self.columns @ c
+        X[self.local_rows] -= np.einsum("nij,nj->ni", self.excess, c[self._own()])
+
+    def balance(self, Y, c):
+        """Y <- Z c + Y - Z (Z^T A Z)^-1 Z^T A Y (in place)."""
+        t = self.columns_t @ Y
+        t[self._own()] += np.einsum("nij,nj->ni", self.excess, Y[self.local_rows])
+        correction = c - self.solve(self._sum(t))
+        Y[self.local_rows] += correction[self._own()]
+
+    def _sum(self, a):
+        if self.mpicomm.size > 1:
+            self.mpicomm.Allreduce(MPI.IN_PLACE, a)
+        return a

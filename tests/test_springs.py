@@ -203,6 +203,60 @@ def test_block_solver_equals_a_dense_solve(comm):
     system.destroy()
 
 
+def _sliding_block_system(comm, **options):
+    """A small plate on soft, nearly isotropic springs, with a few vertices on
+    stiff, nearly rank-one ones (springs that mostly slide): (system, solver, f)."""
+    points, tris = meshlib.refine_red(*meshlib.unit_square_symmetric(), 2)
+    dm = fem.DofMap(points, tris)
+    bv, _ = dm.boundary()
+    system = FEMSystem(points, tris, dm.vertex_dofs(bv[:3]), comm=comm, dofmap=dm)
+    rng = np.random.default_rng(5)
+    nv = dm.nv
+    dirs = rng.normal(size=(nv, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    few = np.arange(nv) % 7 == 0
+    blocks = spring_blocks(dirs, np.where(few, 1000.0, rng.uniform(0.5, 2.0, nv)), np.where(few, 0.01, 0.5))
+    S, _ = vertex_sums(np.arange(nv), blocks, np.zeros((nv, 3)), nv)
+    shift = np.trace(S, axis1=1, axis2=2) / 3
+    ns = np.zeros(dm.ndof)
+    ns[0:3 * nv:3] = shift
+    system.assemble((0.0, 0.0, 0.0), (0.01, 0.02, 0.01), nodal_stiffness=ns)  # a soft plate
+    with petsc_options(**options):
+        solver = BlockSpringSolver(system)
+    solver.set_blocks(S, shift)
+    solver.ksp.setTolerances(rtol=1e-10)
+    return system, solver, rng.normal(size=(dm.ndof, 3))
+
+
+def test_anisotropic_vertices_solved_exactly_cut_the_iterations(comm):
+    """The second level (the nearly rank-one vertices' value DOFs, solved exactly)
+    leaves the answer as it is and takes fewer CG iterations than without it
+    (-spring_local_ratio 0); its preconditioner stays symmetric positive definite."""
+    answers, counts, levels = {}, {}, {}
+    for ratio in ("0", "0.1"):
+        system, solver, f = _sliding_block_system(comm, spring_local_ratio=ratio)
+        answers[ratio] = system.full_vector(solver.solve(system.owned_rows(f)))
+        counts[ratio] = solver.iterations
+        levels[ratio] = solver.local
+        if ratio == "0.1":
+            x, y = solver.mat.createVecs()
+            u, v, mu, mv = x.duplicate(), x.duplicate(), x.duplicate(), x.duplicate()
+            for vec, seed in ((u, 1), (v, 2)):
+                vec.array[:] = np.random.default_rng(seed + 10 * system.rank).normal(size=vec.getLocalSize())
+            solver.apply_preconditioner(u, mu)
+            solver.apply_preconditioner(v, mv)
+            assert abs(v.dot(mu) - u.dot(mv)) <= 1e-10 * abs(u.dot(mv))
+            assert u.dot(mu) > 0 and v.dot(mv) > 0
+            for vec in (x, y, u, v, mu, mv):
+                vec.destroy()
+        solver.destroy()
+        system.destroy()
+    assert levels["0"] is None and levels["0.1"] is not None and levels["0.1"].m > 0
+    scale = np.abs(answers["0"]).max()
+    np.testing.assert_allclose(answers["0.1"], answers["0"], rtol=0, atol=1e-7 * scale)
+    assert counts["0.1"] <= 0.8 * counts["0"]
+
+
 def test_block_solver_tolerance_is_the_users(comm):
     """A loose -spring_ksp_rtol is obeyed, not refused by the true-residual check
     (which allows 10 x rtol), and costs accuracy in proportion; a true residual
@@ -324,26 +378,40 @@ def test_rays_carry_the_move_through_the_tissue(model):
 
 
 
-def test_ray_sums_equal_the_rays_one_by_one(model):
-    """The per-vertex ray sums made once at set-up give each step's blocks and
-    loads as summing every ray's tangent k_i w B (T(p) - p) does, for a rotating
-    and translating segment at several fractions."""
-    extra = "rotation_deg = 7.0\nrotation_axis = [1.0, 0.3, 0.0]\nrotation_center_mm = [48.0, 20.0, 80.0]"
+def test_spring_sums_equal_the_springs_one_by_one(model):
+    """The per-vertex sums of the tissue springs (main springs, struts and rays)
+    made once at set-up give each step's blocks and loads as summing every
+    spring's tangent k_i w B (T(p) - p) does, the main springs' bone ends moved
+    as the attachment points are (Scene.skull_at), for a rotating and
+    translating segment at several fractions, part of the jaw's springs on teeth."""
+    extra = ("rotation_deg = 7.0\nrotation_axis = [1.0, 0.3, 0.0]\nrotation_center_mm = [48.0, 20.0, 80.0]\n"
+             "[[teeth]]\nbox_min_mm = [0.0, 0.0, 80.0]\nbox_max_mm = [96.0, 47.5, 96.0]\n")
     scene = Scene(model, parse_plan(plan_text(t=(1.0, -5.0, 2.0), extra=extra)))
     r, ld, nv = scene.rays, scene.plan.loading, len(scene.uv)
     kw = np.random.default_rng(5).uniform(0.5, 2.0, nv)
     sliding = r["teeth"] if r["teeth"].any() else None
-    blocks = spring_blocks(-r["direction"], kw[r["vertex"]] * scene.ray_stiffness_per_area(),
-                           ld["transverse_ratio"], sliding, r["normal"] if sliding is not None else None)
+    ray_blocks = spring_blocks(-r["direction"], kw[r["vertex"]] * scene.ray_stiffness_per_area(),
+                               ld["transverse_ratio"], sliding, r["normal"] if sliding is not None else None)
+    si, sj = scene.si, scene.sj
+    direction = scene.skin0[si] - scene.skull0[sj]
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    teeth = scene.skull_teeth[sj]
+    assert teeth.any() and not teeth.all() and sliding is not None and (scene.member[sj] == 0).any()
+    main_blocks = spring_blocks(direction, kw[si] * scene.main_stiffness_per_area(), ld["transverse_ratio"],
+                                teeth, scene.skull_normal[sj])
     seg = scene.plan.segments[0]
     for fraction in (0.25, 1.0):
         end = np.where((r["segment"] == 0)[:, None], seg.transform(r["point"], fraction), r["point"])
-        want_S, want_f = vertex_sums(r["vertex"], blocks, np.einsum("nij,nj->ni", blocks, end - r["point"]), nv)
-        got_S, got_f = scene.ray_terms(kw, fraction)
+        want_S, want_f = vertex_sums(r["vertex"], ray_blocks, np.einsum("nij,nj->ni", ray_blocks, end - r["point"]), nv)
+        moved = scene.skull_at(fraction)[sj] - scene.skull0[sj]
+        main_S, main_f = vertex_sums(si, main_blocks, np.einsum("nij,nj->ni", main_blocks, moved), nv)
+        want_S, want_f = want_S + main_S, want_f + main_f
+        got_S, got_f = scene.summed_terms(kw, fraction)
         np.testing.assert_allclose(got_S, want_S, rtol=0, atol=1e-12 * np.abs(want_S).max())
         np.testing.assert_allclose(got_f, want_f, rtol=0, atol=1e-10 * np.abs(want_f).max())
-        assert np.abs(want_f).max() > 0
+        assert np.abs(main_f).max() > 0 and np.abs(want_f - main_f).max() > 0
     scene.close()
+
 
 def test_oblique_springs_move_the_skin_sideways_and_vertically(model):
     """A purely forward bone move: the tissue model moves skin in x and z as
