@@ -190,18 +190,21 @@ def timed(cmd, out, repeat):
 def part_speed(out, repeat):
     rows = []
     seed = model_path(out, None)
-    for spring in ("tissue", "coupled"):
+    # the tissue model with and without its preconditioner's second level, and the isotropic model
+    for spring, options, label in (("tissue", [], "tissue"), ("tissue", ["-spring_local_ratio", "0"],
+                                   "tissue, no second level"), ("coupled", [], "coupled")):
+        tag = spring if options == [] else f"{spring}_nolevel"
         plan = plan_file(out, PLANS[0], f"speed_{spring}", spring_model=spring)
-        row = timed(["facepetsc", "simulate", seed, "--plan", plan], os.path.join(out, f"speed_seed_{spring}.h5"),
-                    repeat)
-        with h5py.File(os.path.join(out, f"speed_seed_{spring}.h5")) as h5:
+        row = timed(["facepetsc", "simulate", seed, "--plan", plan, *options],
+                    os.path.join(out, f"speed_seed_{tag}.h5"), repeat)
+        with h5py.File(os.path.join(out, f"speed_seed_{tag}.h5")) as h5:
             free_tri = int(h5.attrs["free_triangles"])
-        rows.append({"scene": "seed scene (default mesh, mandible)", "ranks": 1, "spring_model": spring,
+        rows.append({"scene": "seed scene (default mesh, mandible)", "ranks": 1, "spring_model": label,
                      "free_triangles": free_tri, **row})
         plan = plan_file(out, PLANS[0], f"speed39_{spring}", spring_model=spring, margin=1000.0)
-        row = timed(["mpirun", "-n", "2", "facepetsc", "simulate", model_path(out, 39000), "--plan", plan],
-                    os.path.join(out, f"speed_39k_{spring}.h5"), repeat)
-        rows.append({"scene": "whole 39k face", "ranks": 2, "spring_model": spring, "free_triangles": 39000, **row})
+        row = timed(["mpirun", "-n", "2", "facepetsc", "simulate", model_path(out, 39000), "--plan", plan, *options],
+                    os.path.join(out, f"speed_39k_{tag}.h5"), repeat)
+        rows.append({"scene": "whole 39k face", "ranks": 2, "spring_model": label, "free_triangles": 39000, **row})
     emit(rows, os.path.join(out, "speed.csv"),
          f"per-step FEM time, medians of {repeat} (load average {os.getloadavg()[0]:.1f})")
 
