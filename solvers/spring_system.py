@@ -111,6 +111,15 @@ class _Preconditioner:
     def apply(self, pc, x, y):
         self.solver.apply_preconditioner(x, y)
 
+    def view(self, pc, viewer):
+        """What -spring_ksp_view prints about this preconditioner."""
+        s = self.solver
+        level = s.local
+        viewer.printfASCII("  the scalar solve of K + trace(S)/3 (the unprefixed KSP and PC) for x, y and z"
+                           f"{', its factor kept across steps' if s.reuse_factor else ''}\n")
+        viewer.printfASCII(f"  second level (-spring_local_ratio {s.local_ratio:g}): "
+                           f"{level.m if level is not None else 0} vertices solved exactly\n")
+
 
 class BlockSpringSolver:
     """(K (x) I_3 + S) d = f on the free DOFs of a FEMSystem.
