@@ -197,11 +197,12 @@ class Geometry:
 
     # ------------------------------------------------------------ evaluation
 
-    def evaluate(self, local_dofs, lam, which=None):
+    def evaluate(self, local_dofs, lam, which=None, derivatives=True):
         """Field on each triangle at barycentric points `lam` (n, 3).
 
         local_dofs (nt, 12[, ncomp]); returns value (nt, n, ncomp),
-        gradient (nt, n, 2, ncomp) and Hessian [uu, uv, vv] (nt, n, 3, ncomp).
+        gradient (nt, n, 2, ncomp) and Hessian [uu, uv, vv] (nt, n, 3, ncomp)
+        (None and None with derivatives=False, which costs a fraction).
         `which` restricts to a subset of this Geometry's triangles."""
         sel = slice(None) if which is None else np.asarray(which)
         a = np.asarray(local_dofs, dtype=float)
@@ -211,6 +212,8 @@ class Geometry:
         coef = np.einsum("eij,ejc->eic", self.transform[sel], a)  # spanning-set coefficients
         g = self.lam_grad[sel]
         value = np.einsum("nj,ejc->enc", val, coef)
+        if not derivatives:
+            return (value[..., 0] if squeeze else value), None, None
         # contract the spanning set with the coefficients first (pairwise: a
         # single four-operand einsum is orders of magnitude slower)
         dk = np.einsum("njk,ejc->enkc", d1, coef, optimize=True)

@@ -87,7 +87,7 @@ def surface_distance(dofmap, a, surface, geometry=None):
     """RMS and max distance (mm) of the FEM surface from S(u, v) at 4 points per triangle."""
     geo = geometry or fem.Geometry(dofmap, "paper")
     lam = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
-    val, _, _ = geo.evaluate(a[dofmap.cell_dofs], lam)                   # (nt, 4, 3)
+    val, _, _ = geo.evaluate(a[dofmap.cell_dofs], lam, derivatives=False)  # (nt, 4, 3)
     uv = np.einsum("qk,ekd->eqd", lam, dofmap.points[dofmap.triangles]).reshape(-1, 2)
     p, _, _ = surface.evaluate(uv)
     dist = np.linalg.norm(val.reshape(-1, 3) - p, axis=1)

@@ -168,3 +168,19 @@ def test_inverse3_matches_lapack():
     rng = np.random.default_rng(7)
     m = rng.standard_normal((50, 3, 3, 3))
     np.testing.assert_allclose(fem.inverse3(m), np.linalg.inv(m), rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("element", ELEMENTS)
+def test_values_alone_equal_the_full_evaluation(element):
+    """evaluate(..., derivatives=False) gives the same values as the full
+    evaluation (it skips the gradients and Hessians), scalar and vector fields."""
+    points, tris = mesh.refine_red(*mesh.unit_square_symmetric(), 1)
+    dm = fem.DofMap(points, tris)
+    geo = fem.Geometry(dm, element)
+    rng = np.random.default_rng(2)
+    lam = rng.dirichlet(np.ones(3), size=5)
+    for a in (rng.normal(size=dm.ndof), rng.normal(size=(dm.ndof, 3))):
+        full, grad, _ = geo.evaluate(a[dm.cell_dofs], lam)
+        alone, none_g, none_h = geo.evaluate(a[dm.cell_dofs], lam, derivatives=False)
+        assert none_g is None and none_h is None and np.abs(grad).max() > 0
+        np.testing.assert_allclose(alone, full, rtol=0, atol=1e-13 * np.abs(full).max())
