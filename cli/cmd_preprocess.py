@@ -5,15 +5,25 @@ of defaults); the pipeline is facepetsc.preprocess.pipeline."""
 from __future__ import annotations
 
 import argparse
+import ast
+import importlib.util
 
 import numpy as np
 
-from facepetsc.preprocess import pipeline
 from facepetsc.preprocess.defaults import PARAMETERS, flag, params_from_options, parse_numbers
-from facepetsc.preprocess.phantom import Phantom, write_phantom
+
+# the pipeline (pydicom, VTK, scikit-image: half a second to import) is imported by the
+# commands that run it, so `facepetsc simulate` and the others do not pay for it
+
+
+def module_doc(name: str) -> str | None:
+    """A module's docstring without importing it (for --help)."""
+    with open(importlib.util.find_spec(name).origin, encoding="utf-8") as f:
+        return ast.get_docstring(ast.parse(f.read()))
 
 
 def cmd_preprocess(args: argparse.Namespace) -> int:
+    from facepetsc.preprocess import pipeline
     params = params_from_options(vars(args))
     model, info = pipeline.run_pipeline(args.input, params)
     pipeline.write_model(args.out, model, info)
@@ -32,6 +42,8 @@ def cmd_preprocess(args: argparse.Namespace) -> int:
 
 
 def cmd_phantom(args: argparse.Namespace) -> int:
+    from facepetsc.preprocess import pipeline
+    from facepetsc.preprocess.phantom import Phantom, write_phantom
     shape = [int(v) for v in parse_numbers(args.shape, 3, "--shape")]
     spacing = parse_numbers(args.spacing, 3, "--spacing")
     # the volume and the float temporaries of its surfaces (~16 bytes a voxel)
@@ -49,7 +61,7 @@ def _default_text(value) -> str:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("preprocess", help="CT volume (DICOM dir, NIfTI, NRRD, .npz, .h5) -> model.h5",
-                              description=pipeline.__doc__)
+                              description=module_doc("facepetsc.preprocess.pipeline"))
     p.add_argument("input", help="DICOM directory (a series or multi-frame CT), .nii/.nii.gz/.nrrd/.nhdr, "
                                  ".npz (volume, spacing_mm) or .h5 (volume)")
     p.add_argument("--out", required=True, help="model file to write (HDF5)")

@@ -558,6 +558,20 @@ def test_petsc_help_log_stages_and_monitors_reach_petsc(world, tmp_path):
     assert proc.stdout.count("Linear solve converged due to CONVERGED_ITS") == 6  # 2 steps x 3 coordinates
 
 
+@only_one_rank
+def test_the_command_line_loads_the_ct_readers_only_to_preprocess():
+    """`facepetsc simulate` and the other commands do not import pydicom and the
+    pipeline (half a second of every job); `preprocess --help` still shows the
+    pipeline's stages."""
+    code = ("import sys; from facepetsc import cli; cli.build_parser(); "
+            "print(sorted(m for m in sys.modules if m.startswith(('pydicom', 'facepetsc.preprocess.pipeline'))))")
+    proc = subprocess.run([sys.executable, "-c", code], env=MPIRUN_ENV, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "[]", (proc.stdout, proc.stderr)
+    proc = subprocess.run(["facepetsc", "preprocess", "--help"], env=MPIRUN_ENV, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0 and "bone surface (flying edges)" in proc.stdout, proc.stderr
+
+
 def test_resource_estimates_name_the_size(world, tmp_path, capsys):
     """Sensitivity: a fine but possible ray step is accepted, an absurd one refused with the estimate."""
     assert run_main(["preprocess", world.ct, "--out", str(tmp_path / "m.h5"), "-q", "--triangles", "300",
