@@ -70,6 +70,22 @@ def young_moduli(model, kind):
     return {n: float(table[n]) for n in SOFT_CLASSES}
 
 
+def slip_teeth_points(model, plan, flagged):
+    """The bone-surface points --teeth slip treats as teeth: those the model flags
+    (/bone/teeth, `flagged`) and those in the plan's [[teeth]] regions, as the
+    surface model's springs take them; None if there are none."""
+    if not plan.teeth or "bone/vertices" not in model:
+        return flagged
+    vertices = np.asarray(model["bone/vertices"], float)
+    inside = np.zeros(len(vertices), dtype=bool)
+    for region in plan.teeth:
+        inside |= region.contains(vertices, model.get("bone/label"))
+    named = vertices[inside]
+    if flagged is None or len(flagged) == 0:
+        return named
+    return np.concatenate([np.asarray(flagged, float), named])
+
+
 def bone_surface(model, plan):
     """The model's bone surface with each vertex's plan segment (-1 fixed), as the surface model copies it."""
     if "bone/vertices" not in model or "bone/triangles" not in model:
@@ -156,6 +172,7 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
     if cut not in ("fixed", "free"):
         raise InputError(f"--cut must be 'fixed' or 'free', got {cut!r}")
     frame = CTFrame.from_attrs(model["attrs"])
+    teeth_points = collective(mpicomm, slip_teeth_points, model, plan, teeth_points)
     free = surface_free_vertices(model, plan)
     scene = collective(mpicomm, VolumeScene, labels, names, frame, plan, model["skin/vertices"], free,
                        voxel_mm=voxel_mm, poisson=poisson, margin_mm=margin, moduli=table, teeth=teeth,

@@ -182,7 +182,8 @@ class VolumeScene:
         self.slip_normals = None
         if teeth == "slip":
             if teeth_points is None or len(teeth_points) == 0:
-                raise InputError("--teeth slip needs the teeth: the model has no /bone/teeth flags")
+                raise InputError("--teeth slip needs the teeth: the model has no /bone/teeth flags and the "
+                                 "plan no [[teeth]] region on its bone surface")
             self._slip_nodes(frame.to_grid(teeth_points))
         elif teeth != "bonded":
             raise InputError(f"--teeth must be 'bonded' or 'slip', got {teeth!r}")

@@ -342,7 +342,7 @@ from facepetsc import cli  # noqa: E402
 from facepetsc.results import ResultFile  # noqa: E402
 from facepetsc.schema import read_model  # noqa: E402
 from facepetsc.solvers.plan import parse_plan  # noqa: E402
-from facepetsc.solvers.simulate_volume import read_labels  # noqa: E402
+from facepetsc.solvers.simulate_volume import read_labels, slip_teeth_points  # noqa: E402
 from facepetsc.solvers.volume_model import LABEL_NAMES, CTFrame, VolumeScene, surface_free_vertices  # noqa: E402
 
 PHANTOM_PLAN = """
@@ -463,6 +463,32 @@ def test_slip_at_teeth_frees_the_tangential_motion(phantom_model):
     assert slip.slip_node.sum() > 10
     _, skin_s = solve_scene(slip)
     assert np.linalg.norm(skin_s - skin_b, axis=1).max() > 0.05
+
+
+def test_plan_teeth_regions_slip_in_the_volume_too(phantom_model, tmp_path, comm):
+    """--teeth slip takes the plan's [[teeth]] regions as the surface model does
+    (the phantom's model flags no teeth: without the region it is refused, see
+    below): the bone vertices inside the region, and a different answer from
+    bonded teeth."""
+    model = read_model(phantom_model)
+    region = "[[teeth]]\nbox_min_mm = [0.0, 0.0, 66.0]\nbox_max_mm = [96.0, 47.5, 80.0]\n"
+    text = PHANTOM_PLAN.format(t=[0.0, -8.0, 0.0]) + region
+    bone = np.asarray(model["bone/vertices"], float)
+    want = bone[np.all((bone >= [0.0, 0.0, 66.0]) & (bone <= [96.0, 47.5, 80.0]), axis=1)]
+    got = slip_teeth_points(model, parse_plan(text), None)
+    assert len(want) > 10 and np.array_equal(got, want)
+    plan = tmp_path / "plan.toml"
+    plan.write_text(text)
+    skins = {}
+    for teeth in ("bonded", "slip"):
+        out = tmp_path / f"{teeth}.h5"
+        if comm is not None:
+            out = type(tmp_path)(comm.bcast(str(out), root=0))
+        assert cli.main(["simulate", phantom_model, "--plan", str(plan), "--model", "volume", "--voxel-mm", "4",
+                         "--teeth", teeth, "--out", str(out), "-ksp_rtol", "1e-9"]) == 0
+        with ResultFile(str(out)) as r:
+            skins[teeth] = r.step()["displacement"]
+    assert np.linalg.norm(skins["slip"] - skins["bonded"], axis=1).max() > 0.05
 
 
 def test_simulate_volume_writes_a_result_the_outputs_read(phantom_model, tmp_path, comm):
