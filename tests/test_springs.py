@@ -161,24 +161,32 @@ def _global_matrix(system):
     return dense
 
 
-def _random_block_system(comm):
-    """A small plate with random anisotropic spring blocks at every vertex:
+def _random_block_system(comm, seed=3, few_every=None, bending=(1.0, 2.0, 1.0), **options):
+    """A small plate with random anisotropic spring blocks at every vertex (tau 0.2,
+    k in [0.5, 2]); with `few_every` = n, every n-th vertex on a stiff, nearly
+    rank-one block instead (k 1000, tau 0.01: springs that mostly slide) and the
+    others nearly isotropic (tau 0.5). PETSc `options` while the solver is made:
     (system, solver, S, shift, f)."""
     points, tris = meshlib.refine_red(*meshlib.unit_square_symmetric(), 2)
     dm = fem.DofMap(points, tris)
     bv, _ = dm.boundary()
     system = FEMSystem(points, tris, dm.vertex_dofs(bv[:3]), comm=comm, dofmap=dm)
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(seed)
     nv = dm.nv
     dirs = rng.normal(size=(nv, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    blocks = spring_blocks(dirs, rng.uniform(0.5, 2.0, nv), 0.2)
+    k, tau = rng.uniform(0.5, 2.0, nv), 0.2
+    if few_every:
+        few = np.arange(nv) % few_every == 0
+        k, tau = np.where(few, 1000.0, k), np.where(few, 0.01, 0.5)
+    blocks = spring_blocks(dirs, k, tau)
     S, _ = vertex_sums(np.arange(nv), blocks, np.zeros((nv, 3)), nv)
     shift = np.trace(S, axis1=1, axis2=2) / 3
     ns = np.zeros(dm.ndof)
     ns[0:3 * nv:3] = shift
-    system.assemble((0.0, 0.0, 0.0), (1.0, 2.0, 1.0), nodal_stiffness=ns)
-    solver = BlockSpringSolver(system)
+    system.assemble((0.0, 0.0, 0.0), bending, nodal_stiffness=ns)
+    with petsc_options(**options):
+        solver = BlockSpringSolver(system)
     solver.set_blocks(S, shift)
     return system, solver, S, shift, rng.normal(size=(dm.ndof, 3))
 
@@ -203,38 +211,16 @@ def test_block_solver_equals_a_dense_solve(comm):
     system.destroy()
 
 
-def _sliding_block_system(comm, **options):
-    """A small plate on soft, nearly isotropic springs, with a few vertices on
-    stiff, nearly rank-one ones (springs that mostly slide): (system, solver, f)."""
-    points, tris = meshlib.refine_red(*meshlib.unit_square_symmetric(), 2)
-    dm = fem.DofMap(points, tris)
-    bv, _ = dm.boundary()
-    system = FEMSystem(points, tris, dm.vertex_dofs(bv[:3]), comm=comm, dofmap=dm)
-    rng = np.random.default_rng(5)
-    nv = dm.nv
-    dirs = rng.normal(size=(nv, 3))
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    few = np.arange(nv) % 7 == 0
-    blocks = spring_blocks(dirs, np.where(few, 1000.0, rng.uniform(0.5, 2.0, nv)), np.where(few, 0.01, 0.5))
-    S, _ = vertex_sums(np.arange(nv), blocks, np.zeros((nv, 3)), nv)
-    shift = np.trace(S, axis1=1, axis2=2) / 3
-    ns = np.zeros(dm.ndof)
-    ns[0:3 * nv:3] = shift
-    system.assemble((0.0, 0.0, 0.0), (0.01, 0.02, 0.01), nodal_stiffness=ns)  # a soft plate
-    with petsc_options(**options):
-        solver = BlockSpringSolver(system)
-    solver.set_blocks(S, shift)
-    solver.ksp.setTolerances(rtol=1e-10)
-    return system, solver, rng.normal(size=(dm.ndof, 3))
-
-
 def test_anisotropic_vertices_solved_exactly_cut_the_iterations(comm):
     """The second level (the nearly rank-one vertices' value DOFs, solved exactly)
     leaves the answer as it is and takes fewer CG iterations than without it
     (-spring_local_ratio 0); its preconditioner stays symmetric positive definite."""
     answers, counts, levels = {}, {}, {}
     for ratio in ("0", "0.1"):
-        system, solver, f = _sliding_block_system(comm, spring_local_ratio=ratio)
+        # a soft plate, a few stiff nearly rank-one vertices
+        system, solver, _, _, f = _random_block_system(comm, seed=5, few_every=7, bending=(0.01, 0.02, 0.01),
+                                                       spring_local_ratio=ratio)
+        solver.ksp.setTolerances(rtol=1e-10)
         answers[ratio] = system.full_vector(solver.solve(system.owned_rows(f)))
         counts[ratio] = solver.iterations
         levels[ratio] = solver.local
