@@ -287,10 +287,15 @@ class Scene:
                           class_tables(m["tissue/names"], m["tissue/stiffness"]), self.skin0[free[share]],
                           -normals[share], ld["ray_half_angle_deg"], ld["ray_reach_mm"])
         mine["vertex"] = free[share][mine["vertex"]]
+        mine.update(collective(mpicomm, self._ray_ends, m, mine))  # each rank its own rays' ends
         parts = mpicomm.allgather(mine)
-        r = {key: np.concatenate([p[key] for p in parts]) for key in mine}
-        point = r["point"]
-        label, teeth, normal = None, np.zeros(len(point), bool), None
+        return {key: np.concatenate([p[key] for p in parts]) for key in mine}
+
+    def _ray_ends(self, m, rays):
+        """At each ray's bone end: the segment (-1 fixed), teeth flag and bone normal
+        (of the nearest bone-surface vertex; the ray's direction without a surface)."""
+        point = rays["point"]
+        label, teeth, normal = None, np.zeros(len(point), bool), -rays["direction"]
         if self.bone is not None and len(self.bone["bone/vertices"]):
             bv, bt = self.bone["bone/vertices"], self.bone["bone/triangles"]
             _, near = cKDTree(bv).query(point)
@@ -307,8 +312,7 @@ class Scene:
         for region in self.plan.teeth:
             if region.label is None or label is not None:  # else said above, for the main springs
                 teeth |= region.contains(point, label)
-        r.update(segment=segment, teeth=teeth, normal=normal if normal is not None else -r["direction"])
-        return r
+        return {"segment": segment, "teeth": teeth, "normal": normal}
 
     def tissue_springs(self):
         """The tissue model's springs, main springs and struts then rays, as arrays:

@@ -63,6 +63,7 @@ def cast_rays(labels, frame, tables, origins, inward, half_angle_deg, reach_mm, 
     start = frame.to_grid(np.asarray(origins, float)[vi]) / frame.spacing
     step = (dirs[di] @ frame.rotation) * step_mm / frame.spacing
     shape_xyz = np.asarray(labels.shape[::-1])
+    bounds = shape_xyz.astype(np.uint64)
     flat = labels.ravel()
     nsteps = int(np.ceil(reach_mm / step_mm))
     nsoft, integral = np.zeros(n, np.int64), np.zeros(n)
@@ -75,10 +76,17 @@ def cast_rays(labels, frame, tables, origins, inward, half_angle_deg, reach_mm, 
         k = np.arange(b0 + 1, min(b0 + block, nsteps) + 1)
         for a in range(0, len(act), max(1, chunk // len(k))):
             rows = act[a:a + max(1, chunk // len(k))]
-            ijk = np.rint(start[rows, None, :] + k[None, :, None] * step[rows, None, :]).astype(np.int64)
-            inside = np.all((ijk >= 0) & (ijk < shape_xyz), axis=2)
-            cl = np.clip(ijk, 0, shape_xyz - 1)
-            lin = (cl[..., 2] * shape_xyz[1] + cl[..., 1]) * shape_xyz[0] + cl[..., 0]
+            # voxel index per axis (rays x samples, contiguous); a negative index viewed
+            # unsigned is huge, so one comparison per axis tells the samples inside the scan
+            idx = []
+            for c in range(3):
+                x = np.multiply.outer(step[rows, c], k.astype(float))
+                x += start[rows, c, None]
+                idx.append(np.rint(x, out=x).astype(np.int64))
+            inside = ((idx[0].view(np.uint64) < bounds[0]) & (idx[1].view(np.uint64) < bounds[1])
+                      & (idx[2].view(np.uint64) < bounds[2]))
+            lin = (idx[2] * shape_xyz[1] + idx[1]) * shape_xyz[0] + idx[0]
+            lin[~inside] = 0
             lab = flat[lin]
             is_bone = bone[lab] & inside
             is_soft = soft[lab] & inside
