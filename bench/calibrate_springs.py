@@ -33,7 +33,13 @@ from facepetsc.preprocess.phantom import Phantom, write_phantom
 from facepetsc.preprocess.pipeline import run_pipeline, write_model
 from facepetsc.results import ResultFile
 from facepetsc.schema import read_model
-from facepetsc.solvers.plan import load_plan, parse_plan
+from facepetsc.solvers.plan import (
+    DEFAULT_FORCE_SCALE,
+    DEFAULT_RAY_SHARE,
+    DEFAULT_TRANSVERSE_RATIO,
+    load_plan,
+    parse_plan,
+)
 from facepetsc.solvers.scene import Scene
 
 from .preprocess import CTHEAD
@@ -146,7 +152,11 @@ def run_calibrate(args: argparse.Namespace) -> int:
     # the default: the softest k_c within SOFTEST_WITHIN_MM of the fit's minimum (the surface keeps its weight)
     chosen = min((r for r in fit if r["rms_mm"] <= best["rms_mm"] + SOFTEST_WITHIN_MM),
                  key=lambda r: (r["force_scale"], r["rms_mm"]))
-    for label, pick in (("best fit", best), (f"softest within {SOFTEST_WITHIN_MM:g} mm", chosen)):
+    shipped = [r for r in fit if (r["ray_share"], r["force_scale"], r["transverse_ratio"])
+               == (DEFAULT_RAY_SHARE, DEFAULT_FORCE_SCALE["tissue"], DEFAULT_TRANSVERSE_RATIO)]
+    picks = [("best fit", best), (f"softest within {SOFTEST_WITHIN_MM:g} mm", chosen)]
+    picks += [("the shipped default (solvers/plan.py)", shipped[0])] if shipped else []
+    for label, pick in picks:
         print(f"\n## {label} on {FIT}: " + ", ".join(f"{k} = {pick[k]:g}" for k in key)
               + f": {pick['rms_mm']:.3f} mm RMS over the free skin")
         for tag in CHECKS:
@@ -171,7 +181,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
             sel = [r for r in rows if r["plan"] == tag and r["ray_share"] == share
                    and r["transverse_ratio"] == chosen["transverse_ratio"]]
             ax.semilogx([r["force_scale"] for r in sel], [r["rms_mm"] for r in sel], "o-", label=f"ray_share {share:g}")
-        ax.axvline(chosen["force_scale"], color="0.6", lw=0.8, ls="--")
+        ax.axvline(DEFAULT_FORCE_SCALE["tissue"], color="0.4", lw=0.8, ls="--")   # the shipped default
+        if chosen["force_scale"] != DEFAULT_FORCE_SCALE["tissue"]:
+            ax.axvline(chosen["force_scale"], color="0.6", lw=0.8, ls=":")         # the rule's pick
         ax.axhline(1.0, color="0.8", lw=0.8)
         ax.set_title(f"{tag} ({'fit' if tag == FIT else 'check'})", fontsize=9)
         ax.set_xlabel("force_scale k_c")
