@@ -173,40 +173,55 @@ def part_convergence(out):
     emit(rows, os.path.join(out, "convergence.csv"), "7k against 39k triangles over the 39k free skin")
 
 
-def timed(cmd, out, repeat):
-    """Per-step FEM time (assemble + solve of step 1) of `repeat` simulate jobs: medians."""
-    vals = []
+def step_time(out):
+    """(assemble_s, solve_s, CG iterations) of step 1 of a result."""
+    with h5py.File(out) as h5:
+        a = h5["steps/0001"].attrs
+        its = a["ksp_iterations"]
+        its = json.loads(its) if isinstance(its, (str, bytes)) else its
+        return float(a["assemble_s"]), float(a["solve_s"]), int(np.sum(its))
+
+
+def timed_rounds(jobs, repeat):
+    """Per-step FEM time of each job (name -> (cmd, out)): `repeat` rounds, each
+    running every job once in turn, so a drift of the shared machine's speed
+    touches them alike; medians per job."""
+    vals = {name: [] for name in jobs}
     for _ in range(repeat):
-        subprocess.run(cmd + ["--out", out, "--overwrite"], check=True, capture_output=True, env=dict(os.environ))
-        with h5py.File(out) as h5:
-            a = h5["steps/0001"].attrs
-            its = a["ksp_iterations"]
-            its = json.loads(its) if isinstance(its, (str, bytes)) else its
-            vals.append((float(a["assemble_s"]), float(a["solve_s"]), int(np.sum(its))))
-    med = np.median(np.array(vals), axis=0)
-    return {"assemble_s": med[0], "solve_s": med[1], "step_s": med[0] + med[1], "cg_iterations": int(med[2])}
+        for name, (cmd, out) in jobs.items():
+            subprocess.run(cmd + ["--out", out, "--overwrite"], check=True, capture_output=True,
+                           env=dict(os.environ))
+            vals[name].append(step_time(out))
+    rows = {}
+    for name, v in vals.items():
+        med = np.median(np.array(v), axis=0)
+        rows[name] = {"assemble_s": med[0], "solve_s": med[1], "step_s": med[0] + med[1],
+                      "step_s_min": float(np.min(np.sum(np.array(v)[:, :2], axis=1))),
+                      "step_s_max": float(np.max(np.sum(np.array(v)[:, :2], axis=1))), "cg_iterations": int(med[2])}
+    return rows
 
 
 def part_speed(out, repeat):
-    rows = []
-    seed = model_path(out, None)
     # the tissue model with and without its preconditioner's second level, and the isotropic model
-    for spring, options, label in (("tissue", [], "tissue"), ("tissue", ["-spring_local_ratio", "0"],
-                                   "tissue, no second level"), ("coupled", [], "coupled")):
-        tag = spring if options == [] else f"{spring}_nolevel"
-        plan = plan_file(out, PLANS[0], f"speed_{spring}", spring_model=spring)
-        row = timed(["facepetsc", "simulate", seed, "--plan", plan, *options],
-                    os.path.join(out, f"speed_seed_{tag}.h5"), repeat)
-        with h5py.File(os.path.join(out, f"speed_seed_{tag}.h5")) as h5:
-            free_tri = int(h5.attrs["free_triangles"])
-        rows.append({"scene": "seed scene (default mesh, mandible)", "ranks": 1, "spring_model": label,
-                     "free_triangles": free_tri, **row})
-        plan = plan_file(out, PLANS[0], f"speed39_{spring}", spring_model=spring, margin=1000.0)
-        row = timed(["mpirun", "-n", "2", "facepetsc", "simulate", model_path(out, 39000), "--plan", plan, *options],
-                    os.path.join(out, f"speed_39k_{tag}.h5"), repeat)
-        rows.append({"scene": "whole 39k face", "ranks": 2, "spring_model": label, "free_triangles": 39000, **row})
+    configs = (("tissue", "tissue", []), ("tissue, no second level", "tissue", ["-spring_local_ratio", "0"]),
+               ("coupled", "coupled", []))
+    scenes = {"seed scene (default mesh, mandible)": (1, model_path(out, None), {}),
+              "whole 39k face": (2, model_path(out, 39000), {"margin": 1000.0})}
+    rows = []
+    for scene, (ranks, model, extra) in scenes.items():
+        jobs = {}
+        for label, spring, options in configs:
+            tag = ("seed" if ranks == 1 else "39k") + "_" + label.replace(", ", "_").replace(" ", "_")
+            plan = plan_file(out, PLANS[0], f"speed_{tag}", spring_model=spring, **extra)
+            cmd = ["facepetsc", "simulate", model, "--plan", plan, *options]
+            cmd = ["mpirun", "-n", str(ranks)] + cmd if ranks > 1 else cmd
+            jobs[label] = (cmd, os.path.join(out, f"speed_{tag}.h5"))
+        for label, row in timed_rounds(jobs, repeat).items():
+            with h5py.File(jobs[label][1]) as h5:
+                free_tri = int(h5.attrs["free_triangles"])
+            rows.append({"scene": scene, "ranks": ranks, "spring_model": label, "free_triangles": free_tri, **row})
     emit(rows, os.path.join(out, "speed.csv"),
-         f"per-step FEM time, medians of {repeat} (load average {os.getloadavg()[0]:.1f})")
+         f"per-step FEM time, medians of {repeat} interleaved rounds (load average {os.getloadavg()[0]:.1f})")
 
 
 def main(argv=None):
