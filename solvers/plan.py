@@ -76,7 +76,7 @@ SPRING_MODELS = ("tissue", "coupled", "paper")
 # of the grid whose 7k and 39k meshes stay within 0.3 mm RMS of each other
 # (1e-3: 0.33 mm), 0.07 mm from the fit's minimum, so the surface's own alpha,
 # beta keep their weight. Checks: the
-# 5 mm upper-jaw plan 0.59 mm, the phantom 1.31 mm (`facepetsc bench
+# 5 mm upper-jaw plan 0.53 mm, the phantom 1.31 mm (`facepetsc bench
 # calibrate-springs`, docs/surgery.md). Without rays (ray_share = 0) the best
 # was 5e-5: 1.68, 0.86 and 1.76 mm.
 # coupled: the springs dominate alpha, beta = 0.01, 0.02 by orders of
