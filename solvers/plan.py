@@ -178,6 +178,25 @@ class Plan:
         """A path from the plan, relative to the plan's folder."""
         return path if os.path.isabs(path) else os.path.join(self.folder, path)
 
+    def segment_of(self, points, labels=None):
+        """Index of the first segment containing each point (n,), -1 for none. A segment
+        that names a label is skipped without `labels` (its bone is not known)."""
+        segment = np.full(len(points), -1, dtype=np.int64)
+        for s, seg in enumerate(self.segments):
+            if seg.label is not None and labels is None:
+                continue
+            segment[seg.contains(points, labels) & (segment < 0)] = s
+        return segment
+
+    def teeth_at(self, points, labels=None, skip_unlabelled=False):
+        """Which points lie in a [[teeth]] region (n,) bool; a region that names a
+        label needs `labels` (refused without), or is skipped with skip_unlabelled."""
+        teeth = np.zeros(len(points), dtype=bool)
+        for region in self.teeth:
+            if not (skip_unlabelled and region.label is not None and labels is None):
+                teeth |= region.contains(points, labels)
+        return teeth
+
 
 def _check_keys(table, allowed, where):
     if not isinstance(table, dict):

@@ -145,20 +145,13 @@ class Scene:
         teeth = np.zeros(nv, bool)
         if "skull/teeth" in model:
             teeth |= np.asarray(model["skull/teeth"]).astype(bool)
-        for region in plan.teeth:
-            teeth |= region.contains(self.skull0, model.get("skull/label")) & hit
+        teeth |= plan.teeth_at(self.skull0, model.get("skull/label")) & hit
         self.skull_teeth = teeth
         self.bone = None
         if "bone/vertices" in model and "bone/triangles" in model:
             bv = np.asarray(model["bone/vertices"], float)
-            segment = np.full(len(bv), -1, dtype=np.int64)
-            bone_label = model.get("bone/label")
-            for s, seg in enumerate(plan.segments):
-                if seg.label is not None and bone_label is None:
-                    continue  # a labelled segment on a model without bone labels: its bone is not known
-                segment[seg.contains(bv, bone_label) & (segment < 0)] = s
             self.bone = {"bone/vertices": bv, "bone/triangles": np.asarray(model["bone/triangles"], np.int64),
-                         "bone/segment": segment}
+                         "bone/segment": plan.segment_of(bv, model.get("bone/label"))}
             if "bone/teeth" in model:
                 self.bone["bone/teeth"] = np.asarray(model["bone/teeth"]).astype(np.uint8)
         # the ray springs need the label volume
@@ -304,15 +297,9 @@ class Scene:
                 teeth = self.bone["bone/teeth"][near].astype(bool)
             if "bone/label" in m:
                 label = np.asarray(m["bone/label"])[near]
-        segment = np.full(len(point), -1, dtype=np.int64)
-        for s, seg in enumerate(self.plan.segments):
-            if seg.label is not None and label is None:
-                continue  # a labelled segment without bone labels: its bone is not known
-            segment[seg.contains(point, label) & (segment < 0)] = s
-        for region in self.plan.teeth:
-            if region.label is None or label is not None:  # else said above, for the main springs
-                teeth |= region.contains(point, label)
-        return {"segment": segment, "teeth": teeth, "normal": normal}
+        # a labelled teeth region without bone labels: refused for the main springs already
+        teeth |= self.plan.teeth_at(point, label, skip_unlabelled=True)
+        return {"segment": self.plan.segment_of(point, label), "teeth": teeth, "normal": normal}
 
     def tissue_springs(self):
         """The tissue model's springs, main springs and struts then rays, as arrays:

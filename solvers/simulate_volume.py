@@ -34,7 +34,7 @@ MODULI_CHOICES = ("table", "homogeneous")
 
 
 def read_labels(path):
-    """(labels (nz, ny, nx) u1, class names, teeth points or None) from a model.h5."""
+    """(labels (nz, ny, nx) u1, class names) from a model.h5."""
     with open_h5(path) as h5:
         if "tissue/labels" not in h5:
             raise InputError(f"{path}: no tissue label volume (/tissue/labels); preprocess it again "
@@ -44,15 +44,11 @@ def read_labels(path):
         if names is None:
             names = h5["tissue/names"][()]
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in names]
-        teeth = None
-        if "bone/teeth" in h5 and "bone/vertices" in h5:
-            flags = h5["bone/teeth"][()].astype(bool)
-            teeth = h5["bone/vertices"][()][flags]
     if labels.ndim != 3:
         raise InputError(f"{path}: /tissue/labels must be 3-D, got shape {labels.shape}")
     if labels.size and labels.max() >= len(names):
         raise InputError(f"{path}: /tissue/labels holds class {labels.max()} but only {len(names)} names")
-    return labels, names, teeth
+    return labels, names
 
 
 def young_moduli(model, kind):
@@ -70,20 +66,17 @@ def young_moduli(model, kind):
     return {n: float(table[n]) for n in SOFT_CLASSES}
 
 
-def slip_teeth_points(model, plan, flagged):
+def slip_teeth_points(model, plan):
     """The bone-surface points --teeth slip treats as teeth: those the model flags
-    (/bone/teeth, `flagged`) and those in the plan's [[teeth]] regions, as the
-    surface model's springs take them; None if there are none."""
-    if not plan.teeth or "bone/vertices" not in model:
-        return flagged
+    (/bone/teeth) and those in the plan's [[teeth]] regions, as the surface
+    model's springs take them; None without a bone surface."""
+    if "bone/vertices" not in model:
+        return None
     vertices = np.asarray(model["bone/vertices"], float)
-    inside = np.zeros(len(vertices), dtype=bool)
-    for region in plan.teeth:
-        inside |= region.contains(vertices, model.get("bone/label"))
-    named = vertices[inside]
-    if flagged is None or len(flagged) == 0:
-        return named
-    return np.concatenate([np.asarray(flagged, float), named])
+    teeth = plan.teeth_at(vertices, model.get("bone/label"))
+    if "bone/teeth" in model:
+        teeth |= np.asarray(model["bone/teeth"]).astype(bool)
+    return vertices[teeth]
 
 
 def bone_surface(model, plan):
@@ -91,14 +84,8 @@ def bone_surface(model, plan):
     if "bone/vertices" not in model or "bone/triangles" not in model:
         return {}
     vertices = np.asarray(model["bone/vertices"], float)
-    segment = np.full(len(vertices), -1, dtype=np.int64)
-    labels = model.get("bone/label")
-    for s, seg in enumerate(plan.segments):
-        if seg.label is not None and labels is None:
-            continue
-        segment[seg.contains(vertices, labels) & (segment < 0)] = s
     out = {"bone/vertices": vertices, "bone/triangles": np.asarray(model["bone/triangles"], np.int64),
-           "bone/segment": segment}
+           "bone/segment": plan.segment_of(vertices, model.get("bone/label"))}
     if "bone/teeth" in model:
         out["bone/teeth"] = np.asarray(model["bone/teeth"]).astype(np.uint8)
     return out
@@ -165,14 +152,14 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
     mpicomm = pcomm.tompi4py()
     t_start = time.perf_counter()
     model = collective(mpicomm, read_model, model_path)
-    labels, names, teeth_points = collective(mpicomm, read_labels, model_path)
+    labels, names = collective(mpicomm, read_labels, model_path)
     plan = collective(mpicomm, load_plan, plan_path)
     margin = plan.boundary["margin_mm"] if margin_mm is None else float(margin_mm)
     table = collective(mpicomm, young_moduli, model, moduli)
     if cut not in ("fixed", "free"):
         raise InputError(f"--cut must be 'fixed' or 'free', got {cut!r}")
     frame = CTFrame.from_attrs(model["attrs"])
-    teeth_points = collective(mpicomm, slip_teeth_points, model, plan, teeth_points)
+    teeth_points = collective(mpicomm, slip_teeth_points, model, plan) if teeth == "slip" else None
     free = surface_free_vertices(model, plan)
     scene = collective(mpicomm, VolumeScene, labels, names, frame, plan, model["skin/vertices"], free,
                        voxel_mm=voxel_mm, poisson=poisson, margin_mm=margin, moduli=table, teeth=teeth,

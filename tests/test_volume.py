@@ -368,7 +368,7 @@ def phantom_model(tmp_path_factory):
 
 def phantom_scene(path, t=(0.0, -8.0, 0.0), plan_text=None, comm=None, **kwargs):
     model = read_model(path)
-    labels, names, _ = read_labels(path)
+    labels, names = read_labels(path)
     plan = parse_plan(plan_text or PHANTOM_PLAN.format(t=list(t)))
     free = surface_free_vertices(model, plan)
     options = {"voxel_mm": 4.0, "moduli": MODULI, **kwargs}
@@ -475,7 +475,7 @@ def test_plan_teeth_regions_slip_in_the_volume_too(phantom_model, tmp_path, comm
     text = PHANTOM_PLAN.format(t=[0.0, -8.0, 0.0]) + region
     bone = np.asarray(model["bone/vertices"], float)
     want = bone[np.all((bone >= [0.0, 0.0, 66.0]) & (bone <= [96.0, 47.5, 80.0]), axis=1)]
-    got = slip_teeth_points(model, parse_plan(text), None)
+    got = slip_teeth_points(model, parse_plan(text))
     assert len(want) > 10 and np.array_equal(got, want)
     plan = tmp_path / "plan.toml"
     plan.write_text(text)
