@@ -250,16 +250,13 @@ class BlockSpringSolver:
         try:
             b.array[:] = rhs_local.T.ravel()
             x.array[:] = np.asarray(guess, float).T.ravel()
-            r = x.duplicate()
-            self.mat.mult(x, r)
-            r.aypx(-1.0, b)
-            # the guess's energy 1/2 x.Ax - b.x = -1/2 x.(b + r) against none's (0): CG
-            # minimises it, so a guess with the lower energy starts closer (its residual
-            # may well be larger: the springs' equilibrium with flat derivative DOFs)
-            r.axpy(1.0, b)
-            if not -0.5 * x.dot(r) < 0.0:
+            # the guess's energy 1/2 x.Ax - b.x against none's (0): CG minimises it, so a
+            # guess with the lower energy starts closer (its residual may well be larger:
+            # the springs' equilibrium with flat derivative DOFs)
+            ax = self._product(x)
+            if not 0.5 * x.dot(ax) - b.dot(x) < 0.0:
                 x.set(0.0)
-            r.destroy()
+            ax.destroy()
             self.ksp.setInitialGuessNonzero(True)
             self.ksp.solve(b, x)
             reason = self.ksp.getConvergedReason()
@@ -268,8 +265,7 @@ class BlockSpringSolver:
             if reason < 0:
                 raise NumericalError(f"the block-3 spring system did not converge: {self.reason} after "
                                      f"{self.iterations} iterations (-{PREFIX}ksp_type {self.ksp.getType()})")
-            r = x.duplicate()
-            self.mat.mult(x, r)
+            r = self._product(x)
             r.aypx(-1.0, b)  # r = b - A x
             rr, bb = r.norm(), b.norm()
             r.destroy()
@@ -279,6 +275,12 @@ class BlockSpringSolver:
             x.destroy()
         self._check_residual(rr, bb)
         return out
+
+    def _product(self, x):
+        """A x, a new Vec."""
+        y = x.duplicate()
+        self.mat.mult(x, y)
+        return y
 
     def _check_residual(self, rr, bb):
         """The true residual, against the tolerance asked for (10 x rtol, at least
