@@ -194,10 +194,10 @@ def timed_rounds(jobs, repeat):
             vals[name].append(step_time(out))
     rows = {}
     for name, v in vals.items():
-        med = np.median(np.array(v), axis=0)
+        v = np.array(v)
+        med, step = np.median(v, axis=0), v[:, 0] + v[:, 1]
         rows[name] = {"assemble_s": med[0], "solve_s": med[1], "step_s": med[0] + med[1],
-                      "step_s_min": float(np.min(np.sum(np.array(v)[:, :2], axis=1))),
-                      "step_s_max": float(np.max(np.sum(np.array(v)[:, :2], axis=1))), "cg_iterations": int(med[2])}
+                      "step_s_min": float(step.min()), "step_s_max": float(step.max()), "cg_iterations": int(med[2])}
     return rows
 
 
