@@ -173,46 +173,56 @@ def part_convergence(out):
     emit(rows, os.path.join(out, "convergence.csv"), "7k against 39k triangles over the 39k free skin")
 
 
-def step_time(out):
-    """(assemble_s, solve_s, CG iterations) of step 1 of a result."""
+def step_times(out):
+    """Per step of a result: (assemble_s + solve_s, CG iterations), arrays; and step 1's
+    (assemble_s, solve_s)."""
     with h5py.File(out) as h5:
-        a = h5["steps/0001"].attrs
-        its = a["ksp_iterations"]
-        its = json.loads(its) if isinstance(its, (str, bytes)) else its
-        return float(a["assemble_s"]), float(a["solve_s"]), int(np.sum(its))
+        steps = [h5["steps"][k].attrs for k in sorted(h5["steps"].keys())]
+        its = [a["ksp_iterations"] for a in steps]
+        its = [int(np.sum(json.loads(i) if isinstance(i, (str, bytes)) else i)) for i in its]
+        fem = np.array([float(a["assemble_s"]) + float(a["solve_s"]) for a in steps])
+        return fem, np.array(its), (float(steps[0]["assemble_s"]), float(steps[0]["solve_s"]))
 
 
 def timed_rounds(jobs, repeat):
     """Per-step FEM time of each job (name -> (cmd, out)): `repeat` rounds, each
     running every job once in turn, so a drift of the shared machine's speed
-    touches them alike; medians per job."""
+    touches them alike; medians per job. Step 1 (it factorises) apart from the
+    later steps of a stepped job (they keep the factor and start from the last
+    answer)."""
     vals = {name: [] for name in jobs}
     for _ in range(repeat):
         for name, (cmd, out) in jobs.items():
             subprocess.run(cmd + ["--out", out, "--overwrite"], check=True, capture_output=True,
                            env=dict(os.environ))
-            vals[name].append(step_time(out))
+            vals[name].append(step_times(out))
     rows = {}
-    for name, v in vals.items():
-        v = np.array(v)
-        med, step = np.median(v, axis=0), v[:, 0] + v[:, 1]
-        rows[name] = {"assemble_s": med[0], "solve_s": med[1], "step_s": med[0] + med[1],
-                      "step_s_min": float(step.min()), "step_s_max": float(step.max()), "cg_iterations": int(med[2])}
+    for name, runs in vals.items():
+        first = np.array([fem[0] for fem, _, _ in runs])
+        split = np.median(np.array([s for _, _, s in runs]), axis=0)
+        later = [np.median(fem[1:]) for fem, _, _ in runs if len(fem) > 1]
+        its = runs[0][1]
+        rows[name] = {"steps": len(its), "assemble_s": split[0], "solve_s": split[1], "step_s": float(np.median(first)),
+                      "step_s_min": float(first.min()), "step_s_max": float(first.max()), "cg_iterations": int(its[0]),
+                      "later_step_s": float(np.median(later)) if later else float("nan"),
+                      "later_cg_iterations": int(np.median(its[1:])) if len(its) > 1 else 0,
+                      "mean_step_s": float(np.median([fem.mean() for fem, _, _ in runs]))}
     return rows
 
 
 def part_speed(out, repeat):
     # the tissue model with and without its preconditioner's second level, and the isotropic model
-    configs = (("tissue", "tissue", []), ("tissue, no second level", "tissue", ["-spring_local_ratio", "0"]),
-               ("coupled", "coupled", []))
+    # and the tissue model in a stepped job (8 steps: within 0.012 mm of 16, docs/surgery.md "Stepping")
+    configs = (("tissue", "tissue", [], 1), ("tissue, no second level", "tissue", ["-spring_local_ratio", "0"], 1),
+               ("coupled", "coupled", [], 1), ("tissue, 8 steps", "tissue", [], 8))
     scenes = {"seed scene (default mesh, mandible)": (1, model_path(out, None), {}),
               "whole 39k face": (2, model_path(out, 39000), {"margin": 1000.0})}
     rows = []
     for scene, (ranks, model, extra) in scenes.items():
         jobs = {}
-        for label, spring, options in configs:
+        for label, spring, options, steps in configs:
             tag = ("seed" if ranks == 1 else "39k") + "_" + label.replace(", ", "_").replace(" ", "_")
-            plan = plan_file(out, PLANS[0], f"speed_{tag}", spring_model=spring, **extra)
+            plan = plan_file(out, PLANS[0], f"speed_{tag}", spring_model=spring, steps=steps, **extra)
             cmd = ["facepetsc", "simulate", model, "--plan", plan, *options]
             cmd = ["mpirun", "-n", str(ranks)] + cmd if ranks > 1 else cmd
             jobs[label] = (cmd, os.path.join(out, f"speed_{tag}.h5"))
