@@ -503,7 +503,7 @@ def test_default_prediction_against_the_volumetric_reference(model_path, model, 
     """The phantom at 4 mm voxels (a small, fast reference): the default tissue
     springs lie within 2 mm RMS of the volumetric model over the free skin and
     much closer than the isotropic springs did. The issue's 1 mm is met against
-    the 2 mm reference of the shipped CT (0.88 / 0.59 mm, docs/surgery.md), not
+    the 2 mm reference of the shipped CT (0.95 / 0.53 mm, docs/surgery.md), not
     here: this small phantom's coarse reference is itself 1.1-1.8 mm RMS from
     its 1.5 mm run (2, 3 and 4 mm voxels), so it cannot certify 1 mm."""
     from facepetsc.solvers.simulate_volume import run_volume_simulation
