@@ -197,6 +197,18 @@ class Plan:
                 teeth |= region.contains(points, labels)
         return teeth
 
+    def bone_surface(self, model):
+        """The model's bone surface with each vertex's segment (-1 fixed), as both
+        models write it to their results: {} when the model has none."""
+        if "bone/vertices" not in model or "bone/triangles" not in model:
+            return {}
+        vertices = np.asarray(model["bone/vertices"], float)
+        out = {"bone/vertices": vertices, "bone/triangles": np.asarray(model["bone/triangles"], np.int64),
+               "bone/segment": self.segment_of(vertices, model.get("bone/label"))}
+        if "bone/teeth" in model:
+            out["bone/teeth"] = np.asarray(model["bone/teeth"]).astype(np.uint8)
+        return out
+
 
 def _check_keys(table, allowed, where):
     if not isinstance(table, dict):

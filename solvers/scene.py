@@ -147,13 +147,7 @@ class Scene:
             teeth |= np.asarray(model["skull/teeth"]).astype(bool)
         teeth |= plan.teeth_at(self.skull0, model.get("skull/label")) & hit
         self.skull_teeth = teeth
-        self.bone = None
-        if "bone/vertices" in model and "bone/triangles" in model:
-            bv = np.asarray(model["bone/vertices"], float)
-            self.bone = {"bone/vertices": bv, "bone/triangles": np.asarray(model["bone/triangles"], np.int64),
-                         "bone/segment": plan.segment_of(bv, model.get("bone/label"))}
-            if "bone/teeth" in model:
-                self.bone["bone/teeth"] = np.asarray(model["bone/teeth"]).astype(np.uint8)
+        self.bone = plan.bone_surface(model) or None
         # the ray springs need the label volume
         ray_keys = ("tissue/labels", "tissue/names", "tissue/stiffness", "skin/normals")
         self._ray_model = {k: model[k] for k in ray_keys + ("attrs", "bone/label") if k in model}

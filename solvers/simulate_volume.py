@@ -79,18 +79,6 @@ def slip_teeth_points(model, plan):
     return vertices[teeth]
 
 
-def bone_surface(model, plan):
-    """The model's bone surface with each vertex's plan segment (-1 fixed), as the surface model copies it."""
-    if "bone/vertices" not in model or "bone/triangles" not in model:
-        return {}
-    vertices = np.asarray(model["bone/vertices"], float)
-    out = {"bone/vertices": vertices, "bone/triangles": np.asarray(model["bone/triangles"], np.int64),
-           "bone/segment": plan.segment_of(vertices, model.get("bone/label"))}
-    if "bone/teeth" in model:
-        out["bone/teeth"] = np.asarray(model["bone/teeth"]).astype(np.uint8)
-    return out
-
-
 def volume_xdmf(path, h5):
     """XDMF (3DCoRectMesh) of /volume beside `path`: labels per voxel, displacement per node."""
     g = h5["volume"]
@@ -165,7 +153,7 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
                        voxel_mm=voxel_mm, poisson=poisson, margin_mm=margin, moduli=table, teeth=teeth,
                        teeth_points=teeth_points, fixed_faces=cut == "fixed",
                        segment_labels=model.get("labels/volume"), comm=pcomm)
-    bone = bone_surface(model, plan)
+    bone = plan.bone_surface(model)
     t_scene = time.perf_counter() - t_start
     say(f"simulate (volume): {scene.young.shape[::-1]} voxels of {voxel_mm:g} mm from {scene.lo.round(1)} mm, "
         f"{scene.solver.nelements} tissue elements ({scene.dropped} unattached dropped), "
