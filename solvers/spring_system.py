@@ -305,13 +305,13 @@ class LocalLevel:
     `ratio`, all three components, with Z^T A Z solved exactly (it is small:
     tens to hundreds of vertices, the same on every rank)."""
 
-    def __init__(self, mpicomm, local_rows, excess, columns, coarse):
+    def __init__(self, mpicomm, local_rows, excess, columns, coarse, offset):
         self.mpicomm = mpicomm
         self.local_rows = local_rows       # owned rows (positions) of this rank's level DOFs
         self.excess = excess               # their S - s_bar I blocks
         self.columns = columns             # P[owned, J], the level's columns of the scalar matrix
         self.columns_t = columns.T.tocsr()
-        self.offset = 0                    # where this rank's level DOFs start among all m
+        self.offset = offset               # where this rank's level DOFs start among all m
         self.coarse = coarse               # factor of Z^T A Z, interleaved (3 j + component)
         self.m = columns.shape[1]
 
@@ -336,9 +336,7 @@ class LocalLevel:
         m = len(J)
         block_diag = sp.bsr_matrix((E_J, np.arange(m), np.arange(m + 1)), shape=(3 * m, 3 * m))
         coarse = splu(sp.csc_matrix(sp.kron(P_JJ, sp.identity(3)) + block_diag))
-        level = cls(comm, local_rows, excess[pick], columns, coarse)
-        level.offset = int(sum(counts[:comm.rank]))
-        return level
+        return cls(comm, local_rows, excess[pick], columns, coarse, int(sum(counts[:comm.rank])))
 
     def _own(self):
         return slice(self.offset, self.offset + len(self.local_rows))
