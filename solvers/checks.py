@@ -77,6 +77,20 @@ def _affine_rows(dofmap, dofs, centre, scale):
     return rows / np.linalg.norm(rows, axis=1)[:, None]
 
 
+def _as_printed(values, decimals):
+    """`values` rounded to the decimals a message prints, with -0.0 made 0.0: a
+    component that rounds to zero prints the same whatever its sign's rounding."""
+    return np.round(np.asarray(values, dtype=float), decimals) + 0.0
+
+
+def _snapped(point, scale):
+    """A point (u, v) as a message prints it: coordinates at rounding level of the
+    region's size are 0.0 (the tolerance that puts a prescribed vertex on the line)."""
+    point = np.array(point, dtype=float)
+    point[np.abs(point) <= 1e-9 * scale] = 0.0
+    return point
+
+
 def _describe(c, centre, scale, points, prescribed_vertices):
     """Words for the motion w = c0 + c1 (u-uc)/L + c2 (v-vc)/L."""
     c = np.asarray(c, dtype=float)
@@ -85,10 +99,14 @@ def _describe(c, centre, scale, points, prescribed_vertices):
         return "a translation (the same w added everywhere)"
     g = c[1:] / np.hypot(c[1], c[2])
     through = centre - c[0] * scale * c[1:] / (c[1] ** 2 + c[2] ** 2)
-    through[np.abs(through) <= 1e-12 * scale] = 0.0
+    shown = _snapped(through, scale)
     axis = np.array([-g[1], g[0]])
-    axis = axis * np.sign(axis[np.argmax(np.abs(axis) > 1e-12)]) + 0.0  # one sign for a line
-    text = (f"a tilt about the line through (u, v) = ({through[0]:.4g}, {through[1]:.4g}) "
+    # rounding-level components are zero (an SVD gives -7e-18 or +7e-18 depending on the BLAS),
+    # then one sign for a line: the first non-zero component positive
+    axis[np.abs(axis) <= 1e-12] = 0.0
+    axis = axis * np.sign(axis[np.flatnonzero(axis)[0]])
+    axis = _as_printed(axis, 3)
+    text = (f"a tilt about the line through (u, v) = ({shown[0]:.4g}, {shown[1]:.4g}) "
             f"along ({axis[0]:.3f}, {axis[1]:.3f})")
     if len(prescribed_vertices):
         # the motion vanishes on the line: name the prescribed vertex it turns about when there is one
@@ -217,8 +235,8 @@ def _describe_all(modes, centre, scale, points, prescribed_vertices):
             # both vanish at one point: every tilt about it
             xy = np.linalg.solve(grad, -m[:, 0])
             point = centre + scale * xy
-            point[np.abs(point) <= 1e-12 * scale] = 0.0
-            text = f"a tilt in any direction about (u, v) = ({point[0]:.4g}, {point[1]:.4g})"
+            shown = _snapped(point, scale)
+            text = f"a tilt in any direction about (u, v) = ({shown[0]:.4g}, {shown[1]:.4g})"
             if len(prescribed_vertices):
                 d = np.linalg.norm(points[prescribed_vertices] - point, axis=1)
                 near = prescribed_vertices[d <= 1e-9 * scale]

@@ -12,6 +12,7 @@ from scipy.spatial import Delaunay
 
 from facepetsc import fem, mesh
 from facepetsc.errors import InputError, NumericalError
+from facepetsc.solvers import checks
 from facepetsc.solvers.api import solve
 from facepetsc.solvers.assembly import FEMSystem
 from facepetsc.solvers.checks import options_in_effect, unconstrained_motions
@@ -114,6 +115,19 @@ def test_the_named_motion_follows_the_constraints():
     assert "a tilt about the line" in motions((1, 0, 0), dm.vertex_dofs([0], [0]))[0]  # ... only along u
     assert "a translation" in motions((1, 0, 1), [])[0]
     assert "tilt in any direction (w = a + b u + c v)" in motions((0, 0, 0), [])[0]
+
+
+@pytest.mark.parametrize("rounding", [7e-18, -7e-18, 3e-13, -3e-13, 0.0, -0.0])
+def test_a_motion_is_named_the_same_whatever_the_rounding(rounding):
+    """A tilt about the line v-axis, with its u-gradient's partner off zero by rounding of
+    either sign (as another BLAS gives it): the message reads the same, never `-0.000`."""
+    centre, scale = np.array([0.25, 0.5]), 1.0
+    for c in ([0.25, 1.0, rounding], [-0.25, -1.0, -rounding]):  # the same line, either sign of the mode
+        text = checks._describe(np.array(c), centre, scale, np.zeros((0, 2)), np.array([], dtype=int))
+        assert text == "a tilt about the line through (u, v) = (0, 0.5) along (0.000, 1.000)"
+    # a point at rounding level of the origin, a component that rounds to zero: no sign is printed
+    assert f"{checks._snapped([rounding * 1e3, 1.0], scale)[0]:.4g}" == "0"
+    assert f"{checks._as_printed([-1e-5, rounding], 3)[0]:.3f}" == "0.000"
 
 
 def test_springs_hold_motions():
