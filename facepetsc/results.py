@@ -16,6 +16,7 @@ model. A step's skin positions are initial skin + displacement (not stored).
 from __future__ import annotations
 
 import fcntl
+import html
 import json
 import os
 import socket
@@ -27,7 +28,15 @@ import numpy as np
 
 from .element import ELEMENTS
 from .errors import InputError
-from .schema import RESULT_FORMAT, atomic_write_text, check_format, open_h5, write_dataset, write_root_attrs
+from .schema import (
+    RESULT_FORMAT,
+    atomic_write_text,
+    check_format,
+    coordinate_frame,
+    open_h5,
+    write_dataset,
+    write_root_attrs,
+)
 
 MODEL_KINDS = ("surface", "volume")
 
@@ -248,7 +257,9 @@ def write_xdmf(path: str | os.PathLike, h5: h5py.File) -> None:
     lacks it). A step's geometry is the XDMF function initial skin +
     displacement. Point fields on every time: `displacement_mm`, `free` (1 =
     non-rigid) when /free/vertex is stored, `skull_displacement_mm` (the
-    attachment points' movement) when the steps store the attachment points."""
+    attachment points' movement) when the steps store the attachment points.
+    The positions' frame (root attribute coordinate_frame) is stated in an
+    Information element of the collection, in words."""
     nt = h5["mesh/triangles"].shape[0]
     nv = h5["initial/skin"].shape[0]
     fname = os.path.basename(os.fspath(path))
@@ -291,8 +302,10 @@ def write_xdmf(path: str | os.PathLike, h5: h5py.File) -> None:
             f'<DataItem Dimensions="{nt} 3" NumberType="Int" Precision="8" Format="HDF">'
             f'{fname}:/mesh/triangles</DataItem>'
             f'</Topology><Geometry GeometryType="XYZ">{geom}</Geometry>{fields}</Grid>')
+    frame = html.escape(": ".join(coordinate_frame(h5.attrs)), quote=True)
     text = ('<?xml version="1.0" ?>\n<Xdmf Version="3.0"><Domain>'
             '<Grid Name="skin" GridType="Collection" CollectionType="Temporal">'
+            f'<Information Name="coordinate_frame" Value="{frame}"/>'
             + "".join(grids) + "</Grid></Domain></Xdmf>\n")
     atomic_write_text(os.path.splitext(os.fspath(path))[0] + ".xdmf", text)
 

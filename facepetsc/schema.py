@@ -57,6 +57,22 @@ MODEL_DATASETS = {
 # coordinate_frame; docs/schema.md), mapped there from preprocess's internal frame on writing.
 MODEL_POSITIONS = ("skin/vertices", "skull/vertices", "bone/vertices")
 MODEL_DIRECTIONS = ("skin/normals", "skull/normals", "bone/normals")
+# the root attribute coordinate_frame's values, in words a file of another tool can carry (docs/schema.md)
+COORDINATE_FRAMES = {
+    "LPS": "the scanner's patient coordinates in mm (+x the patient's left, +y posterior, +z superior)",
+    "CT-index-mm": "mm along the CT's index axes (x = column, y = row, z = slice, each times its spacing; "
+                   "origin at voxel (0, 0, 0))",
+}
+DEFAULT_COORDINATE_FRAME = "CT-index-mm"   # files written before the attribute existed
+
+
+def coordinate_frame(attrs: Any) -> tuple[str, str]:
+    """(name, words) of a file's coordinate frame from its root attributes."""
+    name = attrs.get("coordinate_frame", DEFAULT_COORDINATE_FRAME)
+    name = name.decode() if isinstance(name, bytes) else str(name)
+    return name, COORDINATE_FRAMES.get(name, f"{name} (a frame this version does not describe)")
+
+
 MODEL_REQUIRED = ["mesh/uv", "mesh/triangles", "skin/vertices", "skull/vertices",
                   "springs/skin_vertex", "springs/skull_vertex", "springs/stiffness"]
 

@@ -99,6 +99,7 @@ def export_result(path: str | os.PathLike, fmt: str, step: int | None = None, ou
     paths = export_paths(path, out, fmt, skull, bone=bone is not None)
     dmag = np.linalg.norm(data["displacement"], axis=1)
     base = os.path.basename(os.fspath(path))
+    frame_name, frame_words = data["coordinate_frame"]
     meshes = {"skin_before": (data["skin_before"], data["triangles"]),
               "skin_after": (data["skin_after"], data["triangles"])}
     if bone is not None:
@@ -110,7 +111,9 @@ def export_result(path: str | os.PathLike, fmt: str, step: int | None = None, ou
     for key, target in paths.items():
         surface, when = key.split("_")
         label = "initial" if when == "before" else f"step {data['step']}"
-        comment = f"facepetsc {surface} {when} surgery ({label}) from {base}, mm, the result's coordinates"
+        # the frame's name early: an STL header keeps 80 characters
+        comment = (f"facepetsc {surface} {when} surgery ({label}), {frame_name} mm, from {base}; "
+                   f"coordinates {frame_name}: {frame_words}")
         scalars = dmag if (fmt == "ply" and key == "skin_after") else None
         points, tri = meshes[key]
         atomic_write_bytes(target, mesh_bytes(fmt, points, tri, comment, scalars))

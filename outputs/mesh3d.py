@@ -13,8 +13,9 @@ VTP (VTK XML PolyData) carries the coordinate frame and the step as field
 data. glTF binary (.glb) carries the fields as custom vertex attributes
 (`_DISPLACEMENT_MM` …, glTF's convention for application data); its node
 transform turns mm in the file's frame into glTF's viewer frame (metres,
-+Y superior, +Z anterior), so a glTF viewer shows the face upright, facing
-you, while the vertex data stay the result's own numbers.
++X the patient's left, +Y superior, +Z anterior: a rotation, never a
+mirror), so a glTF viewer shows the face upright, facing you, while the
+vertex data stay the result's own numbers.
 """
 import os
 
@@ -23,7 +24,7 @@ import numpy as np
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger
 from facepetsc.results import ResultFile, step_name
-from facepetsc.schema import atomic_path
+from facepetsc.schema import atomic_path, coordinate_frame
 
 from .landmarks import anatomical_frame, moved_bone
 from .views import polydata, signed_distance
@@ -41,8 +42,7 @@ def surfaces(path, step=None):
         frame = anatomical_frame(res.attrs)
         before, tri, disp = res.initial_skin, res.triangles, st["displacement"]
         free = res.free
-        cframe = res.attrs.get("coordinate_frame", "CT-index-mm")
-        cframe = cframe.decode() if isinstance(cframe, bytes) else str(cframe)
+        cframe = coordinate_frame(res.attrs)
         bone = None
         if "bone/vertices" in res.h5 and "bone/triangles" in res.h5:
             bv = res.h5["bone/vertices"][()].astype(float)
@@ -66,16 +66,22 @@ def surfaces(path, step=None):
 
 
 def gltf_transform(frame):
-    """4x4: mm in the file's frame -> glTF metres, +X lateral, +Y superior, +Z anterior."""
-    ant, sup, lat = frame
+    """4x4: mm in the file's frame -> glTF metres, +X the patient's left, +Y superior, +Z anterior.
+
+    glTF is right-handed with +Y up and the asset's front towards +Z, so +X is
+    Y x Z = superior x anterior, the patient's left (the frame's `lateral`,
+    anterior x superior, is the patient's right). A scaled rotation, never a
+    mirror (determinant > 0): a mirrored face swaps the sides of an asymmetry."""
+    ant, sup, _ = frame
     T = np.eye(4)
-    T[:3, :3] = 0.001 * np.stack([lat, sup, ant])
+    T[:3, :3] = 0.001 * np.stack([np.cross(sup, ant), sup, ant])
     return T
 
 
 def _write_vtp(target, points, triangles, fields, info):
     mesh = polydata(points, triangles, **fields)
-    mesh.field_data["coordinate_frame"] = np.array([info["coordinate_frame"]])
+    mesh.field_data["coordinate_frame"] = np.array([info["coordinate_frame"][0]])
+    mesh.field_data["coordinate_frame_description"] = np.array([info["coordinate_frame"][1]])
     mesh.field_data["step"] = np.array([info["step"]])
     with atomic_path(target) as tmp:
         mesh.save(tmp + ".vtp", binary=True)

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from facepetsc.results import ResultFile, step_name
+from facepetsc.schema import coordinate_frame
 
 from .landmarks import anatomical_frame, moved_bone
 
@@ -21,7 +22,8 @@ def load_step(path: str | os.PathLike, step: int | None = None, skull: bool = Fa
 
     step: 1-based step number, default the last one written. Returns a dict:
     triangles, skin_before, skin_after, displacement, step, steps_done,
-    free (or None), fraction, frame (anterior, superior, lateral), plan (TOML
+    free (or None), fraction, frame (anterior, superior, lateral), coordinate_frame
+    ((name, words): schema.coordinate_frame), plan (TOML
     text), model_path; with skull: bone (vertices, triangles, segment, moved)
     when the result holds the bone surface, else skull_before/skull_after
     (the spring attachment points)."""
@@ -31,6 +33,7 @@ def load_step(path: str | os.PathLike, step: int | None = None, skull: bool = Fa
         out = {"triangles": result.triangles, "skin_before": result.initial_skin, "skin_after": st["skin"],
                "displacement": st["displacement"], "step": st["step"], "steps_done": result.steps_done,
                "free": result.free, "fraction": st["fraction"], "frame": anatomical_frame(result.attrs),
+               "coordinate_frame": coordinate_frame(result.attrs),
                "plan": _text(result.attrs.get("plan", "")), "model_path": _text(result.attrs.get("model_path", "")),
                "bone": None}
         if skull and has_bone:

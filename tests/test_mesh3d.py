@@ -88,6 +88,23 @@ def test_glb_read_back_by_vtk(face_result, tmp_path):
     assert np.allclose(T[:3, :3] @ info["frame"][0], [0, 0, 0.001])
 
 
+def test_glb_is_not_a_mirror_image(tmp_path):
+    """A DICOM (LPS) result: the patient's left is +x, anterior -y, superior +z. glTF's +X
+    (Y x Z, right-handed with the face towards +Z) must be the patient's left."""
+    lps = sf.frame(anterior=(0.0, -1.0, 0.0), superior=(0.0, 0.0, 1.0))
+    path = str(tmp_path / "lps.h5")
+    info = sf.write_face_result(path, fr=lps)
+    T = mesh3d.gltf_transform(lps)[:3, :3]
+    assert np.linalg.det(T) > 0
+    after = _read_mesh(mesh3d.export_3d(path, "glb", out=str(tmp_path) + "/")["skin_before"])
+    skin = info["skin"]
+    mid = np.abs(info["hl"][:, 1]) < 1e-9
+    left = skin[:, 0] > skin[mid, 0].max() + 20.0          # markers on the patient's left cheek (LPS +x)
+    x = np.asarray(after.points)[:, 0]
+    assert left.sum() > 10 and x[left].min() > x[mid].max() + 0.02      # ... at glTF +X, 20 mm (0.02 m) out
+    assert np.allclose(x, 0.001 * skin[:, 0], atol=1e-6)
+
+
 def test_export_without_bone_and_bad_format(tmp_path):
     from facepetsc.errors import InputError
     path = str(tmp_path / "nobone.h5")

@@ -4,8 +4,10 @@ A synthetic result: a half-cylinder "face" (nose ridge in the rigid upper
 part) written with ResultWriter, whose chin region (free) moves forward
 (−y) by up to 8 mm in two steps; the skull's jaw part moves 8 mm forward.
 """
+import html
 import io
 import os
+import shutil
 
 import cv2
 import numpy as np
@@ -13,8 +15,8 @@ import pytest
 
 from facepetsc import cli, log
 from facepetsc.errors import InputError
-from facepetsc.outputs import export, render, views
-from facepetsc.results import ResultWriter
+from facepetsc.outputs import export, mesh3d, render, views
+from facepetsc.results import ResultWriter, write_xdmf
 
 AMP = 8.0
 Z_FREE = (110.0, 165.0)     # free band in z (the chin); rigid above
@@ -251,6 +253,37 @@ def test_export_prefix_default_and_errors(result, tmp_path, capsys):
     assert cli.main(["export", path, "--format", "ply", "--step", "9", "--out", str(tmp_path / "y")]) != 0
     assert "step 9 out of range" in capsys.readouterr().err
     assert sorted(os.listdir(tmp_path)) == ["sub"]
+
+
+def test_every_export_names_its_coordinate_frame(result, tmp_path):
+    """PLY/OBJ/STL headers, the VTP's field data and the XDMF say which frame the mm are in
+    (an LPS result and a CT-index-mm one: the words follow the file's attribute)."""
+    import h5py
+
+    from facepetsc.schema import COORDINATE_FRAMES
+    path, _ = result
+    lps = str(tmp_path / "lps.h5")
+    shutil.copy(path, lps)
+    with h5py.File(lps, "r+") as h5:
+        h5.attrs["coordinate_frame"] = "LPS"
+        write_xdmf(lps, h5)
+    for source, name in ((path, "CT-index-mm"), (lps, "LPS")):
+        out = tmp_path / name
+        out.mkdir()
+        words = COORDINATE_FRAMES[name]
+        ply = export.export_result(source, "ply", out=str(out) + "/")["skin_after"]
+        header = open(ply, "rb").read().split(b"end_header")[0].decode()
+        assert words in header
+        obj = export.export_result(source, "obj", out=str(out) + "/")["skin_after"]
+        assert words in open(obj).readline()
+        stl = export.export_result(source, "stl", out=str(out) + "/")["skin_after"]
+        assert f"{name} mm".encode() in open(stl, "rb").read(80)
+        vtp = mesh3d.export_3d(source, "vtp", out=str(out) + "/")["skin_after"]
+        mesh = views.pyvista().read(vtp)
+        assert str(mesh.field_data["coordinate_frame"][0]) == name
+        assert str(mesh.field_data["coordinate_frame_description"][0]) == words
+        xdmf = open(os.path.splitext(source)[0] + ".xdmf").read()
+        assert f'<Information Name="coordinate_frame" Value="{html.escape(f"{name}: {words}")}"/>' in xdmf
 
 
 def test_xdmf_opens_in_vtk(result):
