@@ -37,6 +37,9 @@ KNOWN_OFFSETS = {
     "90b47d0d46774415cd2d060b462a232e95a8ad6e568a1b2e8f01f23bfe814c7d":
         (-1024.0, "shipped cthead.npz (University of North Carolina), raw = HU + 1024 roughly"),
 }
+# a CT's voxel spacing, mm: cone-beam CTs reach 0.075 mm, thick-slice CTs 10 mm; outside this range the
+# numbers are in another unit (m, um) or broken, and every length of the pipeline would be wrong
+SPACING_RANGE_MM = (0.01, 20.0)
 # NIfTI/NRRD carry no modality: data whose darkest percent is above this is not HU (no air around the head)
 NOT_HU_BELOW = -500.0
 
@@ -54,6 +57,11 @@ class Volume:
     source_affine: np.ndarray = None        # index -> LPS of the array as stored in the file (LPS inputs)
 
     def __post_init__(self):
+        lo, hi = SPACING_RANGE_MM
+        sp = np.asarray(self.spacing, dtype=float)
+        if np.any(sp < lo) or np.any(sp > hi):
+            raise VolumeError(f"{self.source}: voxel spacing {np.round(sp, 6).tolist()} mm (z, y, x) is outside "
+                              f"the plausible range {lo:g}-{hi:g} mm of a CT; is it in mm?")
         if self.geometry is None:
             self.geometry = index_mm_geometry(self.spacing, self.origin)
 

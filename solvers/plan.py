@@ -47,11 +47,14 @@ import os
 import numpy as np
 
 from facepetsc.errors import InputError
+from facepetsc.log import get_logger
 
 try:
     import tomllib
 except ModuleNotFoundError:  # Python < 3.11
     import tomli as tomllib
+
+log = get_logger(__name__)
 
 SEGMENT_KEYS = {"name": str, "box_min_mm": "vec3", "box_max_mm": "vec3", "halfspaces": list, "label": int,
                 "translation_mm": "vec3", "rotation_deg": float, "rotation_axis": "vec3",
@@ -96,6 +99,11 @@ DEFAULT_RAY_SHARE = 0.75
 DEFAULT_RAY_HALF_ANGLE_DEG = 70.0
 DEFAULT_RAY_REACH_MM = 120.0
 MAX_RAY_REACH_MM = 400.0  # a ray is marched in RAY_STEP_MM steps: memory and time grow with the reach
+# Beyond these a move is warned about, not refused: orthognathic moves are a few mm to about 15 mm
+# (mandibular advancements up to 10-12 mm, large maxillary or distraction cases more) and rotations
+# some degrees; a larger number is more often a typo (80 for 8) or a mistaken frame than a plan.
+CLINICAL_TRANSLATION_MM = 20.0
+CLINICAL_ROTATION_DEG = 30.0
 
 
 class Segment:
@@ -196,6 +204,26 @@ class Plan:
             if not (skip_unlabelled and region.label is not None and labels is None):
                 teeth |= region.contains(points, labels)
         return teeth
+
+    def check_moves(self):
+        """What a job asks of its plan before any work: InputError when no segment moves
+        (the prediction would be the face as it is), a warning for each move beyond the
+        clinical range (CLINICAL_TRANSLATION_MM, CLINICAL_ROTATION_DEG)."""
+        if not any(seg.moves() for seg in self.segments):
+            if not self.segments:
+                raise InputError("plan: no [[segment]]: nothing moves, so there is nothing to predict")
+            names = ", ".join(repr(seg.name) for seg in self.segments)
+            raise InputError(f"plan: segment(s) {names} move nothing (translation_mm zero, no rotation_deg): "
+                             "there is nothing to predict; give the segment a translation or a rotation")
+        for seg in self.segments:
+            shift = float(np.linalg.norm(seg.translation))
+            if shift > CLINICAL_TRANSLATION_MM:
+                log.warning("plan: segment %r translates %.1f mm, beyond the clinical range of %g mm "
+                            "(check the number and the frame: docs/surgery.md)", seg.name, shift,
+                            CLINICAL_TRANSLATION_MM)
+            if abs(math.degrees(seg.angle)) > CLINICAL_ROTATION_DEG:
+                log.warning("plan: segment %r rotates %.1f degrees, beyond the clinical range of %g degrees "
+                            "(docs/surgery.md)", seg.name, abs(math.degrees(seg.angle)), CLINICAL_ROTATION_DEG)
 
     def bone_surface(self, model):
         """The model's bone surface with each vertex's segment (-1 fixed), as both
@@ -399,9 +427,13 @@ def parse_plan(text, folder="."):
 
 
 def load_plan(path):
+    """The plan of a job, from its file: parsed, and checked to move something (Plan.check_moves;
+    parse_plan alone takes a plan that moves nothing, which the solvers' tests use)."""
     try:
         with open(path, "rb") as f:
             text = f.read().decode("utf-8")
     except OSError as exc:
         raise InputError(f"plan: cannot read {path}: {exc.strerror}") from None
-    return parse_plan(text, os.path.dirname(os.path.abspath(path)))
+    plan = parse_plan(text, os.path.dirname(os.path.abspath(path)))
+    plan.check_moves()
+    return plan

@@ -176,7 +176,10 @@ CASES = {
                                          r"--intensity-offset"),
     "ct-spacing-negative": lambda w: (pre(w, ct=w.ct_like(spacing_mm=-np.ones(3))), r"spacing"),
     "ct-spacing-tiny": lambda w: (pre(w, ct=w.ct_like(spacing_mm=np.full(3, 1e-6))),
-                                  r"kernel; is the spacing in mm\?\) would need ~[\d.e+]+ GiB"),
+                                  r"voxel spacing \[1e-06, 1e-06, 1e-06\] mm \(z, y, x\) is outside the plausible "
+                                  r"range 0.01-20 mm of a CT; is it in mm\?"),
+    "ct-spacing-huge": lambda w: (pre(w, ct=w.ct_like(spacing_mm=np.array([1e6, 1.2, 1.2]))),
+                                  r"voxel spacing \[1000000.0, 1.2, 1.2\] mm .* outside the plausible range"),
     "ct-spacing-nan": lambda w: (pre(w, ct=w.ct_like(spacing_mm=np.array([1, np.nan, 1]))), r"spacing"),
     "ct-spacing-strings": lambda w: (pre(w, ct=w.ct_like(spacing_mm=np.array(["2mm", "1", "1"]))), r"spacing_mm"),
     "ct-h5-no-volume": lambda w: (pre(w, ct=w.model), r"volume|CT"),
@@ -184,6 +187,8 @@ CASES = {
     "ct-out-is-folder": lambda w: (pre(w, out=str(w.dir)), r"existing folder"),
     "ct-out-readonly": lambda w: (pre(w, out="/proc/facepetsc/m.h5"), r"cannot write"),
     # ---- preprocess options
+    "pre-opening-huge": lambda w: (pre(w, "--body-opening-mm", "1e6"),
+                                   r"kernel; is the spacing in mm\?\) would need ~[\d.e+]+ GiB"),
     "pre-dtheta-tiny": lambda w: (pre(w, "--dtheta-deg", "1e-7"), r"3600000000 rays .* would need ~[\d.e+]+ GiB"),
     "pre-dtheta-negative": lambda w: (pre(w, "--dtheta-deg", "-1"), r"dtheta"),
     "pre-spring-length-negative": lambda w: (pre(w, "--max-spring-length-mm", "-1"),
@@ -257,6 +262,11 @@ CASES = {
     "plan-translation-nan": lambda w: (sim(w, plan=w.plan_file(plan_text().replace("[0.0, -8.0, 0.0]",
                                                                                    "[0.0, nan, 0.0]"))),
                                        r"translation_mm contains NaN"),
+    "plan-moves-nothing": lambda w: (sim(w, plan=w.plan_file(plan_text().replace("[0.0, -8.0, 0.0]",
+                                                                                 "[0.0, 0.0, 0.0]"))),
+                                     r"segment\(s\) 'mandible' move nothing .*: there is nothing to predict"),
+    "plan-no-segment": lambda w: (sim(w, plan=w.plan_file("[loading]\nsteps = 1\n")),
+                                  r"no \[\[segment\]\]: nothing moves"),
     "plan-map-missing": lambda w: (sim(w, plan=w.plan_file(plan_text().replace(
         'mode = "auto"', 'mode = "map"\nmap = "nothere.png"'))), r"nothere\.png"),
     # ---- maps

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from petsc4py import PETSc
 
-from facepetsc import cli
+from facepetsc import cli, log
 from facepetsc.errors import InputError, NumericalError
 from facepetsc.results import ResultFile
 from facepetsc.schema import read_model
@@ -93,6 +93,42 @@ def chin_vertex(scene):
 def test_bad_plans_are_refused_naming_the_key(text, needle):
     with pytest.raises(InputError, match=needle):
         parse_plan(text)
+
+
+@pytest.mark.parametrize("move, warned", [
+    ("translation_mm = [0.0, -8.0, 0.0]", None),
+    ("translation_mm = [0.0, -80.0, 0.0]", "translates 80.0 mm, beyond the clinical range of 20 mm"),
+    ("translation_mm = [15.0, -15.0, 0.0]", "translates 21.2 mm"),
+    ("rotation_deg = 35.0\nrotation_center_mm = [0.0, 0.0, 0.0]", "rotates 35.0 degrees, beyond the clinical range"),
+    ("rotation_deg = -25.0\nrotation_center_mm = [0.0, 0.0, 0.0]", None),
+])
+def test_a_move_beyond_the_clinical_range_is_warned_about(tmp_path, capsys, move, warned):
+    """Accepted (a large move can be meant), but said: 80 for 8 is a typo the job would otherwise run."""
+    from facepetsc.solvers.plan import load_plan
+    path = tmp_path / "plan.toml"
+    path.write_text(plan_text().replace("translation_mm = [0.0, -8.0, 0.0]", move))
+    log.set_verbosity(False)
+    assert load_plan(str(path)).segments
+    err = capsys.readouterr().err
+    if PETSc.COMM_WORLD.rank != 0:     # only rank 0 speaks
+        assert "clinical range" not in err
+    elif warned is None:
+        assert "clinical range" not in err
+    else:
+        assert warned in err and err.count("\n") == 1
+
+
+def test_a_job_refuses_a_plan_that_moves_nothing(tmp_path):
+    """load_plan (every job's plan) refuses, naming the segments; parse_plan (the solvers' tests) takes it."""
+    from facepetsc.solvers.plan import load_plan
+    text = plan_text(t=(0.0, 0.0, 0.0), extra_segment='[[segment]]\nname = "chin"\nbox_min_mm = [0.0, 0.0, 90.0]\n')
+    assert len(parse_plan(text).segments) == 2
+    path = tmp_path / "plan.toml"
+    path.write_text(text)
+    with pytest.raises(InputError, match=r"segment\(s\) 'mandible', 'chin' move nothing"):
+        load_plan(str(path))
+    path.write_text(text.replace("[0.0, 0.0, 0.0]", "[0.0, 0.0, 1.0]", 1))
+    assert load_plan(str(path)).segments[0].moves()
 
 
 def test_segment_without_attachment_points_is_refused(model):
