@@ -18,7 +18,8 @@ setup(
                  "facepetsc.solvers": "solvers", "facepetsc.outputs": "outputs",
                  "facepetsc.bench": "bench", "facepetsc.cli": "cli"},
     package_data={"facepetsc.solvers": ["*.opts"]},
-    python_requires=">=3.9",
+    # 3.11: Debian 12's Python, the stack's; tomllib and the format spec's z flag (no "-0.00")
+    python_requires=">=3.11",
     # What pip can install. numpy, scipy, mpi4py, h5py (MPI build) and petsc4py come from the
     # system (Debian 12: python3-petsc4py 3.18, python3-mpi4py 3.1.4, python3-h5py-mpi 3.7,
     # python3-numpy 1.24, python3-scipy 1.10; see README.md, Install): a pip build of them
@@ -36,7 +37,6 @@ setup(
         "vtk>=9.2",
         "matplotlib>=3.6",
         "trimesh>=4,<5",
-        "tomli>=1.1; python_version < '3.11'",
     ],
     extras_require={
         # the PETSc stack from PyPI, for machines without a system PETSc (not what we test)

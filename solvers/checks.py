@@ -77,12 +77,6 @@ def _affine_rows(dofmap, dofs, centre, scale):
     return rows / np.linalg.norm(rows, axis=1)[:, None]
 
 
-def _as_printed(values, decimals):
-    """`values` rounded to the decimals a message prints, with -0.0 made 0.0: a
-    component that rounds to zero prints the same whatever its sign's rounding."""
-    return np.round(np.asarray(values, dtype=float), decimals) + 0.0
-
-
 def _snapped(point, scale):
     """A point (u, v) as a message prints it: coordinates at rounding level of the
     region's size are 0.0 (the tolerance that puts a prescribed vertex on the line)."""
@@ -105,9 +99,9 @@ def _describe(c, centre, scale, points, prescribed_vertices):
     # then one sign for a line: the first non-zero component positive
     axis[np.abs(axis) <= 1e-12] = 0.0
     axis = axis * np.sign(axis[np.flatnonzero(axis)[0]])
-    axis = _as_printed(axis, 3)
-    text = (f"a tilt about the line through (u, v) = ({shown[0]:.4g}, {shown[1]:.4g}) "
-            f"along ({axis[0]:.3f}, {axis[1]:.3f})")
+    # the z flag: a number that rounds to zero prints without a sign
+    text = (f"a tilt about the line through (u, v) = ({shown[0]:z.4g}, {shown[1]:z.4g}) "
+            f"along ({axis[0]:z.3f}, {axis[1]:z.3f})")
     if len(prescribed_vertices):
         # the motion vanishes on the line: name the prescribed vertex it turns about when there is one
         d = np.abs((points[prescribed_vertices] - through) @ g)
@@ -236,7 +230,7 @@ def _describe_all(modes, centre, scale, points, prescribed_vertices):
             xy = np.linalg.solve(grad, -m[:, 0])
             point = centre + scale * xy
             shown = _snapped(point, scale)
-            text = f"a tilt in any direction about (u, v) = ({shown[0]:.4g}, {shown[1]:.4g})"
+            text = f"a tilt in any direction about (u, v) = ({shown[0]:z.4g}, {shown[1]:z.4g})"
             if len(prescribed_vertices):
                 d = np.linalg.norm(points[prescribed_vertices] - point, axis=1)
                 near = prescribed_vertices[d <= 1e-9 * scale]

@@ -43,16 +43,12 @@ Example (run/plans/*.toml)::
 """
 import math
 import os
+import tomllib
 
 import numpy as np
 
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python < 3.11
-    import tomli as tomllib
 
 log = get_logger(__name__)
 

@@ -125,9 +125,8 @@ def test_a_motion_is_named_the_same_whatever_the_rounding(rounding):
     for c in ([0.25, 1.0, rounding], [-0.25, -1.0, -rounding]):  # the same line, either sign of the mode
         text = checks._describe(np.array(c), centre, scale, np.zeros((0, 2)), np.array([], dtype=int))
         assert text == "a tilt about the line through (u, v) = (0, 0.5) along (0.000, 1.000)"
-    # a point at rounding level of the origin, a component that rounds to zero: no sign is printed
-    assert f"{checks._snapped([rounding * 1e3, 1.0], scale)[0]:.4g}" == "0"
-    assert f"{checks._as_printed([-1e-5, rounding], 3)[0]:.3f}" == "0.000"
+    # a point at rounding level of the region's size prints as 0
+    assert checks._snapped([rounding * 1e3, 1.0], scale)[0] == 0.0
 
 
 def test_springs_hold_motions():
