@@ -133,7 +133,7 @@ def draw_profile(ax, rows, info, skin_after, model_path=None, font=8.0):
             ax.annotate("", xy=(p1 @ ant, p1 @ sup), xytext=(p0 @ ant, p0 @ sup),
                         arrowprops=dict(arrowstyle="->", color="#c0392b", lw=1.2))
         labels.append((max(p0 @ ant, p1 @ ant) + 3.0, p0 @ sup,
-                       f"{SHORT[row['landmark']]} {row['d_anterior']:+.1f}"))
+                       f"{SHORT[row['landmark']]} {row['d_anterior']:+z.1f}"))
     if labels:
         at = spread_labels(np.array([h for _, h, _ in labels]), 1.3 * font * mm_per_point(ax))
         for (a, h, text), y in zip(labels, at):
