@@ -82,7 +82,6 @@ class OutputLock:
     def __init__(self, out: str | os.PathLike):
         self.out = os.fspath(out)
         self.path = self.out + ".lock"
-        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
         while True:
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
@@ -143,7 +142,6 @@ class ResultWriter:
         if "free/vertex" not in initial:
             raise InputError("a result file needs free/vertex")
         tmp = partial_path(path)
-        os.makedirs(os.path.dirname(os.path.abspath(tmp)), exist_ok=True)
         h5 = h5py.File(tmp, "w")
         write_root_attrs(h5, RESULT_FORMAT, parameters, steps_done=0, model=model, **root_attrs)
         for name, data in initial.items():

@@ -132,10 +132,10 @@ def atomic_path(path: str | os.PathLike) -> Iterator[str]:
     The one atomic-write helper: the caller writes a file (or creates a
     directory) at the temporary path; on an error nothing is left behind and
     an existing `path` is untouched. An existing empty directory at `path`
-    is replaced by a written directory."""
+    is replaced by a written directory. The folder must exist: it is never
+    created (facepetsc.paths, the output policy)."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
     tmp = os.path.join(folder, f".{os.path.basename(os.path.abspath(path))}.tmp{os.getpid()}")
     try:
         yield tmp
