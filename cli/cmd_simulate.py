@@ -2,10 +2,8 @@
 from __future__ import annotations
 
 import argparse
-import os
 
 from facepetsc.errors import InputError
-from facepetsc.paths import check_output
 
 
 def positive_int(text: str) -> int:
@@ -21,17 +19,16 @@ def positive_int(text: str) -> int:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     # imported here, not at the top: the solvers import petsc4py.PETSc, which must
-    # come after facepetsc.cli.init_petsc has handed PETSc the command line's options
+    # come after facepetsc.cli.init_petsc has handed PETSc the command line's options.
+    # Both models claim their output in the job (facepetsc.paths.claim_result, rank 0): the
+    # lock, and an existing result or unfinished .partial kept unless --overwrite
     if args.model_kind == "volume":
         if args.resume or args.max_steps is not None:
             raise InputError("--resume and --max-steps are for the surface model; a volume run is one job")
-        check_output(args.out, inputs=[args.model, args.plan], also=[os.path.splitext(args.out)[0] + ".xdmf"])
-        if os.path.exists(args.out) and not args.overwrite:
-            raise InputError(f"{args.out} exists; --overwrite replaces it")
         from facepetsc.solvers.simulate_volume import run_volume_simulation
         run_volume_simulation(args.model, args.plan, args.out, voxel_mm=args.voxel_mm, poisson=args.poisson,
                               margin_mm=args.margin_mm, teeth=args.teeth, moduli=args.moduli, cut=args.cut,
-                              quiet=False)
+                              quiet=False, overwrite=args.overwrite)
         return 0
     from facepetsc.solvers.simulate import run_simulation
     run_simulation(args.model, args.plan, args.out, resume=args.resume, quiet=False, max_steps=args.max_steps,

@@ -15,8 +15,8 @@ from petsc4py import PETSc  # initialised by facepetsc.cli with the command line
 
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger, progress
-from facepetsc.paths import check_output
-from facepetsc.results import OutputLock, ResultWriter, partial_path
+from facepetsc.paths import OutputClaim, claim_result
+from facepetsc.results import ResultWriter, partial_path
 from facepetsc.schema import read_model, sha256_file
 
 from .assembly import collective, log_stage, on_root
@@ -31,30 +31,13 @@ log = get_logger(__name__)
 FRAME_ATTRS = ("anterior", "superior", "coordinate_frame", "ct_affine")
 
 
-def prepare_output(out: str, inputs: list[str], resume: bool, overwrite: bool) -> OutputLock:
-    """Rank 0, before any work: the output checks (facepetsc.paths), the lock on
-    `out` (a second live run is refused) and the existing-result policy:
-    an existing result or unfinished `.partial` is kept unless --overwrite (or
-    --resume, which continues the `.partial`). Returns the held lock."""
-    partial = partial_path(out)
-    xdmf = os.path.splitext(out)[0] + ".xdmf"
-    check_output(out, inputs=inputs, also=[partial, xdmf, out + ".lock"])
-    lock = OutputLock(out)
-    try:
-        if resume:
-            if not os.path.exists(partial):
-                raise InputError(f"--resume: no unfinished run at {partial}"
-                                 + (f" ({out} is finished)" if os.path.exists(out) else ""))
-        elif not overwrite:
-            if os.path.exists(partial):
-                raise InputError(f"{partial} holds an unfinished run: continue it with --resume, "
-                                 "or start again with --overwrite")
-            if os.path.exists(out):
-                raise InputError(f"{out} exists; --overwrite replaces it")
-    except BaseException:
-        lock.close()
-        raise
-    return lock
+def prepare_output(out: str, inputs: list[str], resume: bool, overwrite: bool) -> OutputClaim:
+    """Rank 0, before any work: the output policy (facepetsc.paths.claim_result,
+    shared with the volume job): the checks, the lock on `out` (a second live run
+    is refused) and the existing-result rule: an existing result or unfinished
+    `.partial` is kept unless --overwrite (or --resume, which continues the
+    `.partial`). Returns the held claim."""
+    return claim_result(out, inputs, side=[os.path.splitext(out)[0] + ".xdmf"], resume=resume, overwrite=overwrite)
 
 
 def run_simulation(model_path: str, plan_path: str, out: str, resume: bool = False, quiet: bool = True,

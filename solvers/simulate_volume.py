@@ -20,6 +20,7 @@ from petsc4py import PETSc
 
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger
+from facepetsc.paths import claim_result
 from facepetsc.results import ResultWriter
 from facepetsc.schema import atomic_write_text, open_h5, read_model, sha256_file
 
@@ -128,9 +129,20 @@ def write_volume(writer, scene, u):
     d.attrs.update({"units": "1", "description": "1 where the node touches tissue or bone (interpolation weights)"})
 
 
+def volume_outputs(out):
+    """The files a volume run writes beside its result: `<stem>.xdmf`, `<stem>_volume.xdmf`."""
+    stem = os.path.splitext(os.fspath(out))[0]
+    return [stem + ".xdmf", stem + "_volume.xdmf"]
+
+
 def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45, margin_mm=None,
-                          teeth="bonded", moduli="table", cut="fixed", quiet=True, comm=None):
-    """The batch job; returns (skin displacement (nv, 3) after the last step, scene info) on every rank."""
+                          teeth="bonded", moduli="table", cut="fixed", quiet=True, comm=None, overwrite=False):
+    """The batch job; returns (skin displacement (nv, 3) after the last step, scene info) on every rank.
+
+    The output follows the surface job's policy (facepetsc.paths.claim_result, on rank 0
+    before the voxel model is built): a second live run on `out` is refused (lock), an
+    existing result or unfinished `.partial` is kept unless overwrite; a failed run
+    removes only the files it wrote itself."""
 
     def say(message):
         if not quiet:
@@ -146,6 +158,18 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
     table = collective(mpicomm, young_moduli, model, moduli)
     if cut not in ("fixed", "free"):
         raise InputError(f"--cut must be 'fixed' or 'free', got {cut!r}")
+    claim = on_root(mpicomm, claim_result, out, [model_path, plan_path], side=volume_outputs(out),
+                    overwrite=overwrite, resumable=False)
+    try:
+        return _run_volume(model_path, plan_path, out, voxel_mm, poisson, margin, teeth, moduli, cut, say,
+                           pcomm, mpicomm, t_start, model, labels, names, plan, table, claim)
+    finally:
+        if claim is not None:
+            claim.close()
+
+
+def _run_volume(model_path, plan_path, out, voxel_mm, poisson, margin, teeth, moduli, cut, say,
+                pcomm, mpicomm, t_start, model, labels, names, plan, table, claim):
     frame = CTFrame.from_attrs(model["attrs"])
     teeth_points = collective(mpicomm, slip_teeth_points, model, plan) if teeth == "slip" else None
     free = surface_free_vertices(model, plan)
@@ -158,8 +182,6 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
     say(f"simulate (volume): {scene.young.shape[::-1]} voxels of {voxel_mm:g} mm from {scene.lo.round(1)} mm, "
         f"{scene.solver.nelements} tissue elements ({scene.dropped} unattached dropped), "
         f"{3 * scene.nfree_nodes} free DOFs, {mpicomm.size} rank(s), teeth {teeth}, moduli {moduli}")
-    if os.path.exists(out + ".partial") and mpicomm.rank == 0:
-        os.remove(out + ".partial")
     writer = None
 
     def open_writer():
@@ -200,14 +222,14 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
                                   writer.set_attrs(total_s=time.perf_counter() - t_start,
                                                    peak_rss_mb=np.array(peak_mb)),
                                   writer.finish()))
-    except Exception:
+    except BaseException:  # an interrupted volume run cannot be resumed: its .partial goes too
         if mpicomm.rank == 0 and writer is not None:
             with_h5 = getattr(writer, "h5", None)
             if isinstance(with_h5, h5py.File) and with_h5.id.valid:
                 with_h5.close()
-            for leftover in (out + ".partial", os.path.splitext(out)[0] + ".xdmf"):
-                if os.path.exists(leftover):
-                    os.remove(leftover)
+        if claim is not None:
+            # only what this run wrote (it holds the lock): never another run's files
+            claim.discard_written()
         raise
     finally:
         scene.destroy()
