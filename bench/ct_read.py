@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import os
 import shutil
 import tempfile
@@ -32,6 +33,7 @@ from facepetsc.preprocess.formats import write_itk_volume
 from facepetsc.preprocess.orientation import internal_affine
 from facepetsc.preprocess.phantom import Phantom
 from facepetsc.preprocess.pipeline import run_pipeline
+from facepetsc.schema import atomic_write_text
 
 # the shipped CT beside the checkout (../shared/data); FACEPETSC_CT overrides
 CTHEAD = os.environ.get("FACEPETSC_CT", os.path.join(os.getcwd(), "..", "shared", "data", "cthead.npz"))
@@ -96,11 +98,11 @@ def _table(rows, path):
     for r in rows:
         print("  ".join(f"{str(r[h]):>17s}" for h in head))
     if path:
-        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        with open(path, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=head)
-            w.writeheader()
-            w.writerows(rows)
+        buf = io.StringIO(newline="")
+        w = csv.DictWriter(buf, fieldnames=head)
+        w.writeheader()
+        w.writerows(rows)
+        atomic_write_text(path, buf.getvalue())
         print(f"wrote {path}")
 
 

@@ -8,6 +8,7 @@ phantom (256x256x150; with --big 512x512x300). Prints a table, writes CSV.
 """
 import argparse
 import csv
+import io
 import os
 import resource
 import time
@@ -18,6 +19,7 @@ from facepetsc.preprocess.ct_io import Volume, read_volume
 from facepetsc.preprocess.defaults import default_params
 from facepetsc.preprocess.phantom import Phantom
 from facepetsc.preprocess.pipeline import run_pipeline, write_model
+from facepetsc.schema import atomic_path, atomic_write_text
 
 # the shipped CT beside the checkout (../shared/data); FACEPETSC_CT overrides
 CTHEAD = os.environ.get("FACEPETSC_CT", os.path.join(os.getcwd(), "..", "shared", "data", "cthead.npz"))
@@ -53,7 +55,9 @@ def picture(model, path):
     fig.text(0.5, 0.02, "CT: Stanford CThead, courtesy of North Carolina Memorial Hospital, "
              "University of North Carolina", ha="center", fontsize=8)
     fig.subplots_adjust(left=0, right=1, bottom=0.04, top=0.96, wspace=0)
-    fig.savefig(path, dpi=100)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
 
 
 def run(name, src, out, pic=None):
@@ -83,9 +87,9 @@ def run_preprocess(a: argparse.Namespace) -> int:
     print(f"phantom generation {time.perf_counter() - t:.1f} s (not counted)")
     rows.append(run(f"phantom {shape[2]}x{shape[1]}x{shape[0]}", vol, "/tmp/bench_phantom_model.h5"))
     keys = list(dict.fromkeys(k for r in rows for k in r))
-    os.makedirs(os.path.dirname(os.path.abspath(a.csv)), exist_ok=True)
-    with open(a.csv, "w", newline="") as f:
-        w = csv.DictWriter(f, keys)
-        w.writeheader()
-        w.writerows(rows)
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, keys)
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_text(a.csv, buf.getvalue())
     return 0

@@ -1,12 +1,23 @@
 """What the benchmarks share: median rows over repeats, tables on rank 0, CSV."""
 import csv
+import io
 import json
-import os
 import statistics
 import sys
 
 from mpi4py import MPI
 from petsc4py import PETSc  # initialised by facepetsc.cli with the command line's PETSc options
+
+from facepetsc.schema import atomic_write_text
+
+
+def csv_text(fieldnames, rows, **options):
+    """The CSV of `rows` (dicts) as text, for an atomic write (the output policy)."""
+    buf = io.StringIO(newline="")
+    writer = csv.DictWriter(buf, fieldnames=fieldnames, **options)
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
 
 
 def median_row(run, repeat, comm=None):
@@ -39,11 +50,7 @@ def emit(rows, columns, args, default_csv, rank):
                 cells.append((f"{v:.4g}" if isinstance(v, float) else str(v)).rjust(w))
             print("  ".join(cells))
     path = args.csv or default_csv
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=columns + ["ranks"], extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows(rows)
+    atomic_write_text(path, csv_text(columns + ["ranks"], rows, extrasaction="ignore"))
     if not args.json:
         print(f"# wrote {path}")
 
@@ -66,10 +73,7 @@ def write_rows(rows, path, title):
     if not rows:
         return
     keys = list(dict.fromkeys(k for r in rows for k in r))
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
+    atomic_write_text(path, csv_text(keys, rows))
     print(f"\n## {title} ({path})")
     print(" | ".join(keys))
     for r in rows:

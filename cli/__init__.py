@@ -21,13 +21,14 @@ import re
 import sys
 import time
 import traceback
-from typing import Sequence
+from dataclasses import dataclass
+from typing import Callable, Sequence
 
 import petsc4py
 
 from facepetsc import __version__, log, results
-from facepetsc.errors import FacepetscError
-from facepetsc.paths import check_output
+from facepetsc.errors import FacepetscError, InputError
+from facepetsc.paths import OutputClaim, claim_output
 
 from . import cmd_bench, cmd_outputs, cmd_preprocess, cmd_reports, cmd_simulate
 
@@ -50,28 +51,138 @@ EXIT_ERROR, EXIT_INTERRUPT, EXIT_BROKEN_PIPE = 2, 130, 141
 _NEGATIVE_VALUE = re.compile(r"^-(\d|\.\d)")
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
-# command -> (output attribute, input attributes, allowed suffixes, output may be a folder); checked
-# before the work starts (simulate checks its own, with the lock: solvers/simulate.py prepare_output)
-OUTPUT_RULES = {
-    "preprocess": ("out", ("input",), None, False),
-    "phantom": ("out", (), None, True),
-    "render": ("out", ("file",), IMAGE_SUFFIXES, False),
-    "export": ("out", ("file",), None, True),
+
+
+@dataclass(frozen=True)
+class Output:
+    """One output of a command, as the output policy (facepetsc.paths) sees it.
+
+    option: the args attribute holding the path; inputs: the args attributes holding
+    the paths the command reads (None: not given); suffixes: the extensions allowed;
+    folder_ok: the output may be a folder (written into, or made: phantom's DICOM
+    series, a bench's work folder; its parent must exist); when: an args attribute that
+    must be true for the output to be written (landmarks --csv); files(args, path): the
+    files written, the first one locked (default: [path]; called with path None too, when
+    the command writes without the option: export beside the result); lock: False when the job
+    claims the output itself (simulate: claim_result on rank 0, with the existing-result
+    rule); default(args): the path when the option is not given; makes_default_folder:
+    that default's folder is made when missing (the bench commands' out/, the one
+    folder facepetsc makes)."""
+    option: str
+    inputs: tuple[str, ...] = ()
+    suffixes: tuple[str, ...] | None = None
+    folder_ok: bool = False
+    when: str | None = None
+    files: Callable[[argparse.Namespace, str | None], list[str]] | None = None
+    lock: bool = True
+    default: Callable[[argparse.Namespace], str] | None = None
+    makes_default_folder: bool = False
+
+
+def _simulate_files(args, out):
+    stem = os.path.splitext(out)[0]
+    volume = [stem + "_volume.xdmf"] if getattr(args, "model_kind", "surface") == "volume" else []
+    return [out, results.partial_path(out), stem + ".xdmf", *volume]
+
+
+def _export_files(args, out):
+    from facepetsc.outputs.export import export_paths
+    # every name it may write (bone_* or skull_* depend on what the result holds); out None: beside the result
+    paths = {**export_paths(args.file, out, args.format, skull=True, bone=True),
+             **export_paths(args.file, out, args.format, skull=True, bone=False)}
+    return list(paths.values())
+
+
+def _bench(option, name, **kw):
+    """A bench output: by default out/<name> (out/ made when missing)."""
+    return Output(option, default=lambda args: os.path.join("out", name(args) if callable(name) else name),
+                  makes_default_folder=True, **kw)
+
+
+def _ranks():
+    from mpi4py import MPI
+    return MPI.COMM_WORLD.size
+
+
+# command (bench: "bench NAME") -> its outputs; claim_outputs applies them before the work
+# starts and the locks are held until the command ends. tests/test_failures.py checks that
+# every command taking an output path (--out, --png, --csv FILE, --picture) is here.
+OUTPUT_RULES: dict[str, tuple[Output, ...]] = {
+    "preprocess": (Output("out", ("input", "labels")),),
+    "phantom": (Output("out", folder_ok=True),),
+    "simulate": (Output("out", ("model", "plan"), files=_simulate_files, lock=False),),
+    "render": (Output("out", ("file",), IMAGE_SUFFIXES),),
+    # --out DIR/ (or an existing DIR) writes DIR/<result name>_*; without --out beside the result
+    "export": (Output("out", ("file",), folder_ok=True, files=_export_files),),
+    "landmarks": (Output("out", ("file",), when="csv"),),
+    "compare": (Output("png", ("a", "b"), (".png",)),),
+    "report": (Output("out", ("file", "reference")),),
+    "bench plate": (_bench("csv", "bench_plate.csv"),),
+    "bench system": (_bench("csv", lambda args: f"bench_system_np{_ranks()}.csv"),),
+    "bench preprocess": (_bench("csv", "bench_preprocess.csv"), Output("picture", suffixes=(".png",))),
+    "bench ct-read": (_bench("csv", "bench_ct_read.csv"),),
+    # work folders: the bench makes the folder (its parent must exist); --reuse reads what is in it
+    "bench surgery": (_bench("out", "bench_surgery", folder_ok=True),),
+    "bench calibrate-springs": (_bench("out", "calibrate_springs", folder_ok=True),),
+    "bench volume": (_bench("out", "bench_volume", folder_ok=True),),
 }
 
 
-def check_outputs(args: argparse.Namespace) -> None:
-    """The output checks of facepetsc.paths for the command's --out (OUTPUT_RULES)."""
-    rule = OUTPUT_RULES.get(args.command)
-    if rule is None:
-        return
-    name, inputs, suffixes, folder_ok = rule
-    out = getattr(args, name, None)
-    if out is None:
-        return
-    if folder_ok and (out.endswith(("/", "\\")) or os.path.isdir(out)):
-        suffixes = None
-    check_output(out, inputs=[getattr(args, i) for i in inputs], suffixes=suffixes, folder_ok=folder_ok)
+def command_name(args: argparse.Namespace) -> str:
+    """The OUTPUT_RULES key of a parsed command line ("render", "bench plate", ...)."""
+    return f"bench {args.bench}" if args.command == "bench" else args.command
+
+
+def claim_outputs(args: argparse.Namespace) -> list[OutputClaim]:
+    """The output policy (facepetsc.paths.claim_output) for every output of the command
+    (OUTPUT_RULES), before any work; returns the held claims (closed when the command
+    ends). A default path is filled into args. A collective job checks on every rank and
+    locks on rank 0 (the rank that writes); a refusal on any rank is raised on all."""
+    comm = None
+    if getattr(args, "collective", False):
+        from mpi4py import MPI
+        if MPI.COMM_WORLD.size > 1:
+            comm = MPI.COMM_WORLD.Dup()  # its own context (FailureGuard's reasoning)
+    writes = comm is None or comm.rank == 0
+    claims, error = [], None
+    try:
+        for rule in OUTPUT_RULES.get(command_name(args), ()):
+            if rule.when is not None and not getattr(args, rule.when, False):
+                continue
+            path = getattr(args, rule.option, None)
+            if path is None and rule.default is not None:
+                path = rule.default(args)
+                setattr(args, rule.option, path)
+                if rule.makes_default_folder:
+                    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+            if path is None and rule.files is None:
+                continue  # nothing written (an optional output not asked for)
+            files = rule.files(args, path) if rule.files else [path]
+            inputs = [getattr(args, name, None) for name in rule.inputs]
+            claims.append(claim_output(files[0], inputs, also=files[1:], suffixes=rule.suffixes,
+                                       what="--" + rule.option, folder_ok=rule.folder_ok and files[0] == path,
+                                       lock=rule.lock and writes))
+    except (FacepetscError, OSError) as exc:
+        error = exc
+    if comm is not None:
+        try:
+            said = comm.allgather(None if error is None else _error_text(error))
+        finally:
+            comm.Free()
+        first = next((e for e in said if e is not None), None)
+        if error is None and first is not None:
+            error = InputError(first)
+    if error is not None:
+        for claim in claims:
+            claim.close()
+        raise error
+    return claims
+
+
+def _error_text(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.strerror:
+        return f"{exc.filename}: {exc.strerror}" if exc.filename else exc.strerror
+    return str(exc)
 
 
 class Parser(argparse.ArgumentParser):
@@ -277,8 +388,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.exit(EXIT_ERROR, f"facepetsc {args.command}: error: unrecognised arguments: "
                                 f"{' '.join(args.petsc_args)} (PETSc options go to simulate and bench)\n")
     guard = FailureGuard(getattr(args, "collective", False), verbose=bool(getattr(args, "verbose", False)))
+    claims = []
     try:
-        check_outputs(args)
+        claims = claim_outputs(args)
         return args.func(args) or 0
     except BrokenPipeError:
         # the reader went away (`facepetsc inspect f.h5 | head`): stop quietly, as a
@@ -288,6 +400,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (Exception, KeyboardInterrupt) as exc:
         return guard.fail(args.command, exc)
     finally:
+        for claim in claims:
+            claim.close()
         guard.close()
         restore_petsc_options(before)
 

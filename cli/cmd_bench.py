@@ -1,5 +1,8 @@
 """`facepetsc bench plate|system|preprocess|ct-read|surgery|volume`: the benchmarks (facepetsc.bench),
-speed against error, printed as tables and written as CSV (and PNG)."""
+speed against error, printed as tables and written as CSV (and PNG).
+
+Their output paths default under out/ (facepetsc.cli.OUTPUT_RULES fills them in and
+makes out/ when missing); a path given on the command line follows the output policy."""
 from __future__ import annotations
 
 import argparse
@@ -52,7 +55,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     plate.add_argument("--json", action="store_true", help="one JSON object per row")
     plate.add_argument("--peer", choices=["skfem"], help="also run scikit-fem's Argyris element (rank 0)")
     plate.add_argument("--repeat", type=int, default=3)
-    plate.add_argument("--csv", default=None, help="write the rows here (default out/bench_plate.csv)")
+    plate.add_argument("--csv", default=None, help="write the rows here (default out/bench_plate.csv; a given "
+                                                   "path's folder must exist)")
     plate.set_defaults(func=cmd_plate, collective=True)
 
     system = sub.add_parser("system", help="assembly + factorisation + 3 solves of face-sized systems (MPI)")
@@ -65,7 +69,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     pre = sub.add_parser("preprocess", help="stage-by-stage preprocess times on the shipped CT and a phantom")
     pre.add_argument("--big", action="store_true", help="phantom 512x512x300 instead of 256x256x150")
-    pre.add_argument("--csv", default="out/bench_preprocess.csv")
+    pre.add_argument("--csv", default=None, help="default out/bench_preprocess.csv")
     pre.add_argument("--picture", default=None, help="draw the cthead skin and skull meshes to this PNG")
     pre.add_argument("--cthead-only", action="store_true")
     pre.set_defaults(func=cmd_preprocess)
@@ -77,17 +81,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ct_read.add_argument("--all", action="store_true", help="also JPEG-LS compressed and NIfTI")
     ct_read.add_argument("--cthead", action="store_true",
                          help="instead: the shipped CT as a usual-order DICOM series against the .npz (same model)")
-    ct_read.add_argument("--csv", default="out/bench_ct_read.csv")
+    ct_read.add_argument("--csv", default=None, help="default out/bench_ct_read.csv")
     ct_read.set_defaults(func=cmd_ct_read)
 
     surgery = sub.add_parser("surgery", help="surgery plausibility and displacement error against time (1 rank)")
-    surgery.add_argument("--out", default="out/bench_surgery")
+    surgery.add_argument("--out", default=None, help="work folder (default out/bench_surgery)")
     surgery.add_argument("--quick", action="store_true", help="smaller budgets, for a look")
     surgery.add_argument("--scenes", nargs="+", default=["cthead", "phantom"], choices=["cthead", "phantom"])
     surgery.set_defaults(func=cmd_surgery)
     calib = sub.add_parser("calibrate-springs", help="fit the tissue springs' k_c and transverse ratio against the "
                            "volumetric reference (one CT plan), check on the other plan and the phantom")
-    calib.add_argument("--out", default="out/calibrate_springs")
+    calib.add_argument("--out", default=None, help="work folder (default out/calibrate_springs)")
     calib.add_argument("--triangles", type=int, default=7000, help="surface mesh budget")
     calib.add_argument("--voxel-mm", type=float, default=2.0, help="the reference's voxel size")
     calib.add_argument("--teeth", choices=("bonded", "slip"), default="bonded",
@@ -96,7 +100,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     volume = sub.add_parser("volume", help="the volumetric reference: convergence, sensitivity, speed, and the "
                                            "surface model against it (runs its own mpirun jobs)")
-    volume.add_argument("--out", default="out/bench_volume")
+    volume.add_argument("--out", default=None, help="work folder (default out/bench_volume)")
     volume.add_argument("--parts", nargs="+", default=["convergence", "sensitivity", "speed", "surface"],
                         choices=["convergence", "sensitivity", "speed", "surface"])
     volume.add_argument("--sizes", type=float, nargs="+", default=[4.0, 3.0, 2.0, 1.5],

@@ -41,7 +41,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--format", required=True, choices=FORMATS)
     p.add_argument("--step", type=int, default=None, help="step K (1-based; default the last)")
     p.add_argument("--out", default=None,
-                   help="folder (existing, or ending in /) or file-name prefix; default beside the result")
+                   help="an existing folder (DIR or DIR/: a missing one is refused, never made) or a file-name "
+                        "prefix in an existing folder; default beside the result")
     p.add_argument("--skull", action="store_true",
                    help="the bone surface too (ply/obj/stl: the attachment points when no bone is stored)")
     p.set_defaults(func=cmd_export)

@@ -47,7 +47,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--step-a", type=int, default=None, help="step of A (default the last)")
     p.add_argument("--step-b", type=int, default=None, help="step of B (default the last)")
     p.add_argument("--json", action="store_true", help="JSON instead of the text table")
-    p.add_argument("--png", default=None, help="also draw the difference map into this PNG")
+    p.add_argument("--png", default=None, help="also draw the difference map into this PNG (its folder must exist)")
     p.set_defaults(func=cmd_compare)
 
     p = subparsers.add_parser("report", help="one self-contained HTML report of a result (pictures embedded)")
