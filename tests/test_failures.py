@@ -303,13 +303,66 @@ CASES = {
     "render-bad-element": lambda w: (["render", w.result_with(lambda h5: h5.attrs.__setitem__("element", "argyris")),
                                       "--out", w.path("p.png")], r"element 'argyris'"),
     "export-bad-format": lambda w: (["export", w.result, "--format", "dxf", "--out", w.path("x/")], r"--format"),
-    "export-step": lambda w: (["export", w.result, "--format", "ply", "--step", "-3", "--out", w.path("x/")],
+    "export-step": lambda w: (["export", w.result, "--format", "ply", "--step", "-3", "--out", w.path("")],
                               r"step -3"),
-    "export-not-hdf5": lambda w: (["export", w.write("r.h5", b"junk"), "--format", "ply", "--out", w.path("x/")],
+    "export-not-hdf5": lambda w: (["export", w.write("r.h5", b"junk"), "--format", "ply", "--out", w.path("")],
                                   r"not a readable HDF5"),
     "inspect-missing": lambda w: (["inspect", w.path("none.h5")], r"no such file"),
     "inspect-not-hdf5": lambda w: (["inspect", w.write("f.h5", b"junk")], r"not a readable HDF5"),
+    # ---- the output policy, every command (issue 19): the folder must exist (never made) ...
+    "preprocess-out-folder-missing": lambda w: (pre(w, out=w.path("none/m.h5")), NO_FOLDER),
+    "phantom-out-folder-missing": lambda w: (["phantom", "--out", w.path("none/p.npz"), "-q"], NO_FOLDER),
+    "phantom-dicom-folder-missing": lambda w: (["phantom", "--out", w.path("none/series"), "-q"], NO_FOLDER),
+    "simulate-out-folder-missing": lambda w: (sim(w, out=w.path("none/sub/r.h5")), NO_FOLDER),
+    "volume-out-folder-missing": lambda w: (vol(w, out=w.path("none/r.h5")), NO_FOLDER),
+    "render-out-folder-missing": lambda w: (["render", w.result, "--out", w.path("none/p.png")], NO_FOLDER),
+    "export-out-folder-missing": lambda w: (["export", w.result, "--format", "ply", "--out", w.path("none") + os.sep],
+                                            NO_FOLDER),
+    "export-prefix-folder-missing": lambda w: (["export", w.result, "--format", "glb", "--out",
+                                                w.path("none/face")], NO_FOLDER),
+    "landmarks-out-folder-missing": lambda w: (["landmarks", w.result, "--csv", "--out", w.path("none/l.csv")],
+                                               NO_FOLDER),
+    "compare-png-folder-missing": lambda w: (["compare", w.result, w.result, "--png", w.path("none/d.png")],
+                                             NO_FOLDER),
+    "report-out-folder-missing": lambda w: (["report", w.result, "--out", w.path("none/r.html")], NO_FOLDER),
+    "bench-csv-folder-missing": lambda w: (["bench", "plate", "--levels", "1", "--csv", w.path("none/b.csv")],
+                                           NO_FOLDER),
+    # ... no output is an input (by any name: a copy named like the output) ...
+    "preprocess-out-is-labels": lambda w: (pre(w, "--labels", copy_of(w, w.model, "l.h5"), out=w.path("l.h5")),
+                                           IS_INPUT),
+    "volume-out-is-model": lambda w: (vol(w, model=copy_of(w, w.model, "m.h5"), out=w.path("m.h5")), IS_INPUT),
+    "volume-out-is-plan": lambda w: (vol(w, plan=copy_of(w, w.plan, "p.toml"), out=w.path("p.toml")), IS_INPUT),
+    "volume-xdmf-is-plan": lambda w: (vol(w, plan=copy_of(w, w.plan, "r_volume.xdmf"), out=w.path("r.h5")),
+                                      IS_INPUT),
+    "export-out-is-file": lambda w: (["export", copy_of(w, w.result, "x_skin_after.ply"), "--format", "ply",
+                                      "--out", w.path("x")], IS_INPUT),
+    "landmarks-out-is-file": lambda w: (["landmarks", copy_of(w, w.result, "r.csv"), "--csv", "--out",
+                                         w.path("r.csv")], IS_INPUT),
+    "compare-png-is-a": lambda w: (["compare", copy_of(w, w.result, "a.png"), w.result, "--png", w.path("a.png")],
+                                   IS_INPUT),
+    "compare-png-is-b": lambda w: (["compare", w.result, copy_of(w, w.result, "b.png"), "--png", w.path("b.png")],
+                                   IS_INPUT),
+    "compare-png-bad-suffix": lambda w: (["compare", w.result, w.result, "--png", w.path("d.h5")],
+                                         r"unsupported file type '\.h5'"),
+    "report-out-is-file": lambda w: (["report", copy_of(w, w.result, "r.html"), "--out", w.path("r.html")],
+                                     IS_INPUT),
+    "report-out-is-reference": lambda w: (["report", w.result, "--out", copy_of(w, w.result, "ref.h5"),
+                                           "--reference", w.path("ref.h5")], IS_INPUT),
+    # ... and an output being written is locked: a second job is refused
+    "render-out-locked": lambda w: (["render", w.result, "--out", locked(w, "p.png", every_rank=True)], LOCKED),
+    "report-out-locked": lambda w: (["report", w.result, "--out", locked(w, "r.html", every_rank=True)], LOCKED),
+    "volume-out-locked": lambda w: (vol(w, out=locked(w)), LOCKED),
+    # the volume job keeps an existing result or an unfinished .partial without --overwrite
+    "volume-out-exists": lambda w: (vol(w, out=copy_of(w, w.result, "r.h5")), r"exists; --overwrite replaces it"),
+    "volume-partial-exists": lambda w: (vol(w, out=w.partial_with(lambda h5: None)),
+                                        r"unfinished run: start again with --overwrite"),
 }
+NO_FOLDER = r"cannot write in \S*/none\S*: no such folder"
+IS_INPUT = r"is an input of this command"
+LOCKED = r"being written by another run"
+# the CASES that hold a rule of the output policy under an older name: command-option-is-input -> case
+POLICY_ALIASES = {"preprocess-out-is-input": "ct-out-is-input", "simulate-out-is-model": "out-is-model",
+                  "simulate-out-is-plan": "out-is-plan", "render-out-is-file": "render-out-is-input"}
 
 
 def tiny_png(w):
@@ -337,15 +390,22 @@ def copy_of(w, src, name):
 LOCKS = []
 
 
-def locked(w):
-    """--out held by a live run (this process holds its lock)."""
-    out = w.path("r.h5")
-    if RANK == 0:
+def locked(w, name="r.h5", every_rank=False):
+    """--out held by a live run (this process holds its lock): a collective command's
+    on rank 0 (the rank that writes), another command's on every rank (each its own)."""
+    out = w.path(name)
+    if RANK == 0 or every_rank:
         LOCKS.append(OutputLock(out))
     return out
 
 
-COLLECTIVE = {"simulate"}
+def vol(w, model=None, plan=None, out=None, *extra):
+    """simulate --model volume (the voxel model of the world's phantom, small)."""
+    return sim(w, model, plan, out, "--model", "volume", "--voxel-mm", "4", *extra)
+
+
+# bench: the cases run plate (collective)
+COLLECTIVE = {"simulate", "bench"}
 
 
 def tree(folder):
@@ -367,8 +427,44 @@ def world(tmp_path_factory):
 def test_the_table_covers_every_command():
     assert len(CASES) >= 60, len(CASES)
     for prefix in ("ct-", "pre-", "phantom-", "model-", "plan-", "map-", "ksp-", "resume-", "out-", "render-",
-                   "export-", "inspect-"):
+                   "export-", "inspect-", "landmarks-", "compare-", "report-", "volume-", "bench-"):
         assert any(name.startswith(prefix) for name in CASES), prefix
+
+
+def output_options(parser, name=""):
+    """{command name: {dest of each option that takes an output path}} over every sub-command
+    (the options named --out, --png, --picture or a --csv that takes a value)."""
+    import argparse
+    found = {}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub, p in action.choices.items():
+                found.update(output_options(p, f"{name} {sub}".strip()))
+        elif action.option_strings and action.nargs != 0 and action.dest in ("out", "png", "picture", "csv"):
+            found.setdefault(name, set()).add(action.dest)
+    return found
+
+
+def test_every_output_of_every_command_follows_the_output_policy():
+    """A command that takes an output path is in cli.OUTPUT_RULES (the one output policy),
+    each of its output options declared; every declared one exists."""
+    found = output_options(cli.build_parser())
+    assert {"render", "export", "landmarks", "compare", "report", "simulate", "bench plate"} <= set(found)
+    declared = {cmd: {rule.option for rule in rules} for cmd, rules in cli.OUTPUT_RULES.items()}
+    assert found == declared
+
+
+def test_every_output_command_has_its_refusals_in_the_table():
+    """For each command of the output policy: a case with its output folder missing, and
+    one per input with the output naming that input (tests that fail without the policy)."""
+    for cmd, rules in cli.OUTPUT_RULES.items():
+        if cmd.startswith("bench"):
+            continue
+        assert f"{cmd}-{rules[0].option}-folder-missing" in CASES, cmd
+        for rule in rules:
+            for source in rule.inputs:
+                case = f"{cmd}-{rule.option}-is-{source}"
+                assert POLICY_ALIASES.get(case, case) in CASES, case
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
@@ -421,6 +517,54 @@ def test_existing_result_is_kept_unless_overwrite(world, tmp_path):
         with ResultFile(out) as r:
             assert r.steps == [1, 2]
         assert sorted(os.listdir(tmp_path)) == ["r.h5", "r.xdmf"]
+
+
+def test_the_volume_result_is_kept_unless_overwrite(world, tmp_path):
+    """The surface job's rule for the volume job too (rank 0 writes its own tmp_path's file)."""
+    out = str(tmp_path / "r.h5")
+    argv = ["simulate", world.model, "--plan", world.plan, "--model", "volume", "--voxel-mm", "4", "--out", out, "-q"]
+    assert run_main(argv) == 0
+    first = tree(tmp_path)
+    assert run_main(argv) == 2
+    assert tree(tmp_path) == first
+    assert run_main(argv + ["--overwrite"]) == 0
+    if RANK == 0:
+        with ResultFile(out) as r:
+            assert r.model_kind == "volume" and r.steps == [1, 2]
+        assert sorted(os.listdir(tmp_path)) == ["r.h5", "r.xdmf", "r_volume.xdmf"]
+
+
+def test_a_failed_volume_run_removes_only_what_it_wrote(world, tmp_path, monkeypatch):
+    """Its clean-up removes its own .partial, never a file it did not write (here a
+    foreign file at its .xdmf's name; once it deleted the winner's of a concurrent run)."""
+    from facepetsc.solvers import simulate_volume
+
+    def fault(*args, **kwargs):
+        raise RuntimeError("injected fault after the last step")
+
+    monkeypatch.setattr(simulate_volume, "write_volume", fault)
+    foreign = tmp_path / "r.xdmf"
+    foreign.write_text("not the volume job's")
+    out = str(tmp_path / "r.h5")
+    assert run_main(["simulate", world.model, "--plan", world.plan, "--model", "volume", "--voxel-mm", "4",
+                     "--out", out, "-q"]) == 2
+    assert os.listdir(tmp_path) == ["r.xdmf"]
+    assert foreign.read_text() == "not the volume job's"
+
+
+def test_no_writer_makes_a_missing_folder(tmp_path):
+    """The atomic write, the lock and the result writer refuse a missing folder (the
+    commands refuse it before any work, tests above); nothing is made."""
+    from facepetsc.results import ResultWriter
+    from facepetsc.schema import atomic_write_text
+    missing = tmp_path / "none" / "deeper"
+    with pytest.raises(OSError):
+        atomic_write_text(str(missing / "x.txt"), "x")
+    with pytest.raises(OSError):
+        OutputLock(str(missing / "r.h5"))
+    with pytest.raises(OSError):
+        ResultWriter.create(str(missing / "r.h5"), {"free/vertex": np.zeros(3, np.uint8)}, {}, {})
+    assert os.listdir(tmp_path) == []
 
 
 @pytest.mark.parametrize("element", ["paper", "hct"])
@@ -539,6 +683,34 @@ def test_two_runs_on_one_out_one_refuses_the_file_stays_whole(world, tmp_path):
         assert r.steps == list(range(1, 7))
         assert np.all(np.isfinite(r.step()["displacement"]))
     assert sorted(os.listdir(tmp_path)) == ["plan.toml", "r.h5", "r.xdmf"]
+
+
+@only_one_rank
+def test_concurrent_volume_runs_one_wins_its_files_whole(world, tmp_path):
+    """Five volume runs at once on one --out: one writes, the others are refused in one
+    line (the lock, or the finished result), and the winner's files are all intact."""
+    import xml.etree.ElementTree as ET
+    out = str(tmp_path / "r.h5")
+    plan = tmp_path / "plan.toml"
+    plan.write_text(plan_text(steps=6))
+    cmd = ["facepetsc", "simulate", world.model, "--plan", str(plan), "--model", "volume", "--voxel-mm", "3",
+           "--out", out, "-q"]
+    runs = [subprocess.Popen(cmd, env=MPIRUN_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for _ in range(5)]
+    results = [(p.communicate(timeout=180)[1], p.returncode) for p in runs]
+    assert sorted(code for _, code in results) == [0, 2, 2, 2, 2], results
+    for err, code in results:
+        if code == 2:
+            lines = err.strip().splitlines()
+            assert len(lines) == 1 and re.search(r"being written by another run|exists; --overwrite replaces it",
+                                                 lines[0]), err
+    assert sorted(os.listdir(tmp_path)) == ["plan.toml", "r.h5", "r.xdmf", "r_volume.xdmf"]
+    with ResultFile(out) as r:
+        assert r.model_kind == "volume" and r.steps == list(range(1, 7))
+        assert np.all(np.isfinite(r.step()["displacement"])) and "volume/displacement" in r.h5
+    for xdmf in ("r.xdmf", "r_volume.xdmf"):
+        text = ET.tostring(ET.parse(tmp_path / xdmf).getroot(), encoding="unicode")
+        assert "r.h5:/" in text, xdmf
 
 
 @only_one_rank

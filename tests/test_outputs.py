@@ -242,6 +242,7 @@ def test_export_round_trip(result, tmp_path, fmt):
 def test_export_prefix_default_and_errors(result, tmp_path, capsys):
     path, info = result
     prefix = tmp_path / "sub" / "face"
+    (tmp_path / "sub").mkdir()  # an export's folder must exist (README, Errors: it is never made)
     paths = export.export_result(path, "obj", out=str(prefix))
     assert sorted(paths.values()) == [f"{prefix}_skin_after.obj", f"{prefix}_skin_before.obj"]
     text = open(paths["skin_after"]).read()
