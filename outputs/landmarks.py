@@ -30,15 +30,19 @@ Everything is measured in the anatomical frame of the file (root attributes
   when the mesh stops before that.
 
 Bone landmarks (when the result holds the bone surface, `hard_landmarks`)
-come from the bone's profile in the same plane, in height windows set by the
-soft-tissue landmarks. Without a bone surface the bone movement under a
-landmark is that of the skull attachment points of the same vertices.
+come from the bone's profile in the same plane, split into the upper and the
+lower jaw by the bone's shape alone (`jaw_split`), in height windows set by
+the soft-tissue landmarks; the plan plays no part in where they are. Each is
+carried by one plan segment (`bone_segment_at`, `/bone/segment`) and moves by
+that segment's rigid transform of the step (`/steps/NNNN/segment_transforms`).
+Without a bone surface the bone movement under a landmark is that of the
+skull attachment points of the same vertices.
 
 A landmark is a material point: found on the skin before surgery, its
 position after is the same combination of the same vertices on the moved
-skin. Its bone counterpart moves with the bone (HARD_COUNTERPART);
-the ratio is soft over hard movement along the face direction (anterior),
-undefined when the bone moved less than `MIN_BONE_MOVE_MM`.
+skin. Its bone counterpart is HARD_COUNTERPART; the ratio is soft over hard
+movement along the face direction (anterior), undefined when the bone moved
+less than `MIN_BONE_MOVE_MM`.
 """
 import csv
 import io
@@ -68,6 +72,7 @@ SAMPLE_MM = 0.1
 MIN_PROMINENCE_MM = 0.5
 SMOOTH_MM = 0.5
 MIN_BONE_MOVE_MM = 0.1
+CUT_NEARBY_MM = 2.0      # a bone landmark this close to bone of another segment gets a note
 UNDEFINED = "undefined"
 
 
@@ -116,11 +121,17 @@ def plane_cut(vertices, triangles, normal, offset):
 
     Returns (ends (ns, 2, 2) vertex pairs of the crossed edges, w (ns, 2)
     weight of the second vertex of each pair)."""
+    _, ends, w = _cut(vertices, triangles, normal, offset)
+    return ends, w
+
+
+def _cut(vertices, triangles, normal, offset):
+    """plane_cut with the index of the crossed triangle of each segment first."""
     d = vertices @ normal - offset
     d = np.where(np.abs(d) < 1e-9, 1e-9, d)        # no vertex exactly on the plane
     dt = d[triangles]                                # (nt, 3)
     pos = dt > 0
-    crossed = pos.any(axis=1) & ~pos.all(axis=1)
+    crossed = np.flatnonzero(pos.any(axis=1) & ~pos.all(axis=1))
     tri, dt = triangles[crossed], dt[crossed]
     edges = np.array([[0, 1], [1, 2], [2, 0]])
     ends, weights = [], []
@@ -133,7 +144,25 @@ def plane_cut(vertices, triangles, normal, offset):
         di, dj = d[i], d[j]
         ends.append(np.stack([i, j], axis=1))
         weights.append(di / (di - dj))
-    return np.stack(ends, axis=1), np.stack(weights, axis=1)
+    return crossed, np.stack(ends, axis=1), np.stack(weights, axis=1)
+
+
+def cut_pieces(ends):
+    """Connected piece of the cut (plane_cut's ends) each segment belongs to (ns,):
+    two segments are in one piece when they cross the same mesh edge."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    ns = len(ends)
+    if ns == 0:
+        return np.zeros(0, np.int64)
+    keys = np.sort(ends.reshape(-1, 2), axis=1)                        # (2 ns, 2) the crossed edges
+    _, edge = np.unique(keys, axis=0, return_inverse=True)
+    edge = edge.ravel()
+    seg = np.repeat(np.arange(ns), 2)
+    n = ns + int(edge.max()) + 1
+    graph = coo_matrix((np.ones(2 * ns), (seg, ns + edge)), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    return label[:ns]
 
 
 def nose_tip(vertices, frame, radii=(3.0, 5.0, 8.0), max_rms=0.15):
@@ -312,20 +341,72 @@ def _window(prof, top, bottom):
     return np.flatnonzero((prof.h <= top) & (prof.h >= bottom))
 
 
-def hard_landmarks(bone_vertices, bone_triangles, segment, frame, lateral_origin, soft_heights):
+def _deepest(prof, idx):
+    """The sample of idx (a run of a Profile, top to bottom) deepest behind the
+    chord from its first to its last sample (the chord's ends when none is)."""
+    h, a = prof.h[idx], prof.a[idx]
+    span = h[-1] - h[0]
+    chord = a[0] + (a[-1] - a[0]) * ((h - h[0]) / span if abs(span) > 1e-12 else 0.0)
+    return int(idx[np.argmax(chord - a)])
+
+
+def jaw_split(bone_vertices, bone_triangles, frame, lateral_origin, sn, sto, bp):
+    """(upper, lower): the bone triangles (indices) whose mid-sagittal cut is the
+    upper and the lower jaw's, found from the bone's shape alone (not the plan).
+
+    The cut falls into connected pieces (two cut segments are in one piece when
+    they cross the same mesh edge). The lower jaw is the piece holding the most
+    anterior cut point between the stomion's height and 20 mm below B'; the
+    upper jaw is everything else. When that piece reaches above the subnasale
+    (the teeth touch in the scan, so the jaws are one piece) it is split at the
+    occlusal level: below the steepest step back of its anterior envelope
+    within 5 mm of the stomion's height (the upper incisors' edge), where the
+    envelope stops running back faster than 45 degrees; at the stomion's
+    height when there is no such step."""
+    ant, sup, lat = frame
+    crossed, ends, w = _cut(bone_vertices, bone_triangles, lat, lateral_origin)
+    if len(crossed) == 0:
+        return None, None
+    p = bone_vertices[ends[..., 0]] * (1 - w[..., None]) + bone_vertices[ends[..., 1]] * w[..., None]
+    hs, as_ = p @ sup, p @ ant                                          # (nc, 2)
+    low = (hs < sto) & (hs > bp - 20.0)
+    if not low.any():
+        return crossed, None
+    piece = cut_pieces(ends)
+    lower = piece == piece[np.unravel_index(np.argmax(np.where(low, as_, -np.inf)), low.shape)[0]]
+    if hs[lower].max() > sn:
+        prof = mid_sagittal_profile(bone_vertices, bone_triangles[crossed[lower]], frame, lateral_origin)
+        near = _window(prof, sto + 5.0, sto - 5.0)
+        split = sto
+        if near.size > 2:
+            slope = np.diff(prof.a[near]) / np.maximum(np.diff(-prof.h[near]), 1e-12)     # per mm downwards
+            k = int(np.argmin(slope))
+            if slope[k] <= -1.0:
+                # the step back: the upper incisors' edge, down to where the envelope stops running
+                # back faster than 45 degrees (the lower incisors' face)
+                flat = np.flatnonzero(slope[k:] > -1.0)
+                split = prof.h[near[k + flat[0]]] if flat.size else prof.h[near[-1]]
+        lower &= hs.mean(axis=1) < split
+    # the upper jaw near the windows only (the envelope is the gap-free run round its most anterior point)
+    upper = ~lower & (hs.max(axis=1) >= sto - 10.0) & (hs.min(axis=1) <= sn + 20.0)
+    return crossed[upper], crossed[lower]
+
+
+def hard_landmarks(bone_vertices, bone_triangles, frame, lateral_origin, soft_heights):
     """{name: (Profile, sample index) or (None, reason)} on the bone surface.
 
-    The bone is split into the lower jaw (the segment holding the bone nearest
-    below the stomion height, in front) and the rest; each part's anterior
-    envelope in the mid-sagittal plane gives, with height windows from the
-    soft-tissue landmarks (soft_heights: name -> h or None):
+    Found on the bone's shape alone (the plan's segments play no part): the
+    bone's mid-sagittal cut is split into the upper and the lower jaw
+    (jaw_split); each part's anterior envelope in the mid-sagittal plane gives,
+    with height windows from the soft-tissue landmarks (soft_heights: name ->
+    h or None):
     upper incisor = most anterior upper bone between the subnasale and 5 mm
-    below the stomion; A point = deepest upper bone between the subnasale and
-    the upper incisor; lower incisor = most anterior lower bone between B'
-    and 5 mm above the stomion; pogonion = most anterior lower bone more than
-    3 mm below B'; B point = deepest lower bone between lower incisor and
-    pogonion; menton = lowest lower bone less than 15 mm behind the pogonion."""
-    ant, sup, lat = frame
+    below the stomion; A point = upper bone deepest behind the chord from its
+    point at the subnasale's height to the upper incisor; lower incisor = most
+    anterior lower bone between B' and 5 mm above the stomion; pogonion = most
+    anterior lower bone more than 3 mm below B'; B point = lower bone deepest
+    behind the chord from the lower incisor to the pogonion; menton = lowest
+    lower bone less than 15 mm behind the pogonion."""
     out = {name: (None, "no bone surface") for name in HARD_LANDMARKS}
     sn, sto, bp = (soft_heights.get(k) for k in ("subnasale", "stomion", "soft_b_point"))
     if sn is None or bp is None:
@@ -333,49 +414,61 @@ def hard_landmarks(bone_vertices, bone_triangles, segment, frame, lateral_origin
             out[name] = (None, "needs the subnasale and soft-tissue B point")
         return out
     sto = sto if sto is not None else 0.5 * (sn + bp)
-    h = bone_vertices @ sup
-    a = bone_vertices @ ant
-    seg = np.full(len(bone_vertices), -1) if segment is None else np.asarray(segment)
-    near = np.abs(bone_vertices @ lat - lateral_origin) < 10.0
-    low = near & (h < sto) & (h > bp - 20.0)
-    lower_seg = seg[low][np.argmax(a[low])] if low.any() and segment is not None else None
-    if lower_seg is None:
-        parts = {"upper": np.ones(len(h), bool), "lower": np.ones(len(h), bool)}
-    else:
-        parts = {"upper": seg != lower_seg, "lower": seg == lower_seg}
+    upper, lower = jaw_split(bone_vertices, bone_triangles, frame, lateral_origin, sn, sto, bp)
     prof = {}
-    for key, mask in parts.items():
-        tri = bone_triangles[mask[bone_triangles].all(axis=1)]
+    for key, tri in (("upper", upper), ("lower", lower)):
         try:
-            prof[key] = mid_sagittal_profile(bone_vertices, tri, frame, lateral_origin) if len(tri) else None
+            prof[key] = (mid_sagittal_profile(bone_vertices, bone_triangles[tri], frame, lateral_origin)
+                         if tri is not None and len(tri) else None)
         except InputError:
             prof[key] = None
     up, lo = prof["upper"], prof["lower"]
-    if up is not None:
+    if up is None:
+        out["upper_incisor"] = out["a_point"] = (None, "no upper-jaw bone in the mid-sagittal plane")
+    else:
         w = _window(up, sn, sto - 5.0)
         if w.size:
             u1 = w[np.argmax(up.a[w])]
             out["upper_incisor"] = (up, int(u1))
-            w = _window(up, sn, up.h[u1])
-            out["a_point"] = (up, int(w[np.argmin(up.a[w])]))
+            out["a_point"] = (up, _deepest(up, _window(up, sn, up.h[u1])))
         else:
             out["upper_incisor"] = out["a_point"] = (None, "no bone between the subnasale and the stomion")
-    if lo is not None:
-        w = _window(lo, sto + 5.0, bp)
-        wp = _window(lo, bp - 3.0, -np.inf)
-        if w.size and wp.size:
-            l1 = w[np.argmax(lo.a[w])]
-            pog = wp[np.argmax(lo.a[wp])]
-            out["lower_incisor"], out["pogonion"] = (lo, int(l1)), (lo, int(pog))
-            wb = _window(lo, lo.h[l1], lo.h[pog])
-            out["b_point"] = (lo, int(wb[np.argmin(lo.a[wb])]))
-            below = np.flatnonzero((lo.h < lo.h[pog]) & (lo.a >= lo.a[pog] - 15.0))
-            out["menton"] = ((lo, int(below[np.argmin(lo.h[below])])) if below.size
-                             else (None, "no bone below the pogonion"))
-        else:
-            for name in ("lower_incisor", "b_point", "pogonion", "menton"):
-                out[name] = (None, "no lower-jaw bone in the mid-sagittal plane")
+    w = _window(lo, sto + 5.0, bp) if lo is not None else np.zeros(0, int)
+    wp = _window(lo, bp - 3.0, -np.inf) if lo is not None else np.zeros(0, int)
+    if w.size and wp.size:
+        l1 = w[np.argmax(lo.a[w])]
+        pog = wp[np.argmax(lo.a[wp])]
+        out["lower_incisor"], out["pogonion"] = (lo, int(l1)), (lo, int(pog))
+        out["b_point"] = (lo, _deepest(lo, _window(lo, lo.h[l1], lo.h[pog])))
+        below = np.flatnonzero((lo.h < lo.h[pog]) & (lo.a >= lo.a[pog] - 15.0))
+        out["menton"] = ((lo, int(below[np.argmin(lo.h[below])])) if below.size
+                         else (None, "no bone below the pogonion"))
+    else:
+        for name in ("lower_incisor", "b_point", "pogonion", "menton"):
+            out[name] = (None, "no lower-jaw bone in the mid-sagittal plane")
     return out
+
+
+def bone_segment_at(prof, index, segment):
+    """The plan segment carrying a bone Profile sample: that of the bone vertex
+    with the largest weight in it (`/bone/segment`; -1 fixed, also without one)."""
+    if segment is None:
+        return -1
+    v = prof.verts[index][int(np.argmax(prof.weights[index]))]
+    return int(np.asarray(segment)[v])
+
+
+def segment_transform(transforms, s):
+    """The 4x4 rigid transform of segment s (-1: the identity) from a step's
+    `segment_transforms` (array, list or JSON text; None: nothing moves)."""
+    if s < 0 or transforms is None:
+        return np.eye(4)
+    if isinstance(transforms, (str, bytes)):
+        transforms = json.loads(transforms)
+    T = np.asarray(transforms, float).reshape(-1, 4, 4)
+    if s >= len(T):
+        raise InputError(f"/bone/segment names segment {s}, but the step stores {len(T)} segment transforms")
+    return T[s]
 
 
 def moved_bone(vertices, segment, transforms):
@@ -400,18 +493,19 @@ def movement_rows(skin_before, skin_after, triangles, frame, bone=None, attach=N
     the positions before/after, the movement (x, y, z, anterior, superior,
     lateral, |d|) and the soft/hard ratio along the face direction.
 
-    bone: optional dict vertices, triangles, segment (or None), moved (the
-    bone after the step); attach: optional (before, after) (nv, 3) skull
+    bone: optional dict vertices, triangles, segment (per vertex, or None),
+    transforms (the step's segment_transforms, or None), names (the plan's
+    segment names); attach: optional (before, after) (nv, 3) skull
     attachment points, used for the bone movement under a landmark when
     there is no bone surface."""
     ant, sup, lat = frame
     prof = mid_sagittal_profile(skin_before, triangles, frame)
     found = soft_landmarks(prof)
-    hard = {}
+    hard, names = {}, []
     if bone is not None:
         heights = {k: (float(prof.h[i]) if i is not None else None) for k, (i, _) in found.items()}
-        hard = hard_landmarks(bone["vertices"], bone["triangles"], bone.get("segment"), frame,
-                              prof.origin, heights)
+        hard = hard_landmarks(bone["vertices"], bone["triangles"], frame, prof.origin, heights)
+        names = list(bone.get("names") or [])
     rows = []
     for name in SOFT_LANDMARKS:
         idx, reason = found[name]
@@ -424,8 +518,16 @@ def movement_rows(skin_before, skin_after, triangles, frame, bone=None, attach=N
             if counterpart is not None and bone is not None:
                 bprof, bidx = hard[counterpart]
                 if bprof is not None:
-                    h0, h1 = bprof.points(bone["vertices"], bidx), bprof.points(bone["moved"], bidx)
+                    # a point of the segment that carries it: moved by that segment's rigid transform
+                    s = bone_segment_at(bprof, bidx, bone.get("segment"))
+                    T = segment_transform(bone.get("transforms"), s)
+                    h0 = bprof.points(bone["vertices"], bidx)
+                    h1 = T[:3, :3] @ h0 + T[:3, 3]
                     row["bone_source"] = counterpart
+                    row["bone_segment"] = segment_label(s, names)
+                    note = _cut_nearby(bone, s, h0, h1, names)
+                    if note:
+                        row["bone_note"] = note
                 else:
                     row["bone_source"] = f"{counterpart}: {bidx}"
             elif counterpart is not None and attach is not None:
@@ -438,6 +540,29 @@ def movement_rows(skin_before, skin_after, triangles, frame, bone=None, attach=N
                                 else None)
         rows.append(row)
     return rows, prof, found
+
+
+def _cut_nearby(bone, s, p0, p1, names):
+    """A note when bone of another segment, which would move the point otherwise,
+    lies within CUT_NEARBY_MM of a bone landmark (the plan's cut runs next to it)."""
+    seg = bone.get("segment")
+    if seg is None:
+        return None
+    seg = np.asarray(seg)
+    other = np.flatnonzero(seg != s)
+    if other.size == 0:
+        return None
+    dist = np.linalg.norm(bone["vertices"][other] - p0, axis=1)
+    k = int(np.argmin(dist))
+    if dist[k] > CUT_NEARBY_MM:
+        return None
+    s2 = int(seg[other[k]])
+    T = segment_transform(bone.get("transforms"), s2)
+    moved = T[:3, :3] @ p0 + T[:3, 3]
+    if np.linalg.norm(moved - p1) < MIN_BONE_MOVE_MM:
+        return None
+    return (f"{dist[k]:.1f} mm from bone of segment {segment_label(s2, names)!r} (which would move it "
+            f"{np.linalg.norm(moved - p0):.2f} mm): the plan's cut runs next to this landmark")
 
 
 def _move_fields(prefix, p0, p1, frame):
@@ -458,6 +583,29 @@ def _move_fields(prefix, p0, p1, frame):
 
 # ---------------------------------------------------------------- reading a result
 
+def segment_names(plan_text):
+    """The plan's segment names in order (`segment1` … where a segment has none),
+    from a result's `plan` attribute; [] when the text is not a plan."""
+    if isinstance(plan_text, bytes):
+        plan_text = plan_text.decode(errors="replace")
+    try:
+        import tomllib
+        segments = tomllib.loads(str(plan_text or "")).get("segment", [])
+    except Exception:
+        return []
+    if not isinstance(segments, list):
+        return []
+    return [str(seg.get("name", f"segment{n + 1}")) if isinstance(seg, dict) else f"segment{n + 1}"
+            for n, seg in enumerate(segments)]
+
+
+def segment_label(s, names):
+    """How a table names segment s: its plan name, `fixed` for -1."""
+    if s < 0:
+        return "fixed"
+    return names[s] if s < len(names) else f"segment{s + 1}"
+
+
 def result_landmarks(path, step=None):
     """(rows, info) for one step of a result file (default the last)."""
     with ResultFile(path) as res:
@@ -475,7 +623,7 @@ def result_landmarks(path, step=None):
             transforms = (g["segment_transforms"][()] if "segment_transforms" in g
                           else g.attrs.get("segment_transforms"))
             bone = {"vertices": bv, "triangles": res.h5["bone/triangles"][()].astype(np.int64),
-                    "segment": seg, "moved": moved_bone(bv, seg, transforms)}
+                    "segment": seg, "transforms": transforms, "names": segment_names(res.attrs.get("plan", ""))}
     rows, prof, found = movement_rows(before, st["skin"], tri, frame, bone=bone, attach=attach)
     info = {"path": os.fspath(path), "step": st["step"], "fraction": st["fraction"], "frame": frame,
             "bone_source": ("bone surface" if bone else "attachment points" if attach
@@ -489,7 +637,9 @@ def result_landmarks(path, step=None):
 CSV_COLUMNS = (["landmark", "status"]
                + [f"before_{a}" for a in "xyz"] + [f"after_{a}" for a in "xyz"]
                + [f"d_{a}" for a in "xyz"] + ["d_anterior", "d_superior", "d_lateral", "d_norm"]
-               + ["bone_source", "bone_d_anterior", "bone_d_superior", "bone_d_norm", "ratio"])
+               + ["bone_source", "bone_d_anterior", "bone_d_superior", "bone_d_norm", "ratio"]
+               + ["bone_segment"] + [f"bone_before_{a}" for a in "xyz"] + [f"bone_after_{a}" for a in "xyz"])
+TEXT_COLUMNS = ("landmark", "status", "bone_source", "bone_segment")
 
 
 def fmt(value, digits=2):
@@ -507,7 +657,7 @@ def table_cells(rows):
     for row in rows:
         cells = []
         for col in CSV_COLUMNS:
-            if col in ("landmark", "status", "bone_source"):
+            if col in TEXT_COLUMNS:
                 cells.append(str(row.get(col, "")))
             elif col == "ratio":
                 cells.append(fmt(row.get("ratio")) if "ratio" in row else "")
@@ -546,4 +696,35 @@ def text_table(rows, info=None):
             note = "no bone counterpart"
         lines.append(f"  {row['label']:<28}{row['d_anterior']:8.2f}{row['d_superior']:8.2f}"
                      f"{row['d_lateral']:8.2f}{row['d_norm']:8.2f}{bone:>10}{ratio:>10}  {note}")
+    lines.extend(bone_table(rows))
     return "\n".join(lines)
+
+
+def bone_rows(rows):
+    """(bone landmark, its soft-tissue landmark, segment, before, after, d) per located bone landmark."""
+    out = []
+    for row in rows:
+        if "bone_segment" not in row:
+            continue
+        p0 = np.array([row[f"bone_before_{a}"] for a in "xyz"])
+        p1 = np.array([row[f"bone_after_{a}"] for a in "xyz"])
+        out.append((LABELS[row["bone_source"]], LABELS[row["landmark"]], row["bone_segment"], p0, p1, row))
+    return out
+
+
+def _xyz(p):
+    return "(" + ", ".join(fmt(float(x)) for x in p) + ")"
+
+
+def bone_table(rows):
+    """The bone landmarks' lines of the text table: where each is before and after, and its segment."""
+    found = bone_rows(rows)
+    if not found:
+        return []
+    lines = ["  bone landmarks (x, y, z mm; each moves with the plan segment that carries it):",
+             f"  {'bone landmark':<16}{'of':<28}{'segment':<12}{'before':<28}{'after':<28}{'d_ant':>7}{'|d|':>7}"]
+    for name, soft, seg, p0, p1, row in found:
+        lines.append(f"  {name:<16}{soft:<28}{seg:<12}{_xyz(p0):<28}{_xyz(p1):<28}"
+                     f"{row['bone_d_anterior']:7.2f}{row['bone_d_norm']:7.2f}"
+                     + (f"  note: {row['bone_note']}" if "bone_note" in row else ""))
+    return lines

@@ -33,6 +33,10 @@ UPPER_BONE = [(20.0, -20.0), (-4.0, -5.0), (-10.0, -8.0), (-19.0, -3.0), (-20.0,
 LOWER_BONE = [(-21.0, -4.0), (-34.0, -10.0), (-46.0, -6.0), (-54.0, -12.0), (-55.0, -40.0), (-70.0, -45.0)]
 KNOWN_BONE = {"a_point": (UPPER_BONE, 2), "upper_incisor": (UPPER_BONE, 3), "lower_incisor": (LOWER_BONE, 0),
               "b_point": (LOWER_BONE, 1), "pogonion": (LOWER_BONE, 2), "menton": (-54.32, -21.0)}
+# an upper jaw like the shipped CT's: its front runs forward from the anterior nasal spine
+# (at the subnasale's height) down to the incisor, the A point (subspinale) a shallow
+# concavity below the spine, behind the chord but not the deepest bone of its window
+SLOPED_UPPER_BONE = [(20.0, -20.0), (-4.0, -8.0), (-11.0, -7.5), (-19.0, -3.0), (-20.0, -10.0)]
 CURVATURE = 0.02            # 1/mm
 LOWER_JAW_H = -17.0         # below this height the tissue follows the mandible
 
@@ -82,9 +86,14 @@ def known_landmarks(fr=None, origin=(100.0, 120.0, 120.0)):
     return out
 
 
-def bone_mesh(fr=None):
-    """(vertices, triangles, segment) of the two jaws."""
-    up, tu, _ = face_mesh(fr, corners=UPPER_BONE, half_width=30.0)
+def bone_mesh(fr=None, upper=UPPER_BONE, merged=False):
+    """(vertices, triangles, segment) of the two jaws (upper fixed, lower segment 0);
+    merged: one mesh from the top of the upper jaw to the bottom of the lower (teeth
+    touching in the scan)."""
+    if merged:
+        v, t, hl = face_mesh(fr, corners=list(upper) + list(LOWER_BONE), half_width=30.0)
+        return v, t, np.where(hl[:, 0] < upper[-1][0] - 0.5, 0, -1)
+    up, tu, _ = face_mesh(fr, corners=upper, half_width=30.0)
     lo, tl, _ = face_mesh(fr, corners=LOWER_BONE, half_width=30.0)
     seg = np.r_[np.full(len(up), -1), np.zeros(len(lo), int)]
     return np.vstack([up, lo]), np.vstack([tu, tl + len(up)]), seg
@@ -165,3 +174,47 @@ def write_volume_field(h5, skin, fr, voxel=2.0):
     for name, data, units in (("displacement", disp.astype(np.float32), "mm"),
                               ("element", np.ones(tuple(n[::-1] - 1), np.uint8), "1")):
         write_dataset(g, name, data, units=units, description=name)
+
+
+def write_plan_result(path, segments, plan_name="synthetic plan", upper=UPPER_BONE, merged=False, steps=1,
+                      soft_ratio=0.8, fr=None, root=None):
+    """A result of the analytic face under a plan's rigid moves: `segments` is the
+    plan's [[segment]] TOML (boxes in the face's world mm); the bone surface
+    (bone_mesh) is carried by the plan's segments (`Plan.segment_of`), each step
+    stores the plan's transforms (`Segment.matrix`), and the skin moves
+    soft_ratio times the movement of its nearest bone, with the sideways
+    falloff. Returns the plan (facepetsc.solvers.plan.Plan) and the bone."""
+    from scipy.spatial import cKDTree
+
+    from facepetsc.solvers.plan import parse_plan
+    fr = frame() if fr is None else fr
+    ant, sup, lat = fr
+    text = f"# {plan_name}\n{segments}\n[loading]\nsteps = {steps}\n"
+    plan = parse_plan(text)
+    skin, tri, hl = face_mesh(fr)
+    bv, bt, _ = bone_mesh(fr, upper=upper, merged=merged)
+    seg = plan.segment_of(bv)
+    nearest = cKDTree(bv).query(skin)[1]
+    falloff = np.exp(-(hl[:, 1] / 25.0) ** 2)[:, None]
+    skull = skin - 10.0 * ant
+    attrs = dict(model_path="/nonexistent/model.h5", model_sha256="0" * 64, plan=text, petsc_options="",
+                 ranks=1, element="hct", steps=steps, spring_model="tissue", anterior=ant, superior=sup)
+    attrs.update(root or {})
+    initial = {"mesh/uv": hl.copy(), "mesh/triangles": tri, "initial/skin": skin, "initial/skull": skull,
+               "initial/dofs": np.zeros((len(skin), 3)), "free/vertex": np.ones(len(skin), np.uint8)}
+    w = ResultWriter.create(path, initial, attrs, {"plan": "synthetic"}, model="surface")
+    for name, data, units in (("bone/vertices", bv, "mm"), ("bone/triangles", bt, "1"), ("bone/segment", seg, "1")):
+        write_dataset(w.h5, name, data, units=units, description=name)
+    for k in range(1, steps + 1):
+        frac = k / steps
+        T = np.stack([s.matrix(frac) for s in plan.segments])
+        moved = bv.copy()
+        for s in range(len(T)):
+            moved[seg == s] = bv[seg == s] @ T[s, :3, :3].T + T[s, :3, 3]
+        bone_move = (moved - bv)[nearest]
+        w.write_step(k, {"displacement": soft_ratio * falloff * bone_move, "skull": skull + bone_move,
+                         "dofs": np.zeros((len(skin), 3)), "segment_transforms": T},
+                     {"fraction": frac, "ksp_reason": [4, 4, 4], "ksp_iterations": [1, 1, 1],
+                      "assemble_s": 0.01, "solve_s": 0.02, "patches_recomputed": 10})
+    w.finish()
+    return plan, dict(vertices=bv, triangles=bt, segment=seg)

@@ -189,3 +189,160 @@ def test_profile_labels_are_spread_apart_but_stay_near_their_points():
     np.testing.assert_array_equal(at[[0, 3]], heights[[0, 3]])  # labels with room stay put
     # the crowded three are centred on their own mean, one gap apart
     np.testing.assert_allclose(np.sort(at[[1, 2, 4]]), [-169.0, -165.0, -161.0])
+
+
+# ---------------------------------------------------------------- bone landmarks under any plan
+# The face's world: x = 100 + lateral, y = 120 - anterior, z = 120 - height (mm). The upper
+# jaw ends at h = -20 (z 140), the lower jaw starts at h = -21 (z 141).
+
+BIMAX = """
+[[segment]]
+name = "maxilla"
+box_min_mm = [0.0, 0.0, 128.0]       # a Le Fort I cut 2 mm below the subnasale's height (z 126)
+box_max_mm = [300.0, 300.0, 140.5]
+translation_mm = [0.0, -5.0, 0.0]    # 5 mm forward
+[[segment]]
+name = "mandible"
+box_min_mm = [0.0, 0.0, 140.5]
+box_max_mm = [300.0, 300.0, 300.0]
+translation_mm = [0.0, 3.0, 0.0]     # 3 mm back
+"""
+
+
+def genioplasty(move_mm=4.0, angle_deg=8.0):
+    """The chin below h = -40 (z 160, between B point and pogonion) moved forward and
+    turned about the lateral axis through a point of the cut."""
+    return f"""
+[[segment]]
+name = "chin"
+box_min_mm = [0.0, 0.0, 160.0]
+box_max_mm = [300.0, 300.0, 300.0]
+translation_mm = [0.0, {-move_mm}, 0.0]
+rotation_deg = {angle_deg}
+rotation_axis = [1.0, 0.0, 0.0]
+rotation_center_mm = [100.0, 135.0, 160.0]
+"""
+
+
+@pytest.fixture(scope="module")
+def plan_results(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("plans")
+    out = {}
+    for key, segments, kw in (("bimax", BIMAX, dict(upper=sf.SLOPED_UPPER_BONE, steps=2)),
+                              ("genio", genioplasty(), {}),
+                              ("genio_more", genioplasty(6.0, 12.0), {}),
+                              ("merged", BIMAX, dict(merged=True))):
+        path = str(folder / f"{key}.h5")
+        plan, _ = sf.write_plan_result(path, segments, plan_name=key, **kw)
+        out[key] = (path, plan)
+    return out
+
+
+def _rigid(plan, points, fraction=1.0):
+    """Where the plan's own segments (first containing segment of each point) move the points."""
+    s = plan.segment_of(points)
+    moved = np.array(points, float)
+    for k in np.unique(s[s >= 0]):
+        moved[s == k] = plan.segments[k].transform(points[s == k], fraction)
+    return s, moved
+
+
+def _bone_rows(rows):
+    out = {}
+    for row in rows:
+        if "bone_segment" in row:
+            before = np.array([row[f"bone_before_{a}"] for a in "xyz"])
+            after = np.array([row[f"bone_after_{a}"] for a in "xyz"])
+            out[row["bone_source"]] = (row, before, after)
+    return out
+
+
+def _check_rigid(rows, plan, fraction=1.0):
+    """Each bone landmark moves by its plan segment's rigid motion at its own 'before'
+    position, is reported in that segment, and its soft/hard ratio uses that movement."""
+    bone = _bone_rows(rows)
+    for name, (row, before, after) in bone.items():
+        s, moved = _rigid(plan, before[None], fraction)
+        assert row["bone_segment"] == (plan.segments[s[0]].name if s[0] >= 0 else "fixed"), name
+        np.testing.assert_allclose(after, moved[0], atol=1e-9, err_msg=name)
+        ant = sf.frame()[0]
+        assert abs(row["bone_d_anterior"] - (moved[0] - before) @ ant) < 1e-9
+        if abs(row["bone_d_anterior"]) >= lm.MIN_BONE_MOVE_MM:
+            assert row["ratio"] == pytest.approx(row["d_anterior"] / row["bone_d_anterior"], rel=1e-12)
+        else:
+            assert row["ratio"] is None
+    return bone
+
+
+def test_bimaxillary_plan_each_bone_landmark_moves_with_its_jaw(plan_results):
+    path, plan = plan_results["bimax"]
+    known = sf.known_landmarks()
+    known["a_point"] = np.array([100.0, 127.5, 131.0])         # SLOPED_UPPER_BONE's concavity (-11, -7.5)
+    for step, fraction in ((1, 0.5), (2, 1.0)):
+        rows, _ = lm.result_landmarks(path, step)
+        bone = _check_rigid(rows, plan, fraction)
+        assert set(bone) == set(lm.HARD_LANDMARKS)
+        for name, (row, before, _after) in bone.items():
+            assert np.linalg.norm(before - known[name]) < 1.0, (name, before, known[name])
+            jaw, move = (("maxilla", 5.0) if name in ("a_point", "upper_incisor") else ("mandible", -3.0))
+            assert row["bone_segment"] == jaw and abs(row["bone_d_anterior"] - fraction * move) < 1e-9, name
+    # the subnasale's bone counterpart is the A point on the maxilla: it moved 5 mm, so Sn has a ratio
+    # (0 here: the synthetic skin follows its nearest bone, at Sn the fixed bone above the cut)
+    sn = _row(rows, "subnasale")
+    assert sn["bone_source"] == "a_point" and sn["bone_d_anterior"] == pytest.approx(5.0) and sn["ratio"] is not None
+
+
+def test_genioplasty_the_chin_landmarks_move_with_the_chin(plan_results):
+    path, plan = plan_results["genio"]
+    rows, _ = lm.result_landmarks(path)
+    bone = _check_rigid(rows, plan)
+    assert {"pogonion", "menton", "b_point", "lower_incisor"} <= set(bone)
+    for name in ("pogonion", "menton"):
+        row, before, after = bone[name]
+        assert row["bone_segment"] == "chin" and np.linalg.norm(after - before) > 4.0, name
+    for name in ("b_point", "lower_incisor", "a_point", "upper_incisor"):
+        assert bone[name][0]["bone_segment"] == "fixed" and bone[name][0]["bone_d_norm"] == 0.0, name
+    pog = _row(rows, "soft_pogonion")
+    assert pog["bone_d_anterior"] > 4.0 and pog["ratio"] == pytest.approx(pog["d_anterior"] / pog["bone_d_anterior"])
+
+
+def test_genioplasty_bone_movement_follows_the_plan(plan_results):
+    """Sensitivity: a larger chin move and turn moves the bony pogonion by the new transform."""
+    rows4, _ = lm.result_landmarks(plan_results["genio"][0])
+    rows6, _ = lm.result_landmarks(plan_results["genio_more"][0])
+    bone6 = _check_rigid(rows6, plan_results["genio_more"][1])
+    (r4, b4, a4), (r6, b6, a6) = _bone_rows(rows4)["pogonion"], bone6["pogonion"]
+    np.testing.assert_allclose(b4, b6, atol=1e-12)           # the same point before surgery
+    assert np.linalg.norm((a6 - b6) - (a4 - b4)) > 2.0
+    assert r6["bone_d_anterior"] > r4["bone_d_anterior"] + 1.5
+
+
+def test_jaws_touching_in_the_scan_are_split_at_the_incisors(plan_results):
+    """One bone mesh from the upper jaw into the lower (teeth in occlusion): the bone
+    landmarks are still the jaws' own, each moving with its segment."""
+    path, plan = plan_results["merged"]
+    rows, _ = lm.result_landmarks(path)
+    bone = _check_rigid(rows, plan)
+    known = sf.known_landmarks()
+    for name in ("a_point", "upper_incisor", "lower_incisor", "b_point", "pogonion"):
+        assert np.linalg.norm(bone[name][1] - known[name]) < 1.0, (name, bone[name][1], known[name])
+
+
+def test_bone_landmark_positions_in_the_csv_and_the_text(plan_results, tmp_path, capsys):
+    from facepetsc import cli
+    path, plan = plan_results["genio"]
+    out = tmp_path / "lm.csv"
+    assert cli.main(["landmarks", path, "--csv", "--out", str(out)]) == 0
+    table = {t["landmark"]: t for t in csv.DictReader(open(out))}
+    rows, info = lm.result_landmarks(path)
+    for row, before, after in _bone_rows(rows).values():
+        t = table[row["landmark"]]
+        assert t["bone_segment"] == row["bone_segment"]
+        np.testing.assert_allclose([float(t[f"bone_before_{a}"]) for a in "xyz"], before, atol=0.006)
+        np.testing.assert_allclose([float(t[f"bone_after_{a}"]) for a in "xyz"], after, atol=0.006)
+    assert table["soft_pogonion"]["bone_segment"] == "chin"
+    text = lm.text_table(rows, info)
+    pog = next(line for line in text.splitlines() if line.strip().startswith("pogonion"))
+    assert "chin" in pog and lm.fmt(_bone_rows(rows)["pogonion"][2][1]) in pog
+    assert cli.main(["inspect", path]) == 0
+    assert pog in capsys.readouterr().out
