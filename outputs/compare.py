@@ -10,7 +10,6 @@ skin, profile and frontal, each with its colour bar.
 """
 import json
 import os
-import re
 
 import numpy as np
 
@@ -44,37 +43,14 @@ def read_skin(path, step=None):
                 "plan": plan_summary(res.attrs.get("plan", ""))}
 
 
-def plan_summary(text):
-    """(name, [move lines]) of a plan's TOML text (first comment line is its name)."""
-    if isinstance(text, bytes):
-        text = text.decode(errors="replace")
-    text = str(text or "")
-    lines = [s.strip() for s in text.splitlines()]
-    # the name: the first sentence of the comment block the plan starts with
-    head = []
-    for line in lines:
-        if not line.startswith("#"):
-            if head or line:
-                break
-            continue
-        head.append(line.lstrip("#").strip())
-    name = re.split(r"[.:;](?:\s|$)", " ".join(head))[0].strip() or "unnamed plan"
-    moves = []
-    try:
-        import tomllib
-        plan = tomllib.loads(text)
-    except Exception:
-        plan = {}
-    for seg in plan.get("segment", []) if isinstance(plan, dict) else []:
-        parts = [str(seg.get("name", "segment"))]
-        if "translation_mm" in seg:
-            t = np.asarray(seg["translation_mm"], float)
-            parts.append("translate (" + ", ".join(f"{x:g}" for x in t) + f") mm, |t| {np.linalg.norm(t):.3g} mm")
-        for key in ("rotation_deg", "rotation_axis", "rotation_centre_mm"):
-            if key in seg:
-                parts.append(f"{key} {seg[key]}")
-        moves.append(": ".join([parts[0], ", ".join(parts[1:]) or "no move"]))
-    return name, moves
+def plan_summary(text, frame=None, short=False):
+    """(title, [move lines]) of a plan's TOML text (outputs/plan_terms.py: the title is
+    the first sentence of its leading comment). Moves as the file gives them, or with
+    the anatomical `frame` in the patient's terms (short: without the explanations)."""
+    from .plan_terms import describe_plan, plan_title
+    name, _ = plan_title(text)
+    described = describe_plan(text, lm.anatomical_frame({}) if frame is None else frame, short)
+    return name, [f"{seg}: {', '.join(terms) if frame is not None else raw}" for seg, terms, raw in described]
 
 
 def closest_point_weights(points, triangles, targets):

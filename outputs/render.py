@@ -253,8 +253,9 @@ def render_result(path: str | os.PathLike, out: str | os.PathLike, step: int | N
 def _draw_header(img, box, data, stepname):
     """The plan's name and moves, and the step, in the header band."""
     x0, y0, x1, y1 = box
-    name, moves = plan_summary(data.get("plan", ""))
+    name, moves = plan_summary(data.get("plan", ""), data.get("frame"), short=True)
     lines = [f"plan: {name} ({stepname})", "moves: " + ("; ".join(moves) or "none")]
+    lines = [text.replace("°", " deg") for text in lines]          # Hershey fonts are ASCII
     height = max(y1 - y0, 1)
     for k, text in enumerate(lines):
         # Hershey simplex: ~22 px tall at scale 1; shrunk to fit the width
