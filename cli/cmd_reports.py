@@ -29,7 +29,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    report.build_report(args.file, args.out, reference=args.reference, step=args.step, size=parse_size(args.size))
+    report.build_report(args.file, args.out, reference=args.reference, step=args.step, size=parse_size(args.size),
+                        case_label=args.case_label)
     return 0
 
 
@@ -57,4 +58,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--size", default="1500x1000", help="prediction picture WIDTHxHEIGHT (default 1500x1000)")
     p.add_argument("--reference", default=None,
                    help="a second result (e.g. the volumetric one) to compare with: adds the comparison table")
+    p.add_argument("--case-label", default=None,
+                   help="a label for the case shown in the title (none by default: nothing names the patient)")
     p.set_defaults(func=cmd_report)

@@ -1,27 +1,39 @@
 """`facepetsc report result.h5 --out report.html`: one self-contained HTML file
 to file with the case.
 
-Sections: the plan (name and moves), the pictures (prediction, profile; the
-difference map when a reference is given), the landmark table (the same
-cells as `facepetsc landmarks --csv`), the model and solver summary (mesh,
-free region, steps, solver, times) with warnings, and with `--reference
-other.h5` (e.g. the volumetric result) the comparison table. Pictures are
-PNGs embedded as data: URIs; no file outside the HTML is needed.
+Sections: the title (the plan's title, an optional case label), what the
+figures are (a model's prediction with its stated accuracy), the plan (each
+segment's move in the patient's terms, outputs/plan_terms.py, with the plan
+file's vector), the pictures (prediction, profile; the difference map when a
+reference is given), the landmark tables (soft tissue, the bone landmarks
+with their segments, and the same cells as `facepetsc landmarks --csv`), the
+model and solver summary (mesh, free region, steps, solver, the PETSc
+options one per row, times) with warnings, and with `--reference other.h5`
+(e.g. the volumetric result) the comparison table. Pictures are PNGs
+embedded as data: URIs; no file outside the HTML is needed. Files are named
+by their base names only and nothing from the scan's headers is read: the
+patient is not named unless `case_label` says so.
 """
 import base64
+import contextlib
 import datetime
 import html
 import json
+import logging
 import os
 import tempfile
 
 import numpy as np
 
+from facepetsc.log import get_logger
 from facepetsc.results import ResultFile, step_name
 from facepetsc.schema import atomic_write_text
 
 from . import compare
 from . import landmarks as lm
+from .plan_terms import describe_plan, plan_title
+
+log = get_logger(__name__)
 
 CSS = """
 body { font-family: sans-serif; margin: 24px; color: #222; max-width: 1400px; }
@@ -31,6 +43,8 @@ th, td { border: 1px solid #bbb; padding: 2px 6px; text-align: right; white-spac
 th { background: #eee; } td.text, th.text { text-align: left; }
 img { max-width: 100%; border: 1px solid #ddd; margin: 4px 0; }
 .warn { color: #a04000; } .small { font-size: 12px; color: #555; }
+td.wrap { white-space: normal; overflow-wrap: anywhere; max-width: 60em; }
+.note { font-size: 13px; background: #f6f6f0; border-left: 3px solid #b0a060; padding: 6px 10px; max-width: 70em; }
 figure { margin: 8px 0; } figcaption { font-size: 12px; color: #555; }
 """
 
@@ -77,15 +91,16 @@ def run_summary(path, step=None):
                           "ksp": ",".join(map(str, _as_list(a.get("ksp_iterations", [])))),
                           "reason": ", ".join(sorted(set(map(str, reasons))))})
         info = {
-            "file": os.path.abspath(path), "model kind": res.model_kind,
-            "model file": _attr(attrs, "model_path", _attr(attrs, "model", "")),
+            # file names only: a folder may be named after the patient
+            "file": os.path.basename(os.fspath(path)), "model kind": res.model_kind,
+            "model file": os.path.basename(str(_attr(attrs, "model_path", _attr(attrs, "model", "")))),
             "coordinate frame": _attr(attrs, "coordinate_frame", "CT-index-mm (assumed: attribute absent)"),
             "mesh": f"{res.nv} vertices, {len(res.triangles)} triangles",
             "free region": (f"{int(free.sum())} of {res.nv} vertices ({100.0 * free.mean():.1f} %)"
                             if free is not None else "not stored"),
             "element": _attr(attrs, "element", "-"), "spring model": _attr(attrs, "spring_model", "-"),
             "ranks": _attr(attrs, "ranks", "-"),
-            "PETSc options": _attr(attrs, "petsc_options", "") or "(defaults)",
+            "PETSc options": "below",
             "steps": (f"{len(res.steps)} written of {_attr(attrs, 'steps', len(res.steps))} planned; "
                       f"shown: step {st['step']}"),
             "total time": (f"{float(_attr(attrs, 'total_s')):.3g} s" if "total_s" in attrs else "-"),
@@ -119,43 +134,154 @@ def _img(png_path, caption):
             f'<figcaption>{html.escape(caption)}</figcaption></figure>')
 
 
-def _table(table_id, header, rows, text_cols=(0,)):
+def _table(table_id, header, rows, text_cols=(0,), wrap_cols=()):
+    def cls(i):
+        return " ".join(c for c, on in (("text", i in text_cols), ("wrap", i in wrap_cols)) if on)
     out = [f'<table id="{table_id}"><thead><tr>']
-    out += [f'<th class="{"text" if i in text_cols else ""}">{html.escape(str(h))}</th>' for i, h in enumerate(header)]
+    out += [f'<th class="{cls(i)}">{html.escape(str(h))}</th>' for i, h in enumerate(header)]
     out.append("</tr></thead><tbody>")
     for row in rows:
-        out.append("<tr>" + "".join(f'<td class="{"text" if i in text_cols else ""}">{html.escape(str(c))}</td>'
+        out.append("<tr>" + "".join(f'<td class="{cls(i)}">{html.escape(str(c))}</td>'
                                     for i, c in enumerate(row)) + "</tr>")
     out.append("</tbody></table>")
     return "".join(out)
 
 
-def build_report(path, out, reference=None, step=None, pictures=True, size=(1500, 1000)):
-    """Write the HTML report (atomically); returns its path. size: of the prediction picture."""
+# What the figures are worth: the surface model's distance from the volumetric reference on
+# the shipped CT's plans (docs/surgery.md, "Calibration against the volumetric reference",
+# the calibrated default; the reference's own spread: docs/surgery.md, "What it says").
+ACCURACY = {"lower_mm": 0.95, "upper_mm": 0.53, "reference_spread": "0.2-0.6 mm"}
+
+
+def accuracy_text(model_kind, spring_model):
+    """The line saying what the report's figures are (a model's prediction, its stated accuracy)."""
+    a = ACCURACY
+    text = ("These figures are a computer model's prediction of the face after the planned bone moves, "
+            "not a guarantee of the outcome. ")
+    if model_kind == "volume":
+        return text + (f"This result is facepetsc's volumetric reference itself (linear elasticity on the CT's "
+                       f"voxels): its own voxel size, Poisson ratio and stiffness map move the skin by "
+                       f"{a['reference_spread']} RMS (docs/surgery.md), and it has not been compared with "
+                       f"post-operative scans.")
+    text += (f"Stated accuracy: with its calibrated tissue springs the surface model is {a['lower_mm']:.2f} mm "
+             f"RMS over the free skin from facepetsc's volumetric reference on the shipped head CT's 8 mm "
+             f"lower-jaw advance and {a['upper_mm']:.2f} mm on its 5 mm upper-jaw advance (docs/surgery.md, "
+             f"\"Calibration against the volumetric reference\"); the reference is itself a model (its "
+             f"settings move the skin by {a['reference_spread']} RMS) and neither has been compared with "
+             f"post-operative scans. Other plans and patients have no measured accuracy.")
+    if spring_model and spring_model != "tissue":
+        text += (f" This result uses the {spring_model!r} spring model, not the calibrated 'tissue' one the "
+                 f"figures are for (docs/surgery.md measures it further from the reference).")
+    return text
+
+
+def petsc_option_rows(value):
+    """(option, value) rows of a result's `petsc_options` attribute (JSON object, or an options string)."""
+    v = _json_attr(value)
+    if isinstance(v, dict):
+        return [(f"-{k}" if not str(k).startswith("-") else str(k), "" if x is None else str(x))
+                for k, x in sorted(v.items())]
+    rows = []
+    for token in str(v or "").split():
+        if token.startswith("-") and not _is_number(token):
+            rows.append([token, ""])
+        elif rows:
+            rows[-1][1] = (rows[-1][1] + " " + token).strip()
+        else:
+            rows.append(["", token])
+    return [tuple(r) for r in rows] or [("(defaults)", "")]
+
+
+def _is_number(text):
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+@contextlib.contextmanager
+def _muted(name):
+    """The logger `name` at warnings only for a while (the report's pictures go to a temporary folder)."""
+    logger = logging.getLogger(name)
+    level = logger.level
+    logger.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
+def _plan_html(plan_text, frame):
+    """The plan section: its description, each segment's move in the patient's terms with the plan
+    file's vector beside it, how the directions are meant, and the plan file."""
+    title, description = plan_title(plan_text)
+    ant, sup, lat = frame
+    moves = describe_plan(plan_text, frame)
+    out = ["<h2>Plan</h2>"]
+    if description:
+        out.append(f'<p class="small">{html.escape(description)}</p>')
+    out.append('<ul id="plan_moves">' + "".join(
+        f'<li><b>{html.escape(name)}</b>: {html.escape(", ".join(terms))} '
+        f'<span class="small">(as written in the plan: {html.escape(raw)})</span></li>' for name, terms, raw in moves)
+        + ("" if moves else "<li>no segment moves (or the plan text is not readable)</li>") + "</ul>")
+    out.append('<p class="small">Directions in the patient\'s frame stored with the result: anterior '
+               f'{_vec(ant)}, superior {_vec(sup)}, the patient\'s right = anterior × superior {_vec(lat)} '
+               '(file coordinates). Rotations in profile are as the profile pictures show the face: seen from '
+               'the patient\'s right, the face to the right (counter-clockwise: what lies in front of the '
+               'centre moves up, what lies below it forward).</p>')
+    out.append(f"<details><summary>plan file</summary><pre>{html.escape(str(plan_text))}</pre></details>")
+    return out
+
+
+def _vec(v):
+    return "(" + ", ".join(f"{float(x) + 0.0:.3g}" for x in v) + ")"
+
+
+BONE_COLUMNS = ("bone landmark", "of", "segment", "before x, y, z mm", "after x, y, z mm", "forward mm", "|d| mm",
+                "note")
+
+
+def bone_landmark_rows(rows):
+    """The report's bone landmark table: each located bone landmark, its segment, before and after."""
+    return [(name, soft, seg, lm._xyz(p0), lm._xyz(p1), lm.fmt(row["bone_d_anterior"]), lm.fmt(row["bone_d_norm"]),
+             row.get("bone_note", "")) for name, soft, seg, p0, p1, row in lm.bone_rows(rows)]
+
+
+def build_report(path, out, reference=None, step=None, pictures=True, size=(1500, 1000), case_label=None):
+    """Write the HTML report (atomically); returns its path. size: of the prediction picture;
+    case_label: an optional label shown in the title (nothing names the patient otherwise)."""
     from .profile import profile_picture, volume_slice_picture
     from .render import render_result
     rows, lm_info = lm.result_landmarks(path, step)
     info, steps, warnings = run_summary(path, step)
     with ResultFile(path) as res:
-        plan_name, moves = compare.plan_summary(res.attrs.get("plan", ""))
         plan_text = _attr(res.attrs, "plan", "")
+        petsc = petsc_option_rows(res.attrs.get("petsc_options", ""))
+        spring_model = _attr(res.attrs, "spring_model", "")
         # the bone row when there is bone (or attachment points) to draw
         skull = "bone/vertices" in res.h5 or ("initial/skull" in res.h5
                                               and "skull" in res.h5[step_name(lm_info["step"])])
+    plan_name, _ = plan_title(plan_text)
+    label = str(case_label).strip() if case_label else ""
     for row in rows:
         if row["status"] != "ok":
             warnings.append(f"{row['label']}: {row['status']}")
-    parts = [f"<h1>Predicted face: {html.escape(plan_name)}</h1>",
-             f'<p class="small">{html.escape(info["file"])}, step {lm_info["step"]}; report made '
+        if "bone_note" in row:
+            warnings.append(f"{lm.LABELS[row['bone_source']]}: {row['bone_note']}")
+    heading = (f'<span id="case_label">{html.escape(label)}</span> · ' if label else "")
+    parts = [f"<h1>{heading}Predicted face: {html.escape(plan_name)}</h1>",
+             f'<p class="small">{html.escape(os.path.basename(info["file"]))}, step {lm_info["step"]}; report made '
              f'{datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}</p>',
-             "<h2>Plan</h2><ul>" + "".join(f"<li>{html.escape(m)}</li>" for m in moves) + "</ul>",
-             f"<details><summary>plan file</summary><pre>{html.escape(str(plan_text))}</pre></details>"]
+             f'<p id="accuracy" class="note">{html.escape(accuracy_text(info["model kind"], spring_model))}</p>']
+    parts += _plan_html(plan_text, lm_info["frame"])
     comparison = None
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, _muted("facepetsc.outputs.render"):
         if pictures:
             parts.append("<h2>Pictures</h2>")
             png = os.path.join(tmp, "prediction.png")
-            render_result(path, png, step=lm_info["step"], size=size, skull=skull)
+            # the profile plot once: its own picture below, not also beside the views
+            render_result(path, png, step=lm_info["step"], size=size, skull=skull, profile=False)
             parts.append(_img(png, "before, after and the signed distance after - before (mm, + = forward/outward)"))
             png = os.path.join(tmp, "profile.png")
             note = profile_picture(path, png, step=lm_info["step"], size=(int(0.47 * size[0]), int(0.9 * size[1])))
@@ -181,14 +307,19 @@ def build_report(path, out, reference=None, step=None, pictures=True, size=(1500
                      f'direction, undefined when the bone moved less than {lm.MIN_BONE_MOVE_MM:g} mm. '
                      f'Definitions: docs/outputs.md.</p>')
         parts.append(_table("landmark_summary", SUMMARY_COLUMNS, summary_rows(rows), text_cols=(0, 6)))
-        text_cols = (0, 1, lm.CSV_COLUMNS.index("bone_source"))
+        bone = bone_landmark_rows(rows)
+        if bone:
+            parts.append('<p class="small">Bone landmarks (on the bone surface before surgery, the file\'s '
+                         'coordinates in mm): each moves with the plan segment that carries it.</p>')
+            parts.append(_table("bone_landmarks", BONE_COLUMNS, bone, text_cols=(0, 1, 2, 7), wrap_cols=(7,)))
+        text_cols = tuple(lm.CSV_COLUMNS.index(c) for c in lm.TEXT_COLUMNS)
         parts.append('<details><summary>all columns (the CSV: positions before and after, every component)'
                      '</summary><div style="overflow-x:auto">'
                      + _table("landmarks", lm.CSV_COLUMNS, lm.table_cells(rows), text_cols) + "</div></details>")
         if comparison is not None:
             parts.append("<h2>Comparison with the reference</h2>")
             ref = comparison["b"]
-            parts.append(f'<p class="small">reference: {html.escape(ref["path"])} '
+            parts.append(f'<p class="small">reference: {html.escape(os.path.basename(ref["path"]))} '
                          f'({html.escape(ref["model"])}, step {ref["step"]}{html.escape(compare.settings_text(ref))}); '
                          f'|d - d_reference| over the free skin and per region (regions from the landmarks). '
                          f'The volumetric reference has its own uncertainty: its voxel size, where its region is '
@@ -196,6 +327,8 @@ def build_report(path, out, reference=None, step=None, pictures=True, size=(1500
             parts.append(_table("comparison", compare.COLUMNS, compare.comparison_rows(comparison)))
     parts.append("<h2>Model and solver</h2>")
     parts.append(_table("summary", ("item", "value"), list(info.items()), text_cols=(0, 1)))
+    parts.append('<p class="small">PETSc options in effect (defaults included), one per line:</p>')
+    parts.append(_table("petsc_options", ("option", "value"), petsc, text_cols=(0, 1), wrap_cols=(1,)))
     parts.append(_table("steps", ("step", "fraction", "max |d| mm", "assemble s", "solve s", "KSP its", "KSP reason"),
                         [(s["step"], s["fraction"], f"{s['max_mm']:.3f}", _num(s["assemble_s"]), _num(s["solve_s"]),
                           s["ksp"], s["reason"]) for s in steps], text_cols=(6,)))
@@ -203,9 +336,10 @@ def build_report(path, out, reference=None, step=None, pictures=True, size=(1500
     parts.append("<ul>" + "".join(f'<li class="warn">{html.escape(w)}</li>' for w in warnings) + "</ul>"
                  if warnings else "<p>none</p>")
     doc = ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
-           f"<title>facepetsc report: {html.escape(plan_name)}</title><style>{CSS}</style></head><body>"
-           + "\n".join(parts) + "</body></html>\n")
+           f"<title>facepetsc report: {html.escape(label + ' · ' if label else '')}{html.escape(plan_name)}</title>"
+           f"<style>{CSS}</style></head><body>" + "\n".join(parts) + "</body></html>\n")
     atomic_write_text(out, doc)
+    log.info("wrote %s", out)
     return out
 
 
