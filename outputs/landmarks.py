@@ -586,17 +586,8 @@ def _move_fields(prefix, p0, p1, frame):
 def segment_names(plan_text):
     """The plan's segment names in order (`segment1` … where a segment has none),
     from a result's `plan` attribute; [] when the text is not a plan."""
-    if isinstance(plan_text, bytes):
-        plan_text = plan_text.decode(errors="replace")
-    try:
-        import tomllib
-        segments = tomllib.loads(str(plan_text or "")).get("segment", [])
-    except Exception:
-        return []
-    if not isinstance(segments, list):
-        return []
-    return [str(seg.get("name", f"segment{n + 1}")) if isinstance(seg, dict) else f"segment{n + 1}"
-            for n, seg in enumerate(segments)]
+    from .plan_terms import plan_segments
+    return [seg.name for seg in plan_segments(plan_text) or []]
 
 
 def segment_label(s, names):

@@ -21,6 +21,11 @@ import re
 
 import numpy as np
 
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python < 3.11 (setup.py installs tomli there)
+    import tomli as tomllib
+
 MIN_MM = 0.05        # components below these are not said
 MIN_DEG = 0.05
 
@@ -60,13 +65,33 @@ def _vec(v):
     return "(" + ", ".join(_num(x) for x in v) + ")"
 
 
-def _segments(text):
-    """The plan's segments as parse_plan reads them, or None when the text is not a valid plan."""
-    from facepetsc.errors import InputError
-    from facepetsc.solvers.plan import parse_plan
+class _Move:
+    """A segment's name and rigid move as the plan file gives them (the attributes of
+    facepetsc.solvers.plan.Segment that matter here; outputs do not import solvers)."""
+
+    def __init__(self, n, table):
+        self.name = str(table.get("name", f"segment{n + 1}"))
+        self.translation = _vector(table.get("translation_mm"), (0.0, 0.0, 0.0))
+        self.angle = np.radians(float(table.get("rotation_deg", 0.0)))
+        axis = _vector(table.get("rotation_axis"), (1.0, 0.0, 0.0))
+        self.axis = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 0 else axis
+        self.center = _vector(table.get("rotation_center_mm"), (0.0, 0.0, 0.0))
+
+
+def _vector(value, default):
+    v = np.asarray(default if value is None else value, float).ravel()
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise ValueError("not a 3-vector")
+    return v
+
+
+def plan_segments(text):
+    """The plan's segments (_Move), or None when the text is not a readable plan."""
     try:
-        return parse_plan(_text(text)).segments
-    except (InputError, ValueError, TypeError, KeyError):
+        data = tomllib.loads(_text(text))
+        tables = data.get("segment", [])
+        return [_Move(n, t) for n, t in enumerate(tables)] if isinstance(tables, list) else None
+    except (ValueError, TypeError, AttributeError):      # tomllib.TOMLDecodeError is a ValueError
         return None
 
 
@@ -117,7 +142,7 @@ def patient_terms(seg, frame, short=False):
 
 def describe_plan(text, frame, short=False):
     """[(segment name, [patient's terms], raw move)] of a plan's TOML text; [] when it is not a plan."""
-    segments = _segments(text)
+    segments = plan_segments(text)
     if segments is None:
         return []
     return [(seg.name, patient_terms(seg, frame, short), raw_move(seg)) for seg in segments]
