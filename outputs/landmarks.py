@@ -634,11 +634,12 @@ TEXT_COLUMNS = ("landmark", "status", "bone_source", "bone_segment")
 
 
 def fmt(value, digits=2):
-    """The one text form of a table cell (CSV, inspect and report agree)."""
+    """The one text form of a table cell (CSV, inspect and report agree); a number that
+    rounds to zero has no sign (z), so the text does not depend on how the BLAS rounded."""
     if value is None:
         return UNDEFINED
     if isinstance(value, float):
-        return f"{value:.{digits}f}"
+        return f"{value:z.{digits}f}"
     return str(value)
 
 
@@ -685,8 +686,8 @@ def text_table(rows, info=None):
             note = f"ratio undefined: bone moved < {MIN_BONE_MOVE_MM:g} mm"
         elif HARD_COUNTERPART[row["landmark"]] is None:
             note = "no bone counterpart"
-        lines.append(f"  {row['label']:<28}{row['d_anterior']:8.2f}{row['d_superior']:8.2f}"
-                     f"{row['d_lateral']:8.2f}{row['d_norm']:8.2f}{bone:>10}{ratio:>10}  {note}")
+        lines.append(f"  {row['label']:<28}{row['d_anterior']:z8.2f}{row['d_superior']:z8.2f}"
+                     f"{row['d_lateral']:z8.2f}{row['d_norm']:z8.2f}{bone:>10}{ratio:>10}  {note}")
     lines.extend(bone_table(rows))
     return "\n".join(lines)
 
@@ -716,6 +717,6 @@ def bone_table(rows):
              f"  {'bone landmark':<16}{'of':<28}{'segment':<12}{'before':<28}{'after':<28}{'d_ant':>7}{'|d|':>7}"]
     for name, soft, seg, p0, p1, row in found:
         lines.append(f"  {name:<16}{soft:<28}{seg:<12}{_xyz(p0):<28}{_xyz(p1):<28}"
-                     f"{row['bone_d_anterior']:7.2f}{row['bone_d_norm']:7.2f}"
+                     f"{row['bone_d_anterior']:z7.2f}{row['bone_d_norm']:z7.2f}"
                      + (f"  note: {row['bone_note']}" if "bone_note" in row else ""))
     return lines

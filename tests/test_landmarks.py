@@ -346,3 +346,9 @@ def test_bone_landmark_positions_in_the_csv_and_the_text(plan_results, tmp_path,
     assert "chin" in pog and lm.fmt(_bone_rows(rows)["pogonion"][2][1]) in pog
     assert cli.main(["inspect", path]) == 0
     assert pog in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("value", [-1e-17, 1e-17, -0.0, -0.004])
+def test_a_cell_that_rounds_to_zero_has_no_sign(value):
+    """CSV, inspect and the report print lm.fmt: its text must not depend on the sign of rounding."""
+    assert lm.fmt(value) == "0.00" and lm.fmt(value, 3) == ("0.000" if abs(value) < 5e-4 else "-0.004")
