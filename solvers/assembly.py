@@ -11,10 +11,11 @@ coefficients recomputes only those element matrices and rewrites the values
 in place: the nonzero pattern never changes.
 
 Every solver choice comes from the PETSc options database (-ksp_type,
--pc_type, -pc_factor_mat_solver_type, -options_file ...); the default is a
+-pc_type, -pc_factor_mat_solver_type, -options_file ...) under the system's
+options prefix (none when its solve gives the answer; the tissue model's
+nested scalar solve takes `scalar_`, solvers/options.py); the default is a
 direct Cholesky factorisation with MUMPS.
 """
-import contextlib
 import time
 
 import numpy as np
@@ -34,22 +35,8 @@ from .checks import (
     ksp_reason_name,
     wants_ksp_output,
 )
+from .log_stages import log_stage
 from .partition import dual_graph, partition_triangles
-
-_STAGES: dict = {}
-
-
-@contextlib.contextmanager
-def log_stage(name):
-    """Run the block in the PETSc log stage `name` (registered once), so
-    -log_view tells where the time goes: set-up, assembly, factorisation, solve, output."""
-    if name not in _STAGES:
-        _STAGES[name] = PETSc.Log.Stage(name)
-    _STAGES[name].push()
-    try:
-        yield
-    finally:
-        _STAGES[name].pop()
 
 
 def mpi_comm(comm):
@@ -98,25 +85,29 @@ def set_default_solver(ksp):
 def tune_factor(ksp):
     """After setFromOptions(): MUMPS with approximate minimum fill (ICNTL(7) = 2, on these
     C1 systems faster than METIS, measured) unless the options say otherwise. MUMPS reads
-    it from the options database at the symbolic factorisation: set there for this
-    KSPSetUp only; returns True when it was added (remove it after the set-up)."""
+    it from the options database, under the KSP's prefix, at the symbolic factorisation:
+    set there for this KSPSetUp only; returns the option's name when it was added (remove
+    it after the set-up), else None."""
     pc = ksp.getPC()
     opts = PETSc.Options()
-    if (pc.getType() not in ("cholesky", "lu") or pc.getFactorSolverType() != "mumps"
-            or opts.hasName("mat_mumps_icntl_7")):
-        return False
-    opts.setValue("mat_mumps_icntl_7", 2)
-    return True
+    name = (ksp.getOptionsPrefix() or "") + "mat_mumps_icntl_7"
+    if pc.getType() not in ("cholesky", "lu") or pc.getFactorSolverType() != "mumps" or opts.hasName(name):
+        return None
+    opts.setValue(name, 2)
+    return name
 
 
 class FEMSystem:
     """K a = F on the free DOFs of one mesh, distributed over a communicator.
 
     points (nv, 2), triangles (nt, 3): the (u, v) mesh; fixed_dofs: global
-    DOF indices that are prescribed (rigid); element: 'paper' or 'hct'.
+    DOF indices that are prescribed (rigid); element: 'paper' or 'hct';
+    options_prefix: the KSP's ('' when this solve gives the answer).
     """
 
-    def __init__(self, points, triangles, fixed_dofs, element="paper", order=None, comm=None, dofmap=None):
+    def __init__(self, points, triangles, fixed_dofs, element="paper", order=None, comm=None, dofmap=None,
+                 options_prefix=""):
+        self.options_prefix = options_prefix
         with log_stage("facepetsc: set-up"):
             self._set_up(points, triangles, fixed_dofs, element, order, comm, dofmap)
 
@@ -325,15 +316,18 @@ class FEMSystem:
         t0 = time.perf_counter()
         with log_stage("facepetsc: factorisation"):
             if self.ksp is None:
-                check_solver_options(self.size)
+                check_solver_options(self.size, self.options_prefix)
                 self.ksp = PETSc.KSP().create(self.comm)
+                if self.options_prefix:  # none set: PETSc's messages say "Linear solve", not "Linear  solve"
+                    self.ksp.setOptionsPrefix(self.options_prefix)
                 self.ksp.setOperators(self.mat)
                 set_default_solver(self.ksp)
                 try:
                     self.ksp.setFromOptions()
                 except PETSc.Error as exc:
+                    p = self.options_prefix
                     raise InputError(f"the PETSc solver options were refused (PETSc error {exc.ierr}); "
-                                     "check -ksp_type, -pc_type and their sub-options") from None
+                                     f"check -{p}ksp_type, -{p}pc_type and their sub-options") from None
             else:
                 self.ksp.setOperators(self.mat)
             added = tune_factor(self.ksp)
@@ -343,21 +337,21 @@ class FEMSystem:
                 raise NumericalError(f"solver set-up failed: {self._setup_failure(exc)}") from None
             finally:
                 if added:
-                    PETSc.Options().delValue("mat_mumps_icntl_7")
+                    PETSc.Options().delValue(added)
             self._check_pc()
         self.timings["factor_s"] = time.perf_counter() - t0
 
     def _setup_failure(self, exc):
         """What a failed KSPSetUp means, as far as PETSc and MUMPS tell."""
-        pc = self.ksp.getPC()
-        what = f"PETSc error {exc.ierr} (-ksp_type {self.ksp.getType()} -pc_type {pc.getType()}"
+        pc, p = self.ksp.getPC(), self.options_prefix
+        what = f"PETSc error {exc.ierr} (-{p}ksp_type {self.ksp.getType()} -{p}pc_type {pc.getType()}"
         package = ""
         if pc.getType() in ("cholesky", "lu", "icc", "ilu"):
             try:
                 package = pc.getFactorSolverType()
             except PETSc.Error:
-                package = PETSc.Options().getString("pc_factor_mat_solver_type", "")
-            what += f" -pc_factor_mat_solver_type {package}"
+                package = PETSc.Options().getAll().get(p + "pc_factor_mat_solver_type", "")
+            what += f" -{p}pc_factor_mat_solver_type {package}"
         what += ")"
         if package == "mumps":
             try:
@@ -394,7 +388,7 @@ class FEMSystem:
         with log_stage("facepetsc: solve"):
             rhs_local = np.asarray(rhs_local, dtype=float).reshape(self.nlocal, -1)
             # a monitor or viewer asked for: every column through KSPSolve, so it prints
-            out = None if wants_ksp_output() else self._direct_multi_solve(rhs_local)
+            out = None if wants_ksp_output(self.options_prefix) else self._direct_multi_solve(rhs_local)
             if out is None:
                 out = self._ksp_solve_columns(rhs_local)
             self.solve_check = SolveCheck(self.ksp, self.mpicomm, self._abs_matvec).verify(
@@ -414,9 +408,10 @@ class FEMSystem:
                 reasons.append(ksp_reason_name(reason))
                 iterations.append(self.ksp.getIterationNumber())
                 if reason < 0:
+                    p, pc_type = self.options_prefix, self.ksp.getPC().getType()
                     raise NumericalError(f"KSP did not converge: {ksp_reason_name(reason)} "
                                          f"after {self.ksp.getIterationNumber()} iterations "
-                                         f"(-ksp_type {self.ksp.getType()} -pc_type {self.ksp.getPC().getType()})")
+                                         f"(-{p}ksp_type {self.ksp.getType()} -{p}pc_type {pc_type})")
                 out[:, c] = x.array
         finally:
             x.destroy()

@@ -21,10 +21,14 @@ held to what it reported: the true (unpreconditioned) residual must meet its
 rtol, unless its solution is as good as a direct one (omega below the
 tolerance).
 
-Options (PETSc options database, defaults set here):
+Options (PETSc options database; defaults and meanings in solvers/options.py KNOBS):
   -facepetsc_backward_error_tol  1e-12   accept a solution with omega at or below this
   -facepetsc_refine_max_it       3       iterative refinement steps of a direct solve
   -facepetsc_residual_slack      10      an iterative KSP's true residual may exceed rtol*||b|| by this
+
+The solver options are checked before any work, each solve under its own
+options prefix (solvers/options.py SOLVER_PREFIXES); the checks read the
+database without querying it, so they never count an option as used.
 """
 from __future__ import annotations
 
@@ -35,10 +39,11 @@ import scipy.sparse as sp
 from petsc4py import PETSc  # initialised by facepetsc.cli with the command line's PETSc options
 from scipy.sparse.csgraph import connected_components
 
-from facepetsc.errors import NumericalError
+from facepetsc.errors import InputError, NumericalError
 
-CHECK_DEFAULTS = {"facepetsc_backward_error_tol": 1e-12, "facepetsc_refine_max_it": 3,
-                  "facepetsc_residual_slack": 10.0}
+from .options import SCALAR_PREFIX, knob, knobs_in_effect
+
+CHECK_KNOBS = ("facepetsc_backward_error_tol", "facepetsc_refine_max_it", "facepetsc_residual_slack")
 # a motion the constraints hold only at this relative level counts as free (rounding) ...
 SINGULAR_RATIO = 1e-10
 # ... and below this one as held too weakly for double precision
@@ -51,9 +56,8 @@ MONITOR_OPTIONS = ("ksp_monitor", "ksp_monitor_true_residual", "ksp_converged_re
 
 
 def check_options() -> dict[str, float]:
-    """The check tolerances: the options database's, else CHECK_DEFAULTS."""
-    opts = PETSc.Options()
-    return {key: opts.getReal(key, default) for key, default in CHECK_DEFAULTS.items()}
+    """The check tolerances: the options database's, else their defaults (KNOB_DEFAULTS)."""
+    return {key: float(knob(key)) for key in CHECK_KNOBS}
 
 
 # ------------------------------------------------------------ structure
@@ -251,10 +255,11 @@ def is_direct(ksp) -> bool:
     return ksp.getType() == "preonly" and ksp.getPC().getType() in ("cholesky", "lu")
 
 
-def wants_ksp_output() -> bool:
-    """A KSP monitor or viewer was asked for: solve through KSPSolve so it prints."""
+def wants_ksp_output(prefix: str = "") -> bool:
+    """A monitor or viewer was asked for the KSP with this options prefix: solve
+    through KSPSolve so it prints."""
     opts = PETSc.Options()
-    return any(opts.hasName(name) for name in MONITOR_OPTIONS)
+    return any(opts.hasName(prefix + name) for name in MONITOR_OPTIONS)
 
 
 def csr_abs_matvec(mat, mpicomm) -> Callable[[np.ndarray], np.ndarray]:
@@ -324,6 +329,7 @@ class SolveCheck:
                                  "or the solver broke down")
         r, omega, rel = self.measure(b_local, x_local)
         ksp, pc = self.ksp, self.ksp.getPC()
+        p = ksp.getOptionsPrefix() or ""
         steps = 0
         if is_direct(ksp):
             d, e = self.mat.createVecs()
@@ -342,7 +348,7 @@ class SolveCheck:
                 raise NumericalError(
                     f"the direct solve's backward error |b - K x|_i / (|K| |x| + |b|)_i is {max(omega):.1e} "
                     f"after {steps} refinement step(s), above {tol:.0e}: K is too ill-conditioned for the "
-                    f"factorisation (-pc_factor_mat_solver_type {pc.getFactorSolverType()}); it is not singular "
+                    f"factorisation (-{p}pc_factor_mat_solver_type {pc.getFactorSolverType()}); it is not singular "
                     "by structure (every motion is held)")
         else:
             rtol, atol, _, _ = ksp.getTolerances()
@@ -355,11 +361,11 @@ class SolveCheck:
                 norm = ksp.getNormType()
                 norm_name = {v: k for k, v in vars(PETSc.KSP.NormType).items() if isinstance(v, int)}.get(norm, norm)
                 raise NumericalError(
-                    f"-ksp_type {ksp.getType()} -pc_type {pc.getType()} reported {reason}, but the true residual "
+                    f"-{p}ksp_type {ksp.getType()} -{p}pc_type {pc.getType()} reported {reason}, but the true residual "
                     f"||b - K x|| / ||b|| is {rel[c]:.1e}, not below rtol {rtol:.0e} (backward error "
                     f"{omega[c]:.1e}): the {str(norm_name).lower()} norm the KSP tested hides an ill-conditioned "
-                    "system. Use the direct default (-ksp_type preonly -pc_type cholesky) or "
-                    "-ksp_norm_type unpreconditioned")
+                    f"system. Use the direct default (-{p}ksp_type preonly -{p}pc_type cholesky) or "
+                    f"-{p}ksp_norm_type unpreconditioned")
         return {"backward_error": omega, "relative_residual": rel, "refinements": steps}
 
 
@@ -377,8 +383,9 @@ def solve_checked(ksp, b, x, mpicomm, check: SolveCheck | None = None) -> dict[s
     reason = ksp.getConvergedReason()
     name = ksp_reason_name(reason)
     if reason < 0:
+        p = ksp.getOptionsPrefix() or ""
         raise NumericalError(f"KSP did not converge: {name} after {ksp.getIterationNumber()} iterations "
-                             f"(-ksp_type {ksp.getType()} -pc_type {ksp.getPC().getType()})")
+                             f"(-{p}ksp_type {ksp.getType()} -{p}pc_type {ksp.getPC().getType()})")
     check = check or SolveCheck(ksp, mpicomm)
     x_local = np.array(x.array, copy=True).reshape(-1, 1)
     info = check.verify(np.array(b.array).reshape(-1, 1), x_local, [name])
@@ -402,45 +409,60 @@ def _type_names(cls) -> set[str]:
     return {v for k, v in vars(cls).items() if not k.startswith("_") and isinstance(v, str)}
 
 
-def check_solver_options(size: int) -> None:
+def check_solver_options(size: int, prefix: str = "", default_pc: str = "cholesky",
+                         default_package: str | None = "mumps", matrix_free: bool = False) -> None:
     """InputError for solver options PETSc would refuse late (or with an opaque code):
     unknown -ksp_type / -pc_type / -pc_factor_mat_solver_type, a sequential factor
-    package or PC on more than one rank."""
-    from facepetsc.errors import InputError
-    opts = PETSc.Options()
+    package or PC on more than one rank, a factorisation of a matrix-free operator.
+
+    prefix: the solve's options prefix; default_pc, default_package: what the code
+    sets when the options say nothing (None: PETSc picks); matrix_free: the solve's
+    operator is a shell (the tissue model's block-3 CG), only PC python or none."""
+    opts = PETSc.Options().getAll()   # read, not queried: nothing counts as used
     for key, cls in (("ksp_type", PETSc.KSP.Type), ("pc_type", PETSc.PC.Type),
                      ("pc_factor_mat_solver_type", PETSc.Mat.SolverType)):
-        if opts.hasName(key):
-            value = opts.getString(key)
-            if value not in _type_names(cls):
-                raise InputError(f"-{key} {value}: not a PETSc {key.split('_')[0].upper()} type "
-                                 f"(e.g. {', '.join(sorted(_type_names(cls))[:8])} ...)")
+        value = opts.get(prefix + key)
+        if value is not None and value not in _type_names(cls):
+            raise InputError(f"-{prefix}{key} {value}: not a PETSc {key.split('_')[0].upper()} type "
+                             f"(e.g. {', '.join(sorted(_type_names(cls))[:8])} ...)")
+    pc = opts.get(prefix + "pc_type", default_pc)
+    if matrix_free and pc not in ("python", "none"):
+        raise InputError(f"-{prefix}pc_type {pc} reaches the tissue model's CG, whose operator is matrix-free: "
+                         f"its preconditioner is the scalar solve, -{prefix}{SCALAR_PREFIX}pc_type {pc} (an options "
+                         f"file: -prefix_push {prefix}{SCALAR_PREFIX} -options_file FILE -prefix_pop)")
     if size > 1:
-        # the defaults of assembly.set_default_solver where not given
-        package = opts.getString("pc_factor_mat_solver_type", "mumps")
-        if opts.getString("pc_type", "cholesky") in ("cholesky", "lu") and package in SEQUENTIAL_SOLVERS:
-            raise InputError(f"-pc_factor_mat_solver_type {package} factors on one rank only and this job has "
-                             f"{size}: run it without mpirun (or -n 1), or use mumps under mpirun")
-        pc = opts.getString("pc_type", "")
+        package = opts.get(prefix + "pc_factor_mat_solver_type", default_package)
+        if pc in ("cholesky", "lu") and package in SEQUENTIAL_SOLVERS:
+            raise InputError(f"-{prefix}pc_factor_mat_solver_type {package} factors on one rank only and this job "
+                             f"has {size}: run it without mpirun (or -n 1), or use mumps under mpirun")
         if pc in ("icc", "ilu"):
-            raise InputError(f"-pc_type {pc} works on one rank only; under mpirun use -pc_type bjacobi "
-                             f"-sub_pc_type {pc} (solvers/cg-icc.opts)")
+            raise InputError(f"-{prefix}pc_type {pc} works on one rank only; under mpirun use -{prefix}pc_type "
+                             f"bjacobi -{prefix}sub_pc_type {pc} (solvers/cg-icc.opts)")
 
 
-def options_in_effect(ksp=None) -> dict[str, str]:
-    """The options database plus the KSP's settings as set up (types, tolerances)."""
-    out = {k: str(v) for k, v in check_options().items()}
+def ksp_settings(ksp) -> dict[str, str]:
+    """A set-up KSP's types, tolerances and factor package, keyed by its options prefix."""
+    prefix = ksp.getOptionsPrefix() or ""
+    pc = ksp.getPC()
+    rtol, atol, dtol, max_it = ksp.getTolerances()
+    out = {"ksp_type": ksp.getType(), "pc_type": pc.getType(), "ksp_rtol": repr(rtol), "ksp_atol": repr(atol),
+           "ksp_divtol": repr(dtol), "ksp_max_it": str(max_it)}
+    if pc.getType() in ("cholesky", "lu", "icc", "ilu"):
+        try:
+            out["pc_factor_mat_solver_type"] = pc.getFactorSolverType()
+            if out["pc_factor_mat_solver_type"] == "mumps":
+                out["mat_mumps_icntl_7"] = str(pc.getFactorMatrix().getMumpsIcntl(7))
+        except PETSc.Error:  # pragma: no cover - a PC without a factor package
+            pass
+    return {prefix + key: value for key, value in out.items()}
+
+
+def options_in_effect(*ksps) -> dict[str, str]:
+    """The options database plus facepetsc's knobs (defaults included) and each
+    given KSP's settings as set up, under its own prefix (None entries skipped)."""
+    out = knobs_in_effect()
     out.update({k: str(v) for k, v in PETSc.Options().getAll().items()})
-    if ksp is not None:
-        pc = ksp.getPC()
-        rtol, atol, dtol, max_it = ksp.getTolerances()
-        out.update(ksp_type=ksp.getType(), pc_type=pc.getType(), ksp_rtol=repr(rtol), ksp_atol=repr(atol),
-                   ksp_divtol=repr(dtol), ksp_max_it=str(max_it))
-        if pc.getType() in ("cholesky", "lu", "icc", "ilu"):
-            try:
-                out["pc_factor_mat_solver_type"] = pc.getFactorSolverType()
-                if out["pc_factor_mat_solver_type"] == "mumps":
-                    out["mat_mumps_icntl_7"] = str(pc.getFactorMatrix().getMumpsIcntl(7))
-            except PETSc.Error:  # pragma: no cover - a PC without a factor package
-                pass
+    for ksp in ksps:
+        if ksp is not None:
+            out.update(ksp_settings(ksp))
     return dict(sorted(out.items()))

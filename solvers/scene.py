@@ -46,8 +46,11 @@ from facepetsc.cylinder import CylinderSurface
 from facepetsc.errors import InputError
 
 from .assembly import FEMSystem, check_structure, collective, mpi_comm
+from .checks import check_solver_options
 from .initialisation import init_lsq, init_range, init_seed, surface_distance
+from .log_stages import log_stage
 from .maps import read_map, variation_factor
+from .options import SCALAR_PREFIX
 from .spring_system import BlockSpringSolver, spring_blocks
 from .tissue_rays import cast_rays, class_tables
 from .volume_model import CTFrame
@@ -55,10 +58,29 @@ from .volume_model import CTFrame
 MIN_SPRING_LENGTH_MM = 1.0  # a spring to bone right under the skin: its stiffness ~ 1 / l stays bounded
 
 
+def scalar_prefix(spring_model):
+    """The scalar system's options prefix: nested (`scalar_`) in the tissue model's
+    block-3 CG, none where its solve gives the answer (coupled, paper)."""
+    return SCALAR_PREFIX if spring_model == "tissue" else ""
+
+
+def check_scene_solver_options(spring_model, size):
+    """The solver options a surface job will use, each under its prefix, before any work
+    (checks.check_solver_options): the tissue model's matrix-free CG and its scalar solve,
+    or the coupled / paper model's direct solve."""
+    if spring_model == "tissue":
+        check_solver_options(size, "", default_pc="python", default_package=None, matrix_free=True)
+    check_solver_options(size, scalar_prefix(spring_model))
+
+
 class Scene:
     """Everything a plan needs on a model, identical on every rank."""
 
     def __init__(self, model, plan, comm=None):
+        with log_stage("facepetsc: scene"):
+            self._set_up(model, plan, comm)
+
+    def _set_up(self, model, plan, comm):
         self.plan = plan
         self.uv = np.asarray(model["mesh/uv"], dtype=float)
         self.tris = np.asarray(model["mesh/triangles"], dtype=np.int64)
@@ -88,7 +110,8 @@ class Scene:
                 moving |= self.member == s
         self.moving_skull = moving
         self.free_vertex = self._free_vertices(model)
-        self.rays = self.tissue_rays(mpi_comm(comm)[1])  # set-up, not part of a step's time
+        with log_stage("facepetsc: rays"):
+            self.rays = self.tissue_rays(mpi_comm(comm)[1])  # set-up, not part of a step's time
         self.spring_sums = self._spring_sums() if plan.loading["spring_model"] == "tissue" else None
         rigid = ~self.free_vertex
         ev = self.dofmap.edge_vertices
@@ -120,7 +143,8 @@ class Scene:
         self.free_triangles = self.free_dofs = 0
         if self.free_vertex.any():
             self.system = FEMSystem(self.uv, self.tris, self.fixed, element=plan.loading["element"],
-                                    comm=comm, dofmap=self.dofmap)
+                                    comm=comm, dofmap=self.dofmap,
+                                    options_prefix=scalar_prefix(plan.loading["spring_model"]))
             self.free_triangles = int(len(self.system.active))
             self.free_dofs = int(self.system.nfree)
 
@@ -361,32 +385,46 @@ class Scene:
         self.vertex_blocks = (S, shift)
         return (*self.on_value_dofs(shift, load), None)
 
+    def _assemble_step(self, k, d_prev, skull_prev, factor_prev):
+        """Step k's system: the stiffening, the springs, the matrix (only the triangles
+        whose stiffening changed since factor_prev, all when None) and the right-hand
+        sides. Returns (skull, stiffening, rhs (nlocal, 3), element matrices recomputed,
+        changed triangles or None, seconds of the structure check)."""
+        n = self.plan.loading["steps"]
+        skin = self.skin0 + d_prev[0:3 * self.dofmap.nv:3]
+        skull_new = self.skull_at(k / n)
+        factor = self.stiffening(skin)
+        changed = np.flatnonzero(factor != factor_prev) if factor_prev is not None else None
+        with log_stage("facepetsc: assembly"):
+            ns, nl, fv = self.spring_terms(skin, skull_prev, skull_new, k / n)
+        alpha, beta = self.alpha0 * factor[:, None], self.beta0 * factor[:, None]
+        t_check = 0.0
+        if self.system.ke is None:  # once, before the first assembly: set-up, not the step's time
+            t_check = time.perf_counter()
+            with log_stage("facepetsc: set-up"):
+                check_structure(self.system, alpha, beta, ns)
+            t_check = time.perf_counter() - t_check
+            self.system.timings["setup_s"] += t_check
+        recomputed = self.system.assemble(alpha, beta, nodal_stiffness=ns, changed_cells=changed)
+        with log_stage("facepetsc: assembly"):
+            rhs = collective(self.system.mpicomm, self.system.rhs, None, None, fv, nl, 3)
+        if self.vertex_blocks is not None and self.block_solver is None:
+            with log_stage("facepetsc: set-up"):
+                self.block_solver = BlockSpringSolver(self.system)
+        return skull_new, factor, rhs, recomputed, changed, t_check
+
     def run_step(self, k, d_prev, skull_prev, factor_prev):
         """One loading step; returns (d, skull, factor, info)."""
         n = self.plan.loading["steps"]
         t0 = time.perf_counter()
-        skin = self.skin0 + d_prev[0:3 * self.dofmap.nv:3]
-        skull_new = self.skull_at(k / n)
         if self.system is None:
-            return d_prev, skull_new, factor_prev, {
+            return d_prev, self.skull_at(k / n), factor_prev, {
                 "fraction": k / n, "assemble_s": 0.0, "solve_s": 0.0, "ksp_reason": ["NO_UNKNOWNS"] * 3,
                 "ksp_iterations": [0] * 3, "patches_recomputed": 0, "element_matrices_computed": 0}
-        factor = self.stiffening(skin)
-        changed = np.flatnonzero(factor != factor_prev) if factor_prev is not None else None
-        ns, nl, fv = self.spring_terms(skin, skull_prev, skull_new, k / n)
-        alpha, beta = self.alpha0 * factor[:, None], self.beta0 * factor[:, None]
-        if self.system.ke is None:  # once, before the first assembly: set-up, not the step's time
-            t_check = time.perf_counter()
-            check_structure(self.system, alpha, beta, ns)
-            t_check = time.perf_counter() - t_check
-            self.system.timings["setup_s"] += t_check
-            t0 += t_check
-        recomputed = self.system.assemble(alpha, beta, nodal_stiffness=ns, changed_cells=changed)
-        rhs = collective(self.system.mpicomm, self.system.rhs, None, None, fv, nl, 3)
+        skull_new, factor, rhs, recomputed, changed, t_check = self._assemble_step(k, d_prev, skull_prev, factor_prev)
+        t0 += t_check
         t1 = time.perf_counter()
         if self.vertex_blocks is not None:
-            if self.block_solver is None:
-                self.block_solver = BlockSpringSolver(self.system)
             self.block_solver.set_blocks(*self.vertex_blocks)
             guess = None
             if k > 1:
@@ -397,7 +435,8 @@ class Scene:
         else:
             x = self.system.solve(rhs)
             reasons, iterations = self.system.ksp_reasons, self.system.ksp_iterations
-        delta = self.system.full_vector(x)
+        with log_stage("facepetsc: solve"):
+            delta = self.system.full_vector(x)
         t2 = time.perf_counter()
         d = d_prev + delta if self.plan.loading["spring_model"] == "paper" else delta
         patches = len(self.system.active) if changed is None else int(np.isin(changed, self.system.active).sum())

@@ -19,11 +19,12 @@ from facepetsc.paths import check_output
 from facepetsc.results import OutputLock, ResultWriter, partial_path
 from facepetsc.schema import read_model, sha256_file
 
-from .assembly import collective, log_stage, on_root
-from .checks import check_solver_options, options_in_effect
+from .assembly import collective, on_root
+from .checks import options_in_effect
 from .inputs import validate_model
+from .log_stages import log_stage
 from .plan import load_plan
-from .scene import Scene
+from .scene import Scene, check_scene_solver_options
 
 log = get_logger(__name__)
 
@@ -72,11 +73,13 @@ def run_simulation(model_path: str, plan_path: str, out: str, resume: bool = Fal
     pcomm = comm or PETSc.COMM_WORLD
     mpicomm = pcomm.tompi4py()
     t_start = time.perf_counter()
-    model = collective(mpicomm, read_model, model_path)
-    collective(mpicomm, validate_model, model, model_path)
-    plan = collective(mpicomm, load_plan, plan_path)
-    collective(mpicomm, check_solver_options, mpicomm.size)
-    lock = on_root(mpicomm, prepare_output, out, [model_path, plan_path], resume, overwrite)
+    with log_stage("facepetsc: input"):
+        model = collective(mpicomm, read_model, model_path)
+        collective(mpicomm, validate_model, model, model_path)
+        plan = collective(mpicomm, load_plan, plan_path)
+    with log_stage("facepetsc: start-up"):
+        collective(mpicomm, check_scene_solver_options, plan.loading["spring_model"], mpicomm.size)
+        lock = on_root(mpicomm, prepare_output, out, [model_path, plan_path], resume, overwrite)
     try:
         return _run(model, plan, model_path, plan_path, out, resume, quiet, pcomm, mpicomm, max_steps, t_start)
     finally:
@@ -89,7 +92,8 @@ def _run(model, plan, model_path, plan_path, out, resume, quiet, pcomm, mpicomm,
     # not in a `finally`: destroying the factorisation is collective (MUMPS), and after
     # an error on one rank the others may be inside another collective: the CLI ends the job
     d = _steps(scene, model, plan, model_path, plan_path, out, resume, quiet, mpicomm, max_steps, t_start)
-    scene.close()
+    with log_stage("facepetsc: output"):
+        scene.close()
     return d
 
 
@@ -159,13 +163,14 @@ def _steps(scene, model, plan, model_path, plan_path, out, resume, quiet, mpicom
                 f"{info['patches_recomputed']} patches recomputed, "
                 f"assemble {info['assemble_s']:.3f} s, solve {info['solve_s']:.3f} s, "
                 f"KSP {','.join(info['ksp_reason'])}")
-            ksp = scene.system.ksp if scene.system is not None else None
+            ksps = (scene.block_solver.ksp if scene.block_solver is not None else None,
+                    scene.system.ksp if scene.system is not None else None)
             with log_stage("facepetsc: output"):
                 transforms = scene.segment_transforms(info["fraction"])
                 on_root(mpicomm, lambda: writer.write_step(k, {"displacement": skin - scene.skin0, "skull": skull,
                                                                 "dofs": a, "segment_transforms": transforms}, info))
                 # the options as the solver set itself up (defaults included)
-                on_root(mpicomm, lambda: writer.set_attrs(petsc_options=options_in_effect(ksp)))
+                on_root(mpicomm, lambda: writer.set_attrs(petsc_options=options_in_effect(*ksps)))
 
         def finish():
             writer.set_attrs(total_s=time.perf_counter() - t_start)

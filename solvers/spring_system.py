@@ -10,9 +10,10 @@ no longer decouple:
     (K (x) I_3 + S) d = f,
 
 K the scalar C1 stiffness (one matrix for x, y and z). The block system is
-solved by a PETSc KSP (CG by default; options prefix ``spring_``, e.g.
-``-spring_ksp_rtol 1e-9 -spring_ksp_monitor``) on a shell matrix,
-preconditioned by the scalar system's factorisation of P = K + s_bar,
+solved by a PETSc KSP (CG by default) on a shell matrix: the solve that gives
+the answer, so it takes the un-prefixed options (``-ksp_rtol 1e-9
+-ksp_monitor -ksp_view``; solvers/options.py). It is preconditioned by the
+scalar system's factorisation of P = K + s_bar,
 s_bar_i = trace(S_i) / 3 on the value DOFs: one factorisation serves all
 three coordinates, each iteration is one triangular solve with three columns
 (MatMatSolve) and one product with three columns (MatMatMult). For isotropic
@@ -21,14 +22,21 @@ once; otherwise the iteration count follows the blocks' eigenvalue spread
 about s_bar. The default rtol 1e-5 on the true residual leaves < 1e-3 mm in
 the displacement (measured). In a stepped job each step starts from the last
 step's answer scaled to the new fraction and, unless
-``-spring_reuse_factor false``, keeps the first step's factor.
+``-facepetsc_spring_reuse_factor false``, keeps the first step's factor.
+
+The scalar solve is nested in the PC and takes the prefix ``scalar_``
+(``-scalar_pc_factor_mat_solver_type cholmod``, ``-scalar_ksp_view``): it
+solves the scalar C1 system, the one matrix the three coordinates share, and
+is named after what it solves rather than how (a factorisation by default, an
+iterative KSP when the options say so, then CG becomes FGMRES).
 
 The spectrum's outliers are local (each eigenvector on about ten DOFs, at
 vertices whose block is nearly rank one: springs that mostly slide on the
 teeth, or all pull along one line) and the surface is stiff against the springs
 elsewhere, so no smooth coarse space helps; those vertices do. Their value
-DOFs (block's smallest / largest eigenvalue below ``-spring_local_ratio``,
-default 0.15; 0 turns it off) form a second level solved exactly, in the
+DOFs (block's smallest / largest eigenvalue below
+``-facepetsc_spring_local_ratio``, default 0.15; 0 turns it off) form a second
+level solved exactly, in the
 balancing preconditioner
 
     M = Q + (I - Q A) P^-1 (I - A Q),   Q = Z (Z^T A Z)^-1 Z^T,
@@ -50,11 +58,11 @@ from scipy.sparse.linalg import splu
 from facepetsc.errors import NumericalError
 
 from .assembly import KSP_REASONS
+from .log_stages import log_stage
+from .options import knob
 
-PREFIX = "spring_"
 DEFAULT_RTOL = 1e-5
 RESIDUAL_TOL = 1e-6
-LOCAL_RATIO = 0.15
 
 
 def spring_blocks(direction, stiffness, transverse_ratio, sliding=None, normal=None):
@@ -112,13 +120,19 @@ class _Preconditioner:
         self.solver.apply_preconditioner(x, y)
 
     def view(self, pc, viewer):
-        """What -spring_ksp_view prints about this preconditioner."""
+        """What -ksp_view prints about this preconditioner, the scalar solve's KSP nested."""
         s = self.solver
         level = s.local
-        viewer.printfASCII("  the scalar solve of K + trace(S)/3 (the unprefixed KSP and PC) for x, y and z"
-                           f"{', its factor kept across steps' if s.reuse_factor else ''}\n")
-        viewer.printfASCII(f"  second level (-spring_local_ratio {s.local_ratio:g}): "
+        viewer.printfASCII(f"  the scalar solve of K + trace(S)/3 for x, y and z (options prefix "
+                           f"{s.system.options_prefix}){', its factor kept across steps' if s.reuse_factor else ''}\n")
+        viewer.printfASCII(f"  second level (-facepetsc_spring_local_ratio {s.local_ratio:g}): "
                            f"{level.m if level is not None else 0} vertices solved exactly\n")
+        if s.system.ksp is None:
+            viewer.printfASCII("  the scalar solve is set up at the first application\n")
+            return
+        viewer.pushASCIITab()
+        s.system.ksp.view(viewer)
+        viewer.popASCIITab()
 
 
 class BlockSpringSolver:
@@ -131,17 +145,18 @@ class BlockSpringSolver:
     products with P and its factor take the three columns at once (MatMatMult,
     MatMatSolve) through dense matrices that share that memory."""
 
-    def __init__(self, system):
+    def __init__(self, system, options_prefix=""):
         self.system = system
         n, N = system.nlocal, system.nfree
         self.mat = PETSc.Mat().createPython(((3 * n, 3 * N), (3 * n, 3 * N)), context=_Operator(self),
                                             comm=system.comm)
         self.mat.setUp()
         self.ksp = PETSc.KSP().create(system.comm)
-        self.ksp.setOptionsPrefix(PREFIX)
+        if options_prefix:
+            self.ksp.setOptionsPrefix(options_prefix)
         self.ksp.setOperators(self.mat)
         # a direct scalar solve is a fixed preconditioner (CG); an iterative one is not (FGMRES)
-        direct = PETSc.Options().getString("pc_type", "cholesky") in ("cholesky", "lu")
+        direct = PETSc.Options().getString(system.options_prefix + "pc_type", "cholesky") in ("cholesky", "lu")
         self.ksp.setType("cg" if direct else "fgmres")
         # stop on the true residual's norm (CG has it at no cost), the one checked after the solve
         self.ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
@@ -151,11 +166,11 @@ class BlockSpringSolver:
         pc.setType("python")
         pc.setPythonContext(_Preconditioner(self))
         self.ksp.setFromOptions()
-        # -spring_reuse_factor: keep the first step's scalar factor for the later steps
-        # (CG still solves the current system; only its iteration count can change)
-        self.reuse_factor = PETSc.Options().getBool(PREFIX + "reuse_factor", True)
-        # -spring_local_ratio: the second level's vertices (0: none)
-        self.local_ratio = PETSc.Options().getReal(PREFIX + "local_ratio", LOCAL_RATIO)
+        # keep the first step's scalar factor for the later steps (CG still solves the
+        # current system; only its iteration count can change)
+        self.reuse_factor = knob("facepetsc_spring_reuse_factor")
+        # the second level's vertices (0: none)
+        self.local_ratio = knob("facepetsc_spring_local_ratio")
         self.local = None
         self.factored_once = False
         # (nlocal, 3) column-major buffers and dense matrices on them; the operator's
@@ -172,6 +187,10 @@ class BlockSpringSolver:
 
     def set_blocks(self, vertex_blocks, shift):
         """vertex_blocks (nv, 3, 3): the springs' summed tangents; shift (nv,): s_bar in P."""
+        with log_stage("facepetsc: factorisation"):  # the second level's factor
+            self._set_blocks(vertex_blocks, shift)
+
+    def _set_blocks(self, vertex_blocks, shift):
         sys_ = self.system
         owned = sys_.free_dofs[sys_.rstart:sys_.rend]
         nv = sys_.dofmap.nv
@@ -225,13 +244,16 @@ class BlockSpringSolver:
     def _direct_factor(self):
         """The scalar system's Cholesky/LU factor when it is a plain direct solve, else None."""
         sys_ = self.system
-        if sys_.ksp is None or not (sys_._factored or (self.reuse_factor and self.factored_once)):
+        fresh = sys_.ksp is None or not (sys_._factored or (self.reuse_factor and self.factored_once))
+        if fresh:
             sys_.setup_solver()
             self.factored_once = True
         sys_._factored = True
         pc = sys_.ksp.getPC()
         if sys_.ksp.getType() != "preonly" or pc.getType() not in ("cholesky", "lu"):
             return None
+        if fresh:  # the factor is applied outside KSPSolve: its -scalar_ksp_view here
+            sys_.ksp.viewFromOptions("-ksp_view")
         return pc.getFactorMatrix()
 
     # ------------------------------------------------------------ solve
@@ -241,6 +263,10 @@ class BlockSpringSolver:
 
         Initial guess: `guess` (nlocal, 3) if given, else each spring vertex at its
         own springs' equilibrium, S_i^-1 f_i (exact where all the bone moves as one)."""
+        with log_stage("facepetsc: solve"):
+            return self._solve(rhs_local, guess)
+
+    def _solve(self, rhs_local, guess):
         rhs_local = np.asarray(rhs_local, float).reshape(-1, 3)
         if guess is None:
             guess = np.zeros_like(rhs_local)
@@ -263,8 +289,9 @@ class BlockSpringSolver:
             self.iterations = self.ksp.getIterationNumber()
             self.reason = KSP_REASONS.get(reason, str(reason))
             if reason < 0:
+                prefix = self.ksp.getOptionsPrefix() or ""
                 raise NumericalError(f"the block-3 spring system did not converge: {self.reason} after "
-                                     f"{self.iterations} iterations (-{PREFIX}ksp_type {self.ksp.getType()})")
+                                     f"{self.iterations} iterations (-{prefix}ksp_type {self.ksp.getType()})")
             r = self._product(x)
             r.aypx(-1.0, b)  # r = b - A x
             rr, bb = r.norm(), b.norm()
@@ -285,7 +312,7 @@ class BlockSpringSolver:
     def _check_residual(self, rr, bb):
         """The true residual, against the tolerance asked for (10 x rtol, at least
         RESIDUAL_TOL): CG's recursive residual can drift from it, and a preconditioned
-        norm (-spring_ksp_norm_type preconditioned) can hide it."""
+        norm (-ksp_norm_type preconditioned) can hide it."""
         limit = max(RESIDUAL_TOL, 10.0 * self.ksp.getTolerances()[0])
         if not np.isfinite(rr) or (bb > 0 and rr / bb > limit):
             raise NumericalError(f"the block-3 spring system left a relative residual of {rr / bb:.2e} "
