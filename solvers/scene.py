@@ -413,6 +413,19 @@ class Scene:
                 self.block_solver = BlockSpringSolver(self.system)
         return skull_new, factor, rhs, recomputed, changed, t_check
 
+    def restart(self, steps_done):
+        """Before a resumed run's first step (steps_done > 0 finished): rebuild what an
+        uninterrupted run carries over from its first step. The tissue model's block
+        solver keeps step 1's scalar factor (-facepetsc_spring_reuse_factor): factor
+        the scalar matrix of step 1 (the initial skin's stiffening and springs) here, so
+        the later steps are preconditioned, and solved, as in the uninterrupted run."""
+        if steps_done < 1 or self.system is None or self.plan.loading["spring_model"] != "tissue":
+            return
+        zero = np.zeros((self.dofmap.ndof, 3))
+        self._assemble_step(1, zero, self.skull0.copy(), None)
+        if self.block_solver.reuse_factor:
+            self.block_solver.factor()
+
     def run_step(self, k, d_prev, skull_prev, factor_prev):
         """One loading step; returns (d, skull, factor, info)."""
         n = self.plan.loading["steps"]

@@ -154,9 +154,13 @@ def _steps(scene, model, plan, model_path, plan_path, out, resume, quiet, mpicom
         # run too; partial re-assembly equals full to rounding)
         factor = None
         last = steps if max_steps is None else min(steps, done + max_steps)
+        if done < last:
+            scene.restart(done)  # what the uninterrupted run carries over from its first step
         for k in progress(range(done + 1, last + 1), total=last - done, desc="steps", quiet=quiet):
             d, skull, factor, info = scene.run_step(k, d, skull, factor)
             a = scene.a_init + d
+            # the next step starts from the state the file holds, as a resumed run does
+            d = a - scene.a_init
             skin = a[0:3 * nv:3]
             say(f"  step {k}/{steps}: max displacement "
                 f"{np.linalg.norm(d[0:3 * nv:3], axis=1).max():.3f} mm, "

@@ -241,6 +241,11 @@ class BlockSpringSolver:
         else:
             factor.matSolve(self.x_dense, self.y_dense)
 
+    def factor(self):
+        """Factor the scalar system's current matrix now: a resumed run factors what
+        the uninterrupted run's first step factored (its later steps keep that factor)."""
+        self._direct_factor()
+
     def _direct_factor(self):
         """The scalar system's Cholesky/LU factor when it is a plain direct solve, else None."""
         sys_ = self.system
