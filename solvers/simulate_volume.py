@@ -24,6 +24,8 @@ from facepetsc.results import ResultWriter
 from facepetsc.schema import atomic_write_text, open_h5, read_model, sha256_file
 
 from .assembly import collective, on_root
+from .checks import check_solver_options, options_in_effect
+from .log_stages import log_stage
 from .plan import load_plan
 from .volume_model import LABEL_NAMES, SOFT_CLASSES, CTFrame, VolumeScene, surface_free_vertices
 
@@ -139,27 +141,30 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
     pcomm = comm or PETSc.COMM_WORLD
     mpicomm = pcomm.tompi4py()
     t_start = time.perf_counter()
-    model = collective(mpicomm, read_model, model_path)
-    labels, names = collective(mpicomm, read_labels, model_path)
-    plan = collective(mpicomm, load_plan, plan_path)
-    margin = plan.boundary["margin_mm"] if margin_mm is None else float(margin_mm)
-    table = collective(mpicomm, young_moduli, model, moduli)
-    if cut not in ("fixed", "free"):
-        raise InputError(f"--cut must be 'fixed' or 'free', got {cut!r}")
-    frame = CTFrame.from_attrs(model["attrs"])
-    teeth_points = collective(mpicomm, slip_teeth_points, model, plan) if teeth == "slip" else None
-    free = surface_free_vertices(model, plan)
-    scene = collective(mpicomm, VolumeScene, labels, names, frame, plan, model["skin/vertices"], free,
-                       voxel_mm=voxel_mm, poisson=poisson, margin_mm=margin, moduli=table, teeth=teeth,
-                       teeth_points=teeth_points, fixed_faces=cut == "fixed",
-                       segment_labels=model.get("labels/volume"), comm=pcomm)
-    bone = plan.bone_surface(model)
+    with log_stage("facepetsc: input"):
+        model = collective(mpicomm, read_model, model_path)
+        labels, names = collective(mpicomm, read_labels, model_path)
+        plan = collective(mpicomm, load_plan, plan_path)
+    with log_stage("facepetsc: start-up"):
+        # CG + GAMG unless the options say otherwise (solvers/volume.py)
+        collective(mpicomm, check_solver_options, mpicomm.size, "", default_pc="gamg", default_package=None)
+    with log_stage("facepetsc: scene"):
+        margin = plan.boundary["margin_mm"] if margin_mm is None else float(margin_mm)
+        table = collective(mpicomm, young_moduli, model, moduli)
+        if cut not in ("fixed", "free"):
+            raise InputError(f"--cut must be 'fixed' or 'free', got {cut!r}")
+        frame = CTFrame.from_attrs(model["attrs"])
+        teeth_points = collective(mpicomm, slip_teeth_points, model, plan) if teeth == "slip" else None
+        free = surface_free_vertices(model, plan)
+        scene = collective(mpicomm, VolumeScene, labels, names, frame, plan, model["skin/vertices"], free,
+                           voxel_mm=voxel_mm, poisson=poisson, margin_mm=margin, moduli=table, teeth=teeth,
+                           teeth_points=teeth_points, fixed_faces=cut == "fixed",
+                           segment_labels=model.get("labels/volume"), comm=pcomm)
+        bone = plan.bone_surface(model)
     t_scene = time.perf_counter() - t_start
     say(f"simulate (volume): {scene.young.shape[::-1]} voxels of {voxel_mm:g} mm from {scene.lo.round(1)} mm, "
         f"{scene.solver.nelements} tissue elements ({scene.dropped} unattached dropped), "
         f"{3 * scene.nfree_nodes} free DOFs, {mpicomm.size} rank(s), teeth {teeth}, moduli {moduli}")
-    if os.path.exists(out + ".partial") and mpicomm.rank == 0:
-        os.remove(out + ".partial")
     writer = None
 
     def open_writer():
@@ -172,18 +177,22 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
                   "teeth": teeth, "moduli": moduli, "cut": cut, "young_moduli": table}
         writer = ResultWriter.create(out, initial, {
             **frame_attrs, "model_path": os.path.abspath(model_path), "model_sha256": sha256_file(model_path),
-            "plan": plan.text, "petsc_options": json.dumps(PETSc.Options().getAll()), "ranks": mpicomm.size,
+            "plan": plan.text, "petsc_options": json.dumps(options_in_effect()), "ranks": mpicomm.size,
             "steps": plan.loading["steps"], "voxel_mm": voxel_mm, "poisson": poisson, "margin_mm": margin,
             "teeth": teeth, "moduli": moduli, "cut": cut, "region_origin_mm": scene.lo,
             "region_voxels": np.array(scene.young.shape[::-1]), "elements": scene.solver.nelements,
             "free_dofs": 3 * scene.nfree_nodes, "dropped_elements": scene.dropped,
             "scene_s": t_scene}, params, model="volume")
 
-    on_root(mpicomm, open_writer)
+    with log_stage("facepetsc: output"):
+        if os.path.exists(out + ".partial") and mpicomm.rank == 0:
+            os.remove(out + ".partial")
+        on_root(mpicomm, open_writer)
     steps = plan.loading["steps"]
     skin = None
     try:
         for k in range(1, steps + 1):
+            scene.solver.announce = (lambda line, k=k: say(f"  step {k}/{steps}: {line}")) if not quiet else None
             u, skin = scene.solve(k / steps)
             s = scene.solver
             info = {"fraction": k / steps, "ksp_reason": json.dumps([s.reason]), "ksp_iterations": s.iterations,
@@ -193,13 +202,17 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
                 f"{s.iterations} iterations ({s.reason}, true residual {s.residual:.1e}), assemble "
                 f"{info['assemble_s']:.2f} s, PC set-up {info['pc_setup_s']:.2f} s, solve {info['solve_s']:.2f} s")
             transforms = np.array([seg.matrix(k / steps) for seg in plan.segments]).reshape(-1, 4, 4)
-            on_root(mpicomm, lambda: writer.write_step(k, {"displacement": skin, "segment_transforms": transforms},
-                                                       info))
-        peak_mb = mpicomm.allgather(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
-        on_root(mpicomm, lambda: (write_volume(writer, scene, u), volume_xdmf(out, writer.h5),
-                                  writer.set_attrs(total_s=time.perf_counter() - t_start,
-                                                   peak_rss_mb=np.array(peak_mb)),
-                                  writer.finish()))
+            with log_stage("facepetsc: output"):
+                on_root(mpicomm, lambda: writer.write_step(k, {"displacement": skin,
+                                                               "segment_transforms": transforms}, info))
+        with log_stage("facepetsc: output"):
+            peak_mb = mpicomm.allgather(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+            # the options as the solver set itself up (defaults included)
+            petsc_options = options_in_effect(scene.solver.ksp)
+            on_root(mpicomm, lambda: (write_volume(writer, scene, u), volume_xdmf(out, writer.h5),
+                                      writer.set_attrs(total_s=time.perf_counter() - t_start,
+                                                       peak_rss_mb=np.array(peak_mb), petsc_options=petsc_options),
+                                      writer.finish()))
     except Exception:
         if mpicomm.rank == 0 and writer is not None:
             with_h5 = getattr(writer, "h5", None)
@@ -210,7 +223,8 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
                     os.remove(leftover)
         raise
     finally:
-        scene.destroy()
+        with log_stage("facepetsc: output"):
+            scene.destroy()
     say(f"simulate (volume): wrote {out} (and {os.path.splitext(out)[0]}.xdmf, _volume.xdmf) "
         f"in {time.perf_counter() - t_start:.1f} s")
     return skin, scene

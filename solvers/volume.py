@@ -22,6 +22,12 @@ space; every choice is a PETSc option (-ksp_type, -pc_type, -ksp_rtol, ...,
 geometric hierarchy (-pc_mg_levels L, Galerkin coarse operators: the voxel
 counts must then be divisible by 2^(L-1)). After each solve the converged
 reason and the true residual are checked: NumericalError otherwise.
+
+The KSP gives the answer, so it takes the un-prefixed options (-ksp_monitor,
+-ksp_view, ...; GAMG's levels take PETSc's own -mg_levels_ and -mg_coarse_,
+the grid -da_). The long steps (assembly, the preconditioner's set-up: GAMG's
+hierarchy takes 10-20 s at 2 mm, the solve) run in named log stages and are
+announced through `announce` (a callable taking one line, or None).
 """
 import time
 
@@ -32,6 +38,7 @@ from facepetsc import hex8
 from facepetsc.errors import InputError, NumericalError
 
 from .assembly import KSP_REASONS, mpi_comm
+from .log_stages import log_stage
 
 DEFAULT_RTOL = 1e-4   # chosen from what it buys: the skin within 0.05 mm of rtol 1e-8 (docs/benchmarks.md)
 # slip penalty, times a typical diagonal entry: the normal constraint is met to ~1/penalty
@@ -88,7 +95,12 @@ class VoxelElasticity:
         self.mat = None
         self.ksp = None
         self._body_force = self.slip_normals = self._prescribed = None
+        self.announce = None
         self.timings = {"setup_s": time.perf_counter() - t0}
+
+    def _say(self, line):
+        if self.announce is not None:
+            self.announce(line)
 
     # ------------------------------------------------------------ layout
 
@@ -304,7 +316,26 @@ class VoxelElasticity:
         if prescribed.shape != self.node_shape:
             raise InputError(f"prescribed nodes: shape {prescribed.shape}, expected {self.node_shape}")
         if self.mat is None or not np.array_equal(prescribed, self._prescribed):
-            self._build(prescribed)
+            self._say(f"assembling {self.nelements} hexahedra, {self.mpicomm.size} rank(s)")
+            with log_stage("facepetsc: assembly"):
+                self._build(prescribed)
+        with log_stage("facepetsc: assembly"):
+            b, vals_own = self._right_hand_side(prescribed, values, slip_values)
+        self.timings["bc_s"] = time.perf_counter() - t0
+        x = b.duplicate()
+        self._solve(self.mat, b, x)
+        with log_stage("facepetsc: solve"):
+            box = vals_own.copy()
+            xarr = x.array.reshape(-1, 3)
+            box[self._free_own] = xarr[self._free_own] if self.layout == "grid" else xarr
+            b.destroy()
+            x.destroy()
+            out = self.gather_boxes(box)
+        self.timings["solve_total_s"] = time.perf_counter() - t0
+        return out
+
+    def _right_hand_side(self, prescribed, values, slip_values):
+        """The load with the prescribed values lifted and the slip penalty's force: (Vec, owned values)."""
         own = self.owned_nodes()
         values = np.where(prescribed[..., None], np.asarray(values, dtype=float), 0.0)
         b = self.load.copy()
@@ -318,17 +349,7 @@ class VoxelElasticity:
             barr += force[self._free_own] if self.layout == "compact" else np.where(self._free_own[:, None], force, 0)
         if self.layout == "grid":
             barr[~self._free_own] = self.scale * vals_own[~self._free_own]
-        self.timings["bc_s"] = time.perf_counter() - t0
-        x = b.duplicate()
-        self._solve(self.mat, b, x)
-        box = vals_own.copy()
-        xarr = x.array.reshape(-1, 3)
-        box[self._free_own] = xarr[self._free_own] if self.layout == "grid" else xarr
-        b.destroy()
-        x.destroy()
-        out = self.gather_boxes(box)
-        self.timings["solve_total_s"] = time.perf_counter() - t0
-        return out
+        return b, vals_own
 
     def _add_lifting(self, values, b):
         """b -= K_fp g for the prescribed values g, element by element (K keeps no
@@ -378,25 +399,40 @@ class VoxelElasticity:
 
     def _solve(self, a, b, x):
         t0 = time.perf_counter()
-        if self.ksp is None:
-            ksp = PETSc.KSP().create(self.comm)
-            ksp.setType("cg")
-            ksp.getPC().setType("gamg")
-            ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
-            ksp.setTolerances(rtol=DEFAULT_RTOL, max_it=5000)
-            if self.layout == "grid":
-                ksp.setDM(self.da)
-                ksp.setDMActive(False)  # the DM gives -pc_type mg its hierarchy, not the operators
-            ksp.setFromOptions()
-            self.ksp = ksp
-        ksp = self.ksp
-        ksp.setOperators(a)
-        ksp.setInitialGuessNonzero(False)
-        try:
-            ksp.setUp()
-        except PETSc.Error as exc:
-            raise NumericalError(f"solver set-up failed: PETSc error {exc.ierr}") from None
+        fresh = self.ksp is None  # a new matrix (the KSP goes with it): the preconditioner is set up again
+        with log_stage("facepetsc: PC set-up"):
+            if fresh:
+                self.ksp = self._create_ksp()
+                self._say(f"preconditioner set-up (-pc_type {self.ksp.getPC().getType()}), {self.nfree} DOFs")
+            ksp = self.ksp
+            ksp.setOperators(a)
+            ksp.setInitialGuessNonzero(False)
+            try:
+                ksp.setUp()
+            except PETSc.Error as exc:
+                raise NumericalError(f"solver set-up failed: PETSc error {exc.ierr}") from None
         self.timings["pc_setup_s"] = time.perf_counter() - t0
+        if fresh:
+            self._say(f"preconditioner set up in {self.timings['pc_setup_s']:.1f} s; "
+                      f"solving (-ksp_type {ksp.getType()})")
+        with log_stage("facepetsc: solve"):
+            self._ksp_solve(ksp, a, b, x)
+
+    def _create_ksp(self):
+        """CG + GAMG on the true residual, then the options database (un-prefixed: this solve gives the answer)."""
+        ksp = PETSc.KSP().create(self.comm)
+        ksp.setType("cg")
+        ksp.getPC().setType("gamg")
+        ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+        ksp.setTolerances(rtol=DEFAULT_RTOL, max_it=5000)
+        if self.layout == "grid":
+            ksp.setDM(self.da)
+            ksp.setDMActive(False)  # the DM gives -pc_type mg its hierarchy, not the operators
+        ksp.setFromOptions()
+        return ksp
+
+    def _ksp_solve(self, ksp, a, b, x):
+        """KSPSolve, then the converged reason and the true residual."""
         t1 = time.perf_counter()
         ksp.solve(b, x)
         self.timings["ksp_solve_s"] = time.perf_counter() - t1

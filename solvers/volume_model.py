@@ -36,6 +36,7 @@ from scipy import ndimage
 from facepetsc import hex8
 from facepetsc.errors import InputError
 
+from .log_stages import log_stage
 from .volume import VoxelElasticity
 
 LABEL_NAMES = ("outside_air", "inner_air", "dark_fat", "bright_fat", "muscle", "skin", "bone")
@@ -294,9 +295,11 @@ class VolumeScene:
 
     def solve(self, fraction=1.0):
         """Node displacement (grid frame) and skin displacement (file frame) at `fraction`."""
-        values = self.prescribed_values(fraction)
+        with log_stage("facepetsc: assembly"):
+            values = self.prescribed_values(fraction)
         u = self.solver.solve(self.prescribed, values, slip_values=values if self.teeth == "slip" else None)
-        return u, self.skin_displacement(u)
+        with log_stage("facepetsc: output"):
+            return u, self.skin_displacement(u)
 
     def skin_displacement(self, u, points=None):
         """(nv, 3) in the file's coordinates at the skin vertices (or `points`); 0 outside the region."""
