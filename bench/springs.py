@@ -213,7 +213,8 @@ def timed_rounds(jobs, repeat):
 def part_speed(out, repeat):
     # the tissue model with and without its preconditioner's second level, and the isotropic model
     # and the tissue model in a stepped job (8 steps: within 0.012 mm of 16, docs/surgery.md "Stepping")
-    configs = (("tissue", "tissue", [], 1), ("tissue, no second level", "tissue", ["-spring_local_ratio", "0"], 1),
+    configs = (("tissue", "tissue", [], 1),
+               ("tissue, no second level", "tissue", ["-facepetsc_spring_local_ratio", "0"], 1),
                ("coupled", "coupled", [], 1), ("tissue, 8 steps", "tissue", [], 8))
     scenes = {"seed scene (default mesh, mandible)": (1, model_path(out, None), {}),
               "whole 39k face": (2, model_path(out, 39000), {"margin": 1000.0})}

@@ -4,6 +4,13 @@ Each cmd_* module registers its sub-commands (argparse parsers with
 set_defaults(func=handler)) and calls down into the rooms; a new command is a
 register() in one of them (or a new cmd_* module listed in COMMAND_MODULES).
 
+PETSc options (the commands in PETSC_COMMANDS): everything argparse does not
+know goes to petsc4py.init; `-help` adds facepetsc's own options and solver
+prefixes (facepetsc.solvers.options); after a command that succeeded, rank 0
+names in one warning line every option no one queried (`-options_left 0`
+silences it). A failed command says its error line only: the options its
+work never reached would be named for nothing.
+
 Failures (README.md, Errors): a FacepetscError is one line,
 `facepetsc CMD: error: ...`, exit 2. Under mpirun a collective command that
 fails on some ranks only (or is interrupted there) must not leave the others
@@ -85,7 +92,13 @@ class Parser(argparse.ArgumentParser):
 
 
 class DefaultsHelpFormatter(argparse.HelpFormatter):
-    """Each option's default in its help line (unless the help already gives it)."""
+    """Each option's default in its help line (unless the help already gives it);
+    a text with indented lines (a table in an epilog) is kept as written."""
+
+    def _fill_text(self, text, width, indent):
+        if "\n  " in text:
+            return "".join(indent + line for line in text.splitlines(keepends=True))
+        return super()._fill_text(text, width, indent)
 
     def _get_help_string(self, action):
         text = action.help or ""
@@ -244,6 +257,27 @@ class FailureGuard:
             self.comm = None
 
 
+def warn_unused_options(args: argparse.Namespace, before: dict | None) -> None:
+    """After a PETSc command that succeeded: one warning line on rank 0 naming every
+    option never queried (PETSc's -options_left), unless -options_left is false."""
+    if "petsc4py.PETSc" not in sys.modules:  # this command never started PETSc (bench preprocess)
+        given = [a for a in args.petsc_args if a.startswith("-") and not _NEGATIVE_VALUE.match(a)]
+        if given and "-options_left" not in given and log.rank() == 0:
+            _say(f"facepetsc {args.command}: warning: PETSc option(s) never used: {', '.join(given)} "
+                 "(this command does not run PETSc)")
+        return
+    from facepetsc.solvers import options
+    if not options.wants_unused_warning():
+        return
+    mpicomm = None
+    if getattr(args, "collective", False):
+        from mpi4py import MPI
+        mpicomm = MPI.COMM_WORLD
+    unused = options.unused_options(before, mpicomm)
+    if unused and log.rank() == 0:
+        _say(options.unused_warning(args.command, unused))
+
+
 def _split_petsc_help(argv: list[str]) -> tuple[list[str], list[str]]:
     """PETSc's -help (argparse would read it as -h elp)."""
     keep = [a for a in argv if a != "-help"]
@@ -269,8 +303,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.petsc_args = rest + petsc_help
     log.configure_from_args(args)
     before = None
-    if args.command in PETSC_COMMANDS:
+    petsc = args.command in PETSC_COMMANDS
+    if petsc:
         before = init_petsc(args.petsc_args)
+        if petsc_help:
+            from facepetsc.solvers.options import print_help
+            print_help()
     elif args.petsc_args:
         # the other commands never start PETSc (its signal handlers would turn a closed pipe,
         # `facepetsc inspect f.h5 | head`, into a PETSc abort), so PETSc options mean nothing to them
@@ -279,7 +317,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     guard = FailureGuard(getattr(args, "collective", False), verbose=bool(getattr(args, "verbose", False)))
     try:
         check_outputs(args)
-        return args.func(args) or 0
+        code = args.func(args) or 0
+        if petsc and code == 0:
+            warn_unused_options(args, before)
+        return code
     except BrokenPipeError:
         # the reader went away (`facepetsc inspect f.h5 | head`): stop quietly, as a
         # command killed by SIGPIPE does; stdout to /dev/null so the exit's flush cannot fail again
@@ -290,6 +331,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         guard.close()
         restore_petsc_options(before)
+        if petsc and before is None and "petsc4py.PETSc" in sys.modules:
+            # this process ends with the command: its exit (the interpreter freeing the job's
+            # objects and modules, before PETSc's own finalisation) is a stage of its own
+            from facepetsc.solvers.log_stages import stage
+            stage("facepetsc: exit").push()
 
 
 if __name__ == "__main__":

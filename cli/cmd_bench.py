@@ -8,14 +8,24 @@ import argparse
 # petsc4py.PETSc, which must come after facepetsc.cli.init_petsc has handed PETSc the
 # command line's options (-log_view, -ksp_type ...).
 
+def _petsc_bench(module: str, run: str, args: argparse.Namespace) -> int:
+    """A benchmark that runs PETSc: its imports in the log stage `facepetsc: start-up`,
+    its own work in `facepetsc: bench` (its solves push their own stages over it)."""
+    import importlib
+
+    from facepetsc.solvers.log_stages import log_stage
+    with log_stage("facepetsc: start-up"):
+        bench = importlib.import_module(f"facepetsc.bench.{module}")
+    with log_stage("facepetsc: bench"):
+        return getattr(bench, run)(args)
+
+
 def cmd_plate(args: argparse.Namespace) -> int:
-    from facepetsc.bench.plate import run_plate
-    return run_plate(args)
+    return _petsc_bench("plate", "run_plate", args)
 
 
 def cmd_system(args: argparse.Namespace) -> int:
-    from facepetsc.bench.system import run_system
-    return run_system(args)
+    return _petsc_bench("system", "run_system", args)
 
 
 def cmd_preprocess(args: argparse.Namespace) -> int:
@@ -29,18 +39,15 @@ def cmd_ct_read(args: argparse.Namespace) -> int:
 
 
 def cmd_surgery(args: argparse.Namespace) -> int:
-    from facepetsc.bench.surgery import run_surgery
-    return run_surgery(args)
+    return _petsc_bench("surgery", "run_surgery", args)
 
 
 def cmd_calibrate_springs(args: argparse.Namespace) -> int:
-    from facepetsc.bench.calibrate_springs import run_calibrate
-    return run_calibrate(args)
+    return _petsc_bench("calibrate_springs", "run_calibrate", args)
 
 
 def cmd_volume(args: argparse.Namespace) -> int:
-    from facepetsc.bench.volume import run_volume
-    return run_volume(args)
+    return _petsc_bench("volume", "run_volume", args)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

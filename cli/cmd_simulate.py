@@ -22,25 +22,31 @@ def positive_int(text: str) -> int:
 def cmd_simulate(args: argparse.Namespace) -> int:
     # imported here, not at the top: the solvers import petsc4py.PETSc, which must
     # come after facepetsc.cli.init_petsc has handed PETSc the command line's options
+    from facepetsc.solvers.log_stages import log_stage
     if args.model_kind == "volume":
-        if args.resume or args.max_steps is not None:
-            raise InputError("--resume and --max-steps are for the surface model; a volume run is one job")
-        check_output(args.out, inputs=[args.model, args.plan], also=[os.path.splitext(args.out)[0] + ".xdmf"])
-        if os.path.exists(args.out) and not args.overwrite:
-            raise InputError(f"{args.out} exists; --overwrite replaces it")
-        from facepetsc.solvers.simulate_volume import run_volume_simulation
+        with log_stage("facepetsc: start-up"):
+            if args.resume or args.max_steps is not None:
+                raise InputError("--resume and --max-steps are for the surface model; a volume run is one job")
+            check_output(args.out, inputs=[args.model, args.plan],
+                         also=[os.path.splitext(args.out)[0] + ".xdmf"])
+            if os.path.exists(args.out) and not args.overwrite:
+                raise InputError(f"{args.out} exists; --overwrite replaces it")
+            from facepetsc.solvers.simulate_volume import run_volume_simulation
         run_volume_simulation(args.model, args.plan, args.out, voxel_mm=args.voxel_mm, poisson=args.poisson,
                               margin_mm=args.margin_mm, teeth=args.teeth, moduli=args.moduli, cut=args.cut,
                               quiet=False)
         return 0
-    from facepetsc.solvers.simulate import run_simulation
+    with log_stage("facepetsc: start-up"):
+        from facepetsc.solvers.simulate import run_simulation
     run_simulation(args.model, args.plan, args.out, resume=args.resume, quiet=False, max_steps=args.max_steps,
                    overwrite=args.overwrite)
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("simulate", help="move bone as a plan says and predict the face (MPI)")
+    from facepetsc.solvers.options import prefix_epilog  # tables only: PETSc is not started here
+    p = subparsers.add_parser("simulate", help="move bone as a plan says and predict the face (MPI)",
+                              epilog=prefix_epilog())
     p.add_argument("model", help="model.h5 from facepetsc preprocess")
     p.add_argument("--plan", required=True, help="plan.toml (see solvers/plan.py, run/plans/)")
     p.add_argument("--out", required=True, help="result.h5 (result.xdmf is written beside it; an existing result is "
