@@ -75,7 +75,7 @@ class World:
             f.write(plan_text())
         # every rank its own result (under mpirun `simulate` writes on rank 0 only); the
         # spring CG to rounding, so a resumed job can be compared with it to 1e-9
-        with petsc_options(spring_ksp_rtol=TIGHT_RTOL):
+        with petsc_options(ksp_rtol=TIGHT_RTOL):
             run_simulation(self.model, self.plan, self.result, comm=PETSc.COMM_SELF)
         self.dir = None
 
@@ -269,6 +269,12 @@ CASES = {
     "pc-type-nonsense": lambda w: (sim(w, None, None, None, "-pc_type", "nonsense"), r"-pc_type nonsense"),
     "solver-package-nonsense": lambda w: (sim(w, None, None, None, "-pc_factor_mat_solver_type", "nonsense"),
                                           r"-pc_factor_mat_solver_type nonsense"),
+    "scalar-ksp-type-nonsense": lambda w: (sim(w, None, None, None, "-scalar_ksp_type", "nonsense"),
+                                           r"-scalar_ksp_type nonsense: not a PETSc KSP type"),
+    "ksp-factor-of-the-tissue-cg": lambda w: (sim(w, None, None, None, "-pc_type", "cholesky"),
+                                              r"-pc_type cholesky reaches the tissue model's CG, whose operator is "
+                                              r"matrix-free: its preconditioner is the scalar solve, "
+                                              r"-scalar_pc_type cholesky"),
     "max-steps-negative": lambda w: (sim(w, None, None, None, "--max-steps", "-1"), r"--max-steps: must be >= 1"),
     "max-steps-text": lambda w: (sim(w, None, None, None, "--max-steps", "two"), r"--max-steps"),
     # ---- resume
@@ -487,7 +493,7 @@ def test_a_fault_on_one_rank_ends_the_two_rank_job(world, tmp_path, fault):
     script.write_text(FAULT)
     out = str(tmp_path / "r.h5")
     t0 = time.monotonic()
-    tight = ["-spring_ksp_rtol", str(TIGHT_RTOL)]
+    tight = ["-ksp_rtol", str(TIGHT_RTOL)]
     proc = mpirun([sys.executable, str(script), "simulate", world.model, "--plan", world.plan, "--out", out, "-q",
                    *tight], timeout=60, FAULT=fault, FAULT_RANK="1")
     elapsed = time.monotonic() - t0

@@ -16,6 +16,7 @@ from facepetsc.preprocess.phantom import HU
 from facepetsc.results import ResultFile
 from facepetsc.schema import read_model
 from facepetsc.solvers.assembly import FEMSystem
+from facepetsc.solvers.options import SCALAR_PREFIX
 from facepetsc.solvers.plan import DEFAULT_FORCE_SCALE, parse_plan
 from facepetsc.solvers.scene import Scene
 from facepetsc.solvers.simulate import run_simulation
@@ -170,7 +171,7 @@ def _random_block_system(comm, seed=3, few_every=None, bending=(1.0, 2.0, 1.0), 
     points, tris = meshlib.refine_red(*meshlib.unit_square_symmetric(), 2)
     dm = fem.DofMap(points, tris)
     bv, _ = dm.boundary()
-    system = FEMSystem(points, tris, dm.vertex_dofs(bv[:3]), comm=comm, dofmap=dm)
+    system = FEMSystem(points, tris, dm.vertex_dofs(bv[:3]), comm=comm, dofmap=dm, options_prefix=SCALAR_PREFIX)
     rng = np.random.default_rng(seed)
     nv = dm.nv
     dirs = rng.normal(size=(nv, 3))
@@ -214,12 +215,12 @@ def test_block_solver_equals_a_dense_solve(comm):
 def test_anisotropic_vertices_solved_exactly_cut_the_iterations(comm):
     """The second level (the nearly rank-one vertices' value DOFs, solved exactly)
     leaves the answer as it is and takes fewer CG iterations than without it
-    (-spring_local_ratio 0); its preconditioner stays symmetric positive definite."""
+    (-facepetsc_spring_local_ratio 0); its preconditioner stays symmetric positive definite."""
     answers, counts, levels = {}, {}, {}
     for ratio in ("0", "0.1"):
         # a soft plate, a few stiff nearly rank-one vertices
         system, solver, _, _, f = _random_block_system(comm, seed=5, few_every=7, bending=(0.01, 0.02, 0.01),
-                                                       spring_local_ratio=ratio)
+                                                       facepetsc_spring_local_ratio=ratio)
         solver.ksp.setTolerances(rtol=1e-10)
         answers[ratio] = system.full_vector(solver.solve(system.owned_rows(f)))
         counts[ratio] = solver.iterations
@@ -244,7 +245,7 @@ def test_anisotropic_vertices_solved_exactly_cut_the_iterations(comm):
 
 
 def test_block_solver_tolerance_is_the_users(comm):
-    """A loose -spring_ksp_rtol is obeyed, not refused by the true-residual check
+    """A loose -ksp_rtol on the block CG is obeyed, not refused by the true-residual check
     (which allows 10 x rtol), and costs accuracy in proportion; a true residual
     above that allowance is refused."""
     system, solver, _, _, f = _random_block_system(comm)
@@ -438,11 +439,11 @@ def test_soft_and_stiff_springs_are_both_solved_not_refused(model):
 def test_later_steps_start_from_the_last_answer_and_keep_the_factor(model):
     """Steps after the first start from the scaled last answer (fewer CG
     iterations) and reuse the first factor by default; refactoring every step
-    (-spring_reuse_factor false) gives the same skin to the solver's tolerance."""
+    (-facepetsc_spring_reuse_factor false) gives the same skin to the solver's tolerance."""
     _, kept, infos = solve(model, plan_text(steps=4))
     its = [info["ksp_iterations"][0] for info in infos]
     assert max(its[1:]) < its[0], its
-    with petsc_options(spring_reuse_factor="false", spring_ksp_rtol=1e-9):
+    with petsc_options(facepetsc_spring_reuse_factor="false", ksp_rtol=1e-9):
         _, fresh, _ = solve(model, plan_text(steps=4))
     assert np.abs(kept - fresh).max() < 1e-3
 
