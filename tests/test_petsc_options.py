@@ -154,6 +154,10 @@ def test_options_files_do_what_the_readme_says_on_every_model(model_path, tmp_pa
             assert code == 0, (name, model, err)
             assert "never used" not in err, (name, model, err)
             opts = recorded_options(out)
+            assert prefix + "ksp_atol" in opts    # the solve's settings as set up, under its prefix
+            if model == "tissue":                 # the answer's CG (FGMRES around an iterative scalar solve)
+                direct = given["pc_type"] == "cholesky"
+                assert (opts["ksp_type"], opts["pc_type"]) == ("cg" if direct else "fgmres", "python"), opts
             for key in ("ksp_type", "pc_type", "pc_factor_mat_solver_type", "ksp_rtol"):
                 if key in given:
                     assert float(opts[prefix + key]) == float(given[key]) if key == "ksp_rtol" \
