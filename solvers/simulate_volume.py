@@ -214,7 +214,7 @@ def _run_volume(model_path, plan_path, out, voxel_mm, poisson, margin, teeth, mo
     skin = None
     try:
         for k in range(1, steps + 1):
-            scene.solver.announce = (lambda line, k=k: say(f"  step {k}/{steps}: {line}")) if not quiet else None
+            scene.solver.announce = lambda line, k=k: say(f"  step {k}/{steps}: {line}")   # say: nothing when quiet
             u, skin = scene.solve(k / steps)
             s = scene.solver
             info = {"fraction": k / steps, "ksp_reason": json.dumps([s.reason]), "ksp_iterations": s.iterations,
