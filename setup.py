@@ -12,8 +12,9 @@ setup(
     version=VERSION,
     description="Predict the face after maxillofacial surgery: C1 triangular FEM of the skin "
                 "tied to the skull by CT-derived springs, assembled and solved with PETSc/MPI.",
-    packages=["facepetsc", "facepetsc.preprocess", "facepetsc.solvers", "facepetsc.outputs",
-              "facepetsc.bench", "facepetsc.cli"],
+    # solvers/ holds what both models use; its two wings, surface/ and volume/, one model each
+    packages=["facepetsc", "facepetsc.preprocess", "facepetsc.solvers", "facepetsc.solvers.surface",
+              "facepetsc.solvers.volume", "facepetsc.outputs", "facepetsc.bench", "facepetsc.cli"],
     package_dir={"facepetsc": "facepetsc", "facepetsc.preprocess": "preprocess",
                  "facepetsc.solvers": "solvers", "facepetsc.outputs": "outputs",
                  "facepetsc.bench": "bench", "facepetsc.cli": "cli"},

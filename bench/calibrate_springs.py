@@ -2,7 +2,7 @@
 
 The surface model's free parameters, k_c (`force_scale`), the transverse
 ratio tau and the share of the stiffness on rays through the tissue
-(`ray_share`, solvers/tissue_rays.py), are fitted on one shipped-CT plan (the
+(`ray_share`, solvers/surface/tissue_rays.py), are fitted on one shipped-CT plan (the
 8 mm lower-jaw advance) by the RMS over the free skin of (surface - volume)
 displacement, then checked on the other CT plan (5 mm upper-jaw advance) and
 on the phantom. Prints tables, writes CSV and a PNG (RMS against k_c per
@@ -40,7 +40,7 @@ from facepetsc.solvers.plan import (
     load_plan,
     parse_plan,
 )
-from facepetsc.solvers.scene import Scene
+from facepetsc.solvers.surface.scene import Scene
 
 from .preprocess import CTHEAD
 

@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from facepetsc import fem, mesh
-from facepetsc.solvers.assembly import FEMSystem, check_anchored
+from facepetsc.solvers.surface.assembly import FEMSystem, check_anchored
 
 from .tables import emit, fem_rows, median_row
 

@@ -29,7 +29,7 @@ from facepetsc.preprocess.defaults import default_params
 from facepetsc.preprocess.pipeline import run_pipeline, write_model
 from facepetsc.schema import read_model
 from facepetsc.solvers.plan import DEFAULT_FORCE_SCALE
-from facepetsc.solvers.simulate import run_simulation
+from facepetsc.solvers.surface.simulate import run_simulation
 
 from .preprocess import CTHEAD
 from .surgery import displacement_at, read_last_step

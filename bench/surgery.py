@@ -24,7 +24,7 @@ from facepetsc.preprocess.defaults import default_params
 from facepetsc.preprocess.phantom import Phantom, write_phantom
 from facepetsc.preprocess.pipeline import run_pipeline, write_model
 from facepetsc.results import ResultFile
-from facepetsc.solvers.simulate import run_simulation
+from facepetsc.solvers.surface.simulate import run_simulation
 
 from .preprocess import CTHEAD as CT
 

@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from facepetsc import fem
-from facepetsc.solvers.assembly import FEMSystem
+from facepetsc.solvers.surface.assembly import FEMSystem
 
 from .tables import emit, fem_rows
 

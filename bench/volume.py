@@ -10,7 +10,7 @@ own process: its own peak memory); prints tables, writes CSV and PNG.
 Differences are over the free skin (the surface model's `free/vertex` of the
 mesh compared): RMS, 90th percentile and max of |d_A - d_B| per vertex. The
 volume field is interpolated at any mesh's vertices from `/volume` of its
-result (solvers.volume_model.interpolate_nodes).
+result (solvers/volume/scene.py, interpolate_nodes).
 """
 import json
 import os
@@ -22,8 +22,9 @@ import time
 import h5py
 import numpy as np
 
+from facepetsc.ct_frame import CTFrame
 from facepetsc.results import ResultFile
-from facepetsc.solvers.volume_model import CTFrame, interpolate_nodes
+from facepetsc.solvers.volume.scene import interpolate_nodes
 
 from .tables import write_rows as emit
 

@@ -27,13 +27,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         with log_stage("facepetsc: start-up"):
             if args.resume or args.max_steps is not None:
                 raise InputError("--resume and --max-steps are for the surface model; a volume run is one job")
-            from facepetsc.solvers.simulate_volume import run_volume_simulation
+            from facepetsc.solvers.volume.simulate import run_volume_simulation
         run_volume_simulation(args.model, args.plan, args.out, voxel_mm=args.voxel_mm, poisson=args.poisson,
                               margin_mm=args.margin_mm, teeth=args.teeth, moduli=args.moduli, cut=args.cut,
                               quiet=False, overwrite=args.overwrite)
         return 0
     with log_stage("facepetsc: start-up"):
-        from facepetsc.solvers.simulate import run_simulation
+        from facepetsc.solvers.surface.simulate import run_simulation
     run_simulation(args.model, args.plan, args.out, resume=args.resume, quiet=False, max_steps=args.max_steps,
                    overwrite=args.overwrite)
     return 0

@@ -8,6 +8,7 @@ import os
 
 import numpy as np
 
+from facepetsc.ct_frame import CTFrame
 from facepetsc.schema import open_h5
 
 from . import landmarks as lm
@@ -27,17 +28,10 @@ def ct_outline(model_path, frame, lateral_origin, a_range, h_range, step_mm=1.0)
             return None, "no CT outline: the model holds no tissue labels"
         labels = h5["tissue/labels"]
         shape = labels.shape
-        if "ct_affine" in h5.attrs:
-            affine = np.asarray(h5.attrs["ct_affine"], float).reshape(4, 4)
-        else:
-            sz, sy, sx = np.asarray(h5.attrs.get("spacing_mm", (1.0, 1.0, 1.0)), float)
-            ox, oy, oz = np.asarray(h5.attrs.get("origin_mm", (0.0, 0.0, 0.0)), float)
-            # index (z, y, x) -> (x, y, z) mm
-            affine = np.array([[0, 0, sx, ox], [0, sy, 0, oy], [sz, 0, 0, oz], [0, 0, 0, 1.0]])
+        ct = CTFrame(h5.attrs.get("spacing_mm", (1.0, 1.0, 1.0)), h5.attrs.get("ct_affine"), h5.attrs.get("origin_mm"))
         A, H = np.meshgrid(np.arange(a_range[0], a_range[1], step_mm), np.arange(h_range[0], h_range[1], step_mm))
         world = A[..., None] * ant + H[..., None] * sup + lateral_origin * lat
-        idx = np.rint((np.c_[world.reshape(-1, 3), np.ones(world.size // 3)] @ np.linalg.inv(affine).T)[:, :3])
-        idx = idx.astype(np.int64)
+        idx = ct.voxel_index(world.reshape(-1, 3))
         inside = np.all((idx >= 0) & (idx < np.array(shape)), axis=1)
         mask = np.zeros(len(idx), bool)
         if inside.any():

@@ -42,7 +42,7 @@ KNOBS = (
 )
 KNOB_DEFAULTS = {knob.name: knob.default for knob in KNOBS}
 
-# the tissue model's nested solve (solvers/spring_system.py says why the name)
+# the tissue model's nested solve (solvers/surface/spring_system.py says why the name)
 SCALAR_PREFIX = "scalar_"
 # (models, prefix, the solve it reaches): `facepetsc simulate --help`, -help and the README
 SOLVER_PREFIXES = (

@@ -87,7 +87,7 @@ DEFAULT_FORCE_SCALE = {"tissue": 5e-4, "coupled": 1.0, "paper": 8.2e-8}
 # tissue: transverse / axial stiffness of a spring; fitted with k_c (0.35 and 1 fit worse). It is
 # G / M of a laterally confined layer, (1 - 2 nu) / (2 (1 - nu)) = 0.09 at nu = 0.45.
 DEFAULT_TRANSVERSE_RATIO = 0.1
-# tissue: distributed attachment (solvers/tissue_rays.py). The share of a free
+# tissue: distributed attachment (solvers/surface/tissue_rays.py). The share of a free
 # vertex's stiffness on rays through the tissue to all the bone it sees, the
 # rays' cone and reach; fitted with k_c (docs/surgery.md). ray_share = 0 is the
 # model with main springs and struts alone.

@@ -24,7 +24,7 @@ from petsc_testing import petsc_options
 
 from facepetsc import cli, fem
 from facepetsc.results import OutputLock, ResultFile, partial_path
-from facepetsc.solvers.simulate import run_simulation
+from facepetsc.solvers.surface.simulate import run_simulation
 
 RANK = PETSc.COMM_WORLD.rank
 SIZE = PETSc.COMM_WORLD.size
@@ -553,7 +553,7 @@ def test_the_volume_result_is_kept_unless_overwrite(world, tmp_path):
 def test_a_failed_volume_run_removes_only_what_it_wrote(world, tmp_path, monkeypatch):
     """Its clean-up removes its own .partial, never a file it did not write (here a
     foreign file at its .xdmf's name; once it deleted the winner's of a concurrent run)."""
-    from facepetsc.solvers import simulate_volume
+    from facepetsc.solvers.volume import simulate as simulate_volume
 
     def fault(*args, **kwargs):
         raise RuntimeError("injected fault after the last step")
@@ -620,7 +620,7 @@ MPIRUN_ENV = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT
 FAULT = textwrap.dedent("""
     import os, signal, sys
     from mpi4py import MPI
-    from facepetsc.solvers import scene
+    from facepetsc.solvers.surface import scene
     step = scene.Scene.run_step
     def run_step(self, k, *args):
         if k == 2 and MPI.COMM_WORLD.rank == int(os.environ["FAULT_RANK"]):

@@ -1,5 +1,7 @@
 """Imports go one way, down (README.md, Layout): the ground floor facepetsc/ <
-preprocess/, solvers/, outputs/ (never each other) < bench/ < cli/.
+preprocess/, solvers/, outputs/ (never each other) < bench/ < cli/. Inside
+solvers/, its two wings surface/ and volume/ (one model each) stand on the
+modules both use and never import each other.
 
 Every module of the tree is parsed with `ast` (nothing is imported), each
 import is resolved to an installed module name (facepetsc.solvers.api ...),
@@ -21,6 +23,9 @@ ROOMS = {
     "bench": ("facepetsc.bench", 2),
     "cli": ("facepetsc.cli", 3),
 }
+# a room's wings: sub-packages side by side on the room's own modules (what they share),
+# which never import a wing; the wings never import each other
+WINGS = ("facepetsc.solvers.surface", "facepetsc.solvers.volume")
 # names the folders had before they were installed under facepetsc
 OLD_TOP_LEVEL = {"preprocess", "solvers", "outputs", "bench", "cli"}
 
@@ -33,6 +38,11 @@ def room_of(module):
             if best is None or len(package) > len(best[0]):
                 best = (package, layer)
     return best
+
+
+def wing_of(module):
+    """The wing (a package of WINGS) a module belongs to, or None."""
+    return next((w for w in WINGS if module == w or module.startswith(w + ".")), None)
 
 
 def imports_of(source, module, is_package):
@@ -65,7 +75,14 @@ def violations(source, module, is_package=False):
             found.append(f"{module} imports {name}: not installed under that name (use facepetsc.{name})")
             continue
         there = room_of(name)
-        if there is None or here is None or there[0] == here[0]:
+        if there is None or here is None:
+            continue
+        if there[0] == here[0]:
+            mine, theirs = wing_of(module), wing_of(name)
+            if theirs is not None and theirs != mine:
+                found.append(f"{module} imports {name} from the other wing {theirs} (the wings never import "
+                             "each other)" if mine else f"{module} imports {name} from the wing {theirs}, which "
+                             "stands on it (what the wings share never imports them)")
             continue
         if there[1] > here[1]:
             found.append(f"{module} (layer {here[1]}) imports {name} from a higher layer ({there[1]})")
@@ -75,20 +92,32 @@ def violations(source, module, is_package=False):
 
 
 def tree_modules():
-    """(path, module name, is package) of every module in the rooms' folders."""
+    """(path, module name, is package) of every module in the rooms' folders and their sub-packages."""
     out = []
     for folder, (package, _) in ROOMS.items():
-        for name in sorted(os.listdir(os.path.join(ROOT, folder))):
-            if name.endswith(".py"):
-                stem = name[:-3]
-                is_pkg = stem == "__init__"
-                out.append((os.path.join(ROOT, folder, name), package if is_pkg else f"{package}.{stem}", is_pkg))
+        for here, dirs, files in os.walk(os.path.join(ROOT, folder)):
+            dirs[:] = sorted(d for d in dirs if os.path.exists(os.path.join(here, d, "__init__.py")))
+            sub = os.path.relpath(here, os.path.join(ROOT, folder))
+            pkg = package if sub == "." else ".".join([package, *sub.split(os.sep)])
+            for name in sorted(files):
+                if name.endswith(".py"):
+                    stem = name[:-3]
+                    is_pkg = stem == "__init__"
+                    out.append((os.path.join(here, name), pkg if is_pkg else f"{pkg}.{stem}", is_pkg))
     return out
 
 
 def test_every_room_is_a_package():
     for folder in ROOMS:
         assert os.path.exists(os.path.join(ROOT, folder, "__init__.py")), folder
+    for wing in WINGS:
+        assert os.path.exists(os.path.join(ROOT, *wing.split(".")[1:], "__init__.py")), wing
+
+
+def test_the_walk_finds_the_wings():
+    modules = {module for _, module, _ in tree_modules()}
+    for wing in WINGS:
+        assert wing in modules and any(m.startswith(wing + ".") for m in modules), wing
 
 
 def test_imports_only_go_down():
@@ -105,11 +134,16 @@ def test_imports_only_go_down():
     ("facepetsc.outputs.render", "from facepetsc.solvers import api\n", "sibling"),
     ("facepetsc.preprocess.pipeline", "import facepetsc.outputs.export\n", "sibling"),
     ("facepetsc.schema", "from facepetsc.preprocess.defaults import PARAMETERS\n", "higher layer"),
-    ("facepetsc.solvers.scene", "from facepetsc.bench import plate\n", "higher layer"),
+    ("facepetsc.solvers.surface.scene", "from facepetsc.bench import plate\n", "higher layer"),
     ("facepetsc.bench.plate", "from facepetsc.cli import main\n", "higher layer"),
     ("facepetsc.mesh", "from .cli import main\n", "higher layer"),
     ("facepetsc.bench.surgery", "from solvers.simulate import run_simulation\n", "not installed"),
     ("facepetsc.outputs.render", "from ..solvers import api\n", "sibling"),
+    # the two wings of solvers/ never import each other, and what they share never imports them
+    ("facepetsc.solvers.surface.scene", "from facepetsc.solvers.volume.scene import VolumeScene\n", "other wing"),
+    ("facepetsc.solvers.volume.simulate", "from ..surface.assembly import FEMSystem\n", "other wing"),
+    ("facepetsc.solvers.checks", "from .surface.structure import check_structure\n", "stands on"),
+    ("facepetsc.solvers.plan", "import facepetsc.solvers.volume.scene\n", "stands on"),
 ])
 def test_the_check_catches_upward_and_sideways_imports(module, source, needle):
     found = violations(source, module)
@@ -117,10 +151,16 @@ def test_the_check_catches_upward_and_sideways_imports(module, source, needle):
 
 
 @pytest.mark.parametrize("module, source", [
-    ("facepetsc.cli.cmd_simulate", "from facepetsc.solvers.simulate import run_simulation\n"),
-    ("facepetsc.bench.plate", "from facepetsc.solvers.assembly import FEMSystem\nfrom .tables import emit\n"),
-    ("facepetsc.solvers.scene", "from facepetsc.cylinder import CylinderSurface\nfrom .maps import read_map\n"),
+    ("facepetsc.cli.cmd_simulate", "from facepetsc.solvers.surface.simulate import run_simulation\n"),
+    ("facepetsc.bench.plate", "from facepetsc.solvers.surface.assembly import FEMSystem\nfrom .tables import emit\n"),
+    ("facepetsc.solvers.surface.scene",
+     "from facepetsc.cylinder import CylinderSurface\nfrom ..maps import read_map\n"),
     ("facepetsc.outputs", "from . import render\n"),
+    # a wing imports itself and the modules both wings share
+    ("facepetsc.solvers.volume.scene", "from ..mpi import collective\nfrom .elasticity import VoxelElasticity\n"),
+    ("facepetsc.solvers.surface", "from . import scene\nfrom .. import checks\n"),
+    ("facepetsc.bench.volume", "from facepetsc.solvers.volume.scene import interpolate_nodes\n"
+                               "from facepetsc.solvers.surface.scene import Scene\n"),
 ])
 def test_downward_and_same_room_imports_pass(module, source):
-    assert violations(source, module, is_package=module == "facepetsc.outputs") == []
+    assert violations(source, module, is_package=module in ("facepetsc.outputs", "facepetsc.solvers.surface")) == []

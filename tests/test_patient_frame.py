@@ -14,8 +14,8 @@ from facepetsc.preprocess.phantom import Phantom
 from facepetsc.results import ResultFile
 from facepetsc.schema import read_model
 from facepetsc.solvers.plan import parse_plan
-from facepetsc.solvers.scene import Scene
-from facepetsc.solvers.simulate import run_simulation
+from facepetsc.solvers.surface.scene import Scene
+from facepetsc.solvers.surface.simulate import run_simulation
 
 SPACING = (2.0, 1.0, 1.0)
 SHAPE = (40, 80, 80)

@@ -22,7 +22,7 @@ from petsc_testing import petsc_options
 from facepetsc import cli
 from facepetsc.errors import InputError
 from facepetsc.results import ResultFile
-from facepetsc.solvers.simulate import run_simulation
+from facepetsc.solvers.surface.simulate import run_simulation
 
 RANK, SIZE = PETSc.COMM_WORLD.rank, PETSc.COMM_WORLD.size
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -356,7 +356,7 @@ def test_case_label_and_nothing_from_the_scan_names_the_patient(tmp_path):
 
     from facepetsc.preprocess.dicom import write_dicom
     from facepetsc.preprocess.phantom import Phantom
-    from facepetsc.solvers.simulate import run_simulation
+    from facepetsc.solvers.surface.simulate import run_simulation
     folder = tmp_path / "Doe_Jane_MRN4711"
     folder.mkdir()
     ph = Phantom((40, 80, 80), (2.0, 1.0, 1.0))

@@ -9,8 +9,8 @@ from test_element import random_mesh
 
 from facepetsc import fem, mesh
 from facepetsc.errors import InputError, NumericalError
-from facepetsc.solvers.api import solve
-from facepetsc.solvers.assembly import FEMSystem
+from facepetsc.solvers.surface.api import solve
+from facepetsc.solvers.surface.assembly import FEMSystem
 
 ELEMENTS = ["paper", "hct"]
 PLATE_REFERENCE = 0.001265319064  # clamped square plate, centre, q a^4 / D

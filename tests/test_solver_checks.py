@@ -13,9 +13,9 @@ from scipy.spatial import Delaunay
 from facepetsc import fem, mesh
 from facepetsc.errors import InputError, NumericalError
 from facepetsc.solvers import checks
-from facepetsc.solvers.api import solve
-from facepetsc.solvers.assembly import FEMSystem
 from facepetsc.solvers.checks import options_in_effect, unconstrained_motions
+from facepetsc.solvers.surface.api import solve
+from facepetsc.solvers.surface.assembly import FEMSystem
 
 ELEMENTS = ["paper", "hct"]
 

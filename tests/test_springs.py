@@ -10,19 +10,20 @@ from petsc_testing import petsc_options
 
 from facepetsc import cli, fem
 from facepetsc import mesh as meshlib
+from facepetsc.ct_frame import CTFrame
 from facepetsc.errors import InputError, NumericalError
 from facepetsc.preprocess import springs, tissue
 from facepetsc.preprocess.phantom import HU
 from facepetsc.results import ResultFile
 from facepetsc.schema import read_model
-from facepetsc.solvers.assembly import FEMSystem
 from facepetsc.solvers.options import SCALAR_PREFIX
 from facepetsc.solvers.plan import DEFAULT_FORCE_SCALE, parse_plan
-from facepetsc.solvers.scene import Scene
-from facepetsc.solvers.simulate import run_simulation
-from facepetsc.solvers.spring_system import BlockSpringSolver, spring_blocks, vertex_sums
-from facepetsc.solvers.tissue_rays import RAY_DIRECTIONS, cast_rays, class_tables, sphere_directions
-from facepetsc.solvers.volume_model import LABEL_NAMES, CTFrame
+from facepetsc.solvers.surface.assembly import FEMSystem
+from facepetsc.solvers.surface.scene import Scene
+from facepetsc.solvers.surface.simulate import run_simulation
+from facepetsc.solvers.surface.spring_system import BlockSpringSolver, spring_blocks, vertex_sums
+from facepetsc.solvers.surface.tissue_rays import RAY_DIRECTIONS, cast_rays, class_tables, sphere_directions
+from facepetsc.solvers.volume.scene import LABEL_NAMES
 
 MID = np.array([-500.0, -90.0, -10.0, 65.0, 300.0])   # thresholds halfway between the phantom's HU levels
 
@@ -507,7 +508,7 @@ def test_default_prediction_against_the_volumetric_reference(model_path, model, 
     the 2 mm reference of the shipped CT (0.95 / 0.53 mm, docs/surgery.md), not
     here: this small phantom's coarse reference is itself 1.1-1.8 mm RMS from
     its 1.5 mm run (2, 3 and 4 mm voxels), so it cannot certify 1 mm."""
-    from facepetsc.solvers.simulate_volume import run_volume_simulation
+    from facepetsc.solvers.volume.simulate import run_volume_simulation
     plan = tmp_path / "plan.toml"
     plan.write_text(plan_text())
     ref, _ = run_volume_simulation(model_path, str(plan), str(tmp_path / "volume.h5"), voxel_mm=4.0)

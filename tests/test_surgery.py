@@ -12,8 +12,8 @@ from facepetsc.errors import InputError, NumericalError
 from facepetsc.results import ResultFile
 from facepetsc.schema import read_model
 from facepetsc.solvers.plan import parse_plan
-from facepetsc.solvers.scene import Scene
-from facepetsc.solvers.simulate import run_simulation
+from facepetsc.solvers.surface.scene import Scene
+from facepetsc.solvers.surface.simulate import run_simulation
 
 MANDIBLE = """
 [[segment]]

@@ -9,7 +9,7 @@ from petsc_testing import petsc_options, run_on_three_ranks
 
 from facepetsc import hex8
 from facepetsc.errors import InputError, NumericalError
-from facepetsc.solvers.volume import VoxelElasticity
+from facepetsc.solvers.volume.elasticity import VoxelElasticity
 
 
 @pytest.fixture(autouse=True)
@@ -339,11 +339,12 @@ def test_preallocation_is_exact():
 # ---------------------------------------------------------------- the model on a phantom CT
 
 from facepetsc import cli  # noqa: E402
+from facepetsc.ct_frame import CTFrame  # noqa: E402
 from facepetsc.results import ResultFile  # noqa: E402
 from facepetsc.schema import read_model  # noqa: E402
 from facepetsc.solvers.plan import parse_plan  # noqa: E402
-from facepetsc.solvers.simulate_volume import read_labels, slip_teeth_points  # noqa: E402
-from facepetsc.solvers.volume_model import LABEL_NAMES, CTFrame, VolumeScene, surface_free_vertices  # noqa: E402
+from facepetsc.solvers.volume.scene import LABEL_NAMES, VolumeScene, surface_free_vertices  # noqa: E402
+from facepetsc.solvers.volume.simulate import read_labels, slip_teeth_points  # noqa: E402
 
 PHANTOM_PLAN = """
 [[segment]]

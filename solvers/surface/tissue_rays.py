@@ -7,7 +7,7 @@ uniform in solid angle within a cone of half-angle theta about the inward skin
 normal, are marched through the model's label volume (`/tissue/labels`) to the
 first bone voxel; each is a spring of soft length l (air left out) and series
 stiffness c (1/c the length-weighted mean of 1/c_class, as in the main
-springs). The scene (solvers/scene.py) gives each of the N_i rays of vertex i
+springs). The scene (solvers/surface/scene.py) gives each of the N_i rays of vertex i
 that reach bone the stiffness k_c k_i s c_m / (N_i l_m), s = `ray_share`: the
 vertex's ray stiffness is k_c k_i s times the mean of c/l over its rays (over a
 flat layer of depth h, <cos theta> c / h: 0.67 c / h in a 70 degree cone), near
@@ -15,8 +15,8 @@ bone counts more (1 / l) and bone at the side as much as the solid angle it
 fills. A ray that leaves the body (outside air after tissue) or meets no bone
 within the reach is no spring.
 
-Vectorised over rays (chunks bound memory); CT coordinates through the volume
-model's frame (`volume_model.CTFrame`, given by the scene): the rays read the
+Vectorised over rays (chunks bound memory); CT coordinates through the CT
+grid's frame (facepetsc.ct_frame.CTFrame, given by the scene): the rays read the
 CT-grid labels the volumetric reference coarsens.
 """
 import numpy as np

@@ -23,7 +23,8 @@ from facepetsc import mesh as meshlib
 from facepetsc.errors import InputError, NumericalError
 from facepetsc.fem import DofMap
 
-from .assembly import FEMSystem, check_anchored, check_structure, collective
+from ..mpi import collective
+from .assembly import FEMSystem, check_anchored, check_structure
 
 
 def normalise_prescribed(prescribed: tuple | None, ndof: int, ncomp: int) -> tuple[np.ndarray, np.ndarray]:

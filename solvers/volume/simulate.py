@@ -1,6 +1,6 @@
 """`facepetsc simulate model.h5 --plan plan.toml --model volume --out ref.h5`.
 
-The volumetric reference (solvers/volume_model.py) run as a batch job under
+The volumetric reference (solvers/volume/scene.py) run as a batch job under
 mpirun: every rank reads the model's label volume and the plan, the voxel
 system is distributed, rank 0 writes the result. The result has the surface
 model's schema (per step `displacement` at the skin vertices, `free/vertex`,
@@ -18,17 +18,18 @@ import h5py
 import numpy as np
 from petsc4py import PETSc
 
+from facepetsc.ct_frame import CTFrame
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger
 from facepetsc.paths import claim_result
 from facepetsc.results import ResultWriter
 from facepetsc.schema import atomic_write_text, open_h5, read_model, sha256_file
 
-from .assembly import collective, on_root
-from .checks import check_solver_options, options_in_effect
-from .log_stages import log_stage
-from .plan import load_plan
-from .volume_model import LABEL_NAMES, SOFT_CLASSES, CTFrame, VolumeScene, surface_free_vertices
+from ..checks import check_solver_options, options_in_effect
+from ..log_stages import log_stage
+from ..mpi import collective, on_root
+from ..plan import load_plan
+from .scene import LABEL_NAMES, SOFT_CLASSES, VolumeScene, surface_free_vertices
 
 log = get_logger(__name__)
 
@@ -158,7 +159,7 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
         labels, names = collective(mpicomm, read_labels, model_path)
         plan = collective(mpicomm, load_plan, plan_path)
     with log_stage("facepetsc: start-up"):
-        # CG + GAMG unless the options say otherwise (solvers/volume.py)
+        # CG + GAMG unless the options say otherwise (solvers/volume/elasticity.py)
         collective(mpicomm, check_solver_options, mpicomm.size, "", default_pc="gamg", default_package=None)
         margin = plan.boundary["margin_mm"] if margin_mm is None else float(margin_mm)
         table = collective(mpicomm, young_moduli, model, moduli)

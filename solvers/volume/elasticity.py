@@ -37,8 +37,9 @@ from petsc4py import PETSc
 from facepetsc import hex8
 from facepetsc.errors import InputError, NumericalError
 
-from .assembly import KSP_REASONS, mpi_comm
-from .log_stages import log_stage
+from ..checks import KSP_REASONS
+from ..log_stages import log_stage
+from ..mpi import mpi_comm
 
 DEFAULT_RTOL = 1e-4   # chosen from what it buys: the skin within 0.05 mm of rtol 1e-8 (docs/benchmarks.md)
 # slip penalty, times a typical diagonal entry: the normal constraint is met to ~1/penalty

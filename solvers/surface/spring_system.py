@@ -57,9 +57,9 @@ from scipy.sparse.linalg import splu
 
 from facepetsc.errors import NumericalError
 
-from .assembly import KSP_REASONS
-from .log_stages import log_stage
-from .options import knob
+from ..checks import KSP_REASONS
+from ..log_stages import log_stage
+from ..options import knob
 
 DEFAULT_RTOL = 1e-5
 RESIDUAL_TOL = 1e-6

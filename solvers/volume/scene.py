@@ -22,7 +22,7 @@ cut does, and the translation invariance test). Nodes touching no tissue element
 stiffness). Tissue not face-connected to an anchored element (one with a face
 on bone or on the region's faces) would float: it is dropped (counted in the
 log). With teeth = "slip", tissue nodes touching teeth voxels take only the
-normal component of the teeth's motion (penalty, solvers/volume.py).
+normal component of the teeth's motion (penalty, solvers/volume/elasticity.py).
 
 The skin displacement at a surface vertex is the trilinear interpolation of
 the node field inside its voxel, the weights renormalised over nodes that
@@ -36,40 +36,13 @@ from scipy import ndimage
 from facepetsc import hex8
 from facepetsc.errors import InputError
 
-from .log_stages import log_stage
-from .volume import VoxelElasticity
+from ..log_stages import log_stage
+from .elasticity import VoxelElasticity
 
 LABEL_NAMES = ("outside_air", "inner_air", "dark_fat", "bright_fat", "muscle", "skin", "bone")
 SOFT_CLASSES = ("dark_fat", "bright_fat", "muscle", "skin")
 AIR_CLASSES = ("outside_air", "inner_air")
 MG_MULTIPLE = 8
-
-
-class CTFrame:
-    """Index-aligned millimetres q = (ix sx, iy sy, iz sz) and the file's coordinates p = R q + t."""
-
-    def __init__(self, spacing_zyx, affine=None, origin_xyz=None):
-        spacing_zyx = np.asarray(spacing_zyx, dtype=float)
-        if affine is not None:
-            a = np.asarray(affine, dtype=float).reshape(4, 4)
-            cols = a[:3, [2, 1, 0]]                         # index axes x, y, z
-            self.spacing = np.linalg.norm(cols, axis=0)
-            self.rotation = cols / self.spacing
-            self.translation = a[:3, 3].copy()
-        else:
-            self.spacing = spacing_zyx[::-1].copy()
-            self.rotation = np.eye(3)
-            self.translation = np.zeros(3) if origin_xyz is None else np.asarray(origin_xyz, dtype=float)
-
-    @classmethod
-    def from_attrs(cls, attrs):
-        return cls(attrs["spacing_mm"], attrs.get("ct_affine"), attrs.get("origin_mm"))
-
-    def to_grid(self, p):
-        return (np.asarray(p, dtype=float) - self.translation) @ self.rotation
-
-    def from_grid(self, q):
-        return np.asarray(q, dtype=float) @ self.rotation.T + self.translation
 
 
 def membership(n_ct, ct_step, lo, h, n):
@@ -195,7 +168,7 @@ class VolumeScene:
         """The label map's value at the CT voxel nearest each point (None without a map)."""
         if self.segment_labels is None:
             return None
-        idx = np.rint(self.frame.to_grid(points) / self.frame.spacing).astype(np.int64)[:, ::-1]   # z y x
+        idx = self.frame.voxel_index(points)
         idx = np.clip(idx, 0, np.array(self.segment_labels.shape) - 1)
         return self.segment_labels[idx[:, 0], idx[:, 1], idx[:, 2]]
 
@@ -355,7 +328,7 @@ def surface_free_vertices(model, plan):
 
     from facepetsc import texture
 
-    from .maps import read_map
+    from ..maps import read_map
     skin = np.asarray(model["skin/vertices"], dtype=float)
     b = plan.boundary
     if b["mode"] == "map":

@@ -22,9 +22,9 @@ stiffness c_k, area weight k_i and force scale k_c:
   layer is stiff, a thick one soft) and transverse stiffness tau k, tangent
   k (s s^T + tau (I - s s^T)); springs ending on teeth act along the tooth's
   normal only. (K (x) I_3 + S) d = sum_j S_ij T_j, a block-3 system
-  (solvers/spring_system.py). Pulled obliquely, the skin moves sideways and
+  (solvers/surface/spring_system.py). Pulled obliquely, the skin moves sideways and
   vertically too; the whole skull translated still moves the whole skin.
-  Distributed attachment (solvers/tissue_rays.py): a share s = `ray_share`
+  Distributed attachment (solvers/surface/tissue_rays.py): a share s = `ray_share`
   of each free vertex's stiffness goes to rays through the tissue to all the
   bone the vertex sees in a cone about its inward normal (moving and fixed);
   the main spring and struts keep 1 - s.
@@ -42,18 +42,19 @@ from scipy.spatial import cKDTree
 
 from facepetsc import fem, texture
 from facepetsc import mesh as meshlib
+from facepetsc.ct_frame import CTFrame
 from facepetsc.cylinder import CylinderSurface
 from facepetsc.errors import InputError
 
-from .assembly import FEMSystem, check_structure, collective, mpi_comm
-from .checks import check_solver_options
+from ..checks import check_solver_options
+from ..log_stages import log_stage
+from ..maps import read_map, variation_factor
+from ..mpi import collective, mpi_comm
+from ..options import SCALAR_PREFIX
+from .assembly import FEMSystem, check_structure
 from .initialisation import init_lsq, init_range, init_seed, surface_distance
-from .log_stages import log_stage
-from .maps import read_map, variation_factor
-from .options import SCALAR_PREFIX
 from .spring_system import BlockSpringSolver, spring_blocks
 from .tissue_rays import cast_rays, class_tables
-from .volume_model import CTFrame
 
 MIN_SPRING_LENGTH_MM = 1.0  # a spring to bone right under the skin: its stiffness ~ 1 / l stays bounded
 
@@ -281,7 +282,7 @@ class Scene:
             r["length"], MIN_SPRING_LENGTH_MM)
 
     def tissue_rays(self, mpicomm):
-        """The free vertices' ray springs (solvers/tissue_rays.py) with their bone
+        """The free vertices' ray springs (solvers/surface/tissue_rays.py) with their bone
         ends' segment (-1 fixed), teeth flag and bone normal; None without rays.
         Each rank casts the rays of a contiguous share of the vertices; gathered in
         rank order they are the one-rank list, identical on every rank."""

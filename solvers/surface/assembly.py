@@ -27,49 +27,16 @@ from facepetsc import fem
 from facepetsc import mesh as meshlib
 from facepetsc.errors import InputError, NumericalError
 
-from . import checks
-from .checks import (
-    KSP_REASONS,  # noqa: F401 (solvers/volume.py imports it from here)
+from .. import checks
+from ..checks import (
     SolveCheck,
     check_solver_options,
     ksp_reason_name,
     wants_ksp_output,
 )
-from .log_stages import log_stage
+from ..log_stages import log_stage
+from ..mpi import collective, mpi_comm
 from .partition import dual_graph, partition_triangles
-
-
-def mpi_comm(comm):
-    """(PETSc communicator, mpi4py communicator) from either kind or None."""
-    if comm is None:
-        comm = PETSc.COMM_WORLD
-    if isinstance(comm, PETSc.Comm):
-        return comm, comm.tompi4py()
-    return PETSc.Comm(comm), comm  # an mpi4py communicator
-
-
-def collective(mpicomm, func, *args, **kwargs):
-    """Run func on every rank; if it raises anywhere, raise on every rank.
-
-    Keeps ranks from going alone into the next collective call (a deadlock)."""
-    error = None
-    try:
-        result = func(*args, **kwargs)
-    except Exception as exc:  # re-raised below, on all ranks
-        error, result = exc, None
-    messages = mpicomm.allgather(None if error is None else f"{type(error).__name__}: {error}")
-    if error is not None:
-        raise error
-    failed = [(r, m) for r, m in enumerate(messages) if m is not None]
-    if failed:
-        rank, message = failed[0]
-        raise NumericalError(f"rank {rank} failed: {message}")
-    return result
-
-
-def on_root(mpicomm, func, *args, **kwargs):
-    """Run func on rank 0 only (file output); an error there is raised on every rank."""
-    return collective(mpicomm, func if mpicomm.rank == 0 else (lambda *a, **k: None), *args, **kwargs)
 
 
 def set_default_solver(ksp):

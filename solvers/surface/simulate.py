@@ -19,11 +19,11 @@ from facepetsc.paths import OutputClaim, claim_result
 from facepetsc.results import ResultWriter, partial_path
 from facepetsc.schema import read_model, sha256_file
 
-from .assembly import collective, on_root
-from .checks import options_in_effect
-from .inputs import validate_model
-from .log_stages import log_stage
-from .plan import load_plan
+from ..checks import options_in_effect
+from ..inputs import validate_model
+from ..log_stages import log_stage
+from ..mpi import collective, on_root
+from ..plan import load_plan
 from .scene import Scene, check_scene_solver_options
 
 log = get_logger(__name__)
