@@ -12,7 +12,8 @@ import time
 import numpy as np
 
 from facepetsc import fem, mesh
-from facepetsc.solvers.surface.assembly import FEMSystem, check_anchored
+from facepetsc.solvers.surface.assembly import FEMSystem
+from facepetsc.solvers.surface.structure import check_anchored
 
 from .tables import emit, fem_rows, median_row
 

@@ -1,12 +1,8 @@
-"""Is a linear solve believable? Two checks every solver path runs.
+"""Is a linear solve believable? The checks of every solver path, both models.
 
-Structure, before the solve: the motions the surface energy leaves free.
-Per connected free region the zero-energy motions of the energy (DESIGN.md
-2.4) are the affine ones, w = c0 + c1 u + c2 v (bending alone; stretching
-removes the tilts, only where alpha > 0); a region is singular when one of
-them vanishes on every prescribed DOF and every spring of the region, and
-ill-conditioned when one does nearly (the prescribed points almost on a line).
-DOFs that only triangles with alpha = beta = 0 touch are free outright.
+Before the solve, the solver options (check_solver_options); the C1 system's
+structure, the motions its energy leaves free, is the surface model's own
+check (solvers/surface/structure.py).
 
 The true residual, after every KSP solve. A direct solve is judged by the
 componentwise backward error (Oettli-Prager)
@@ -37,17 +33,12 @@ from typing import Any, Callable
 import numpy as np
 import scipy.sparse as sp
 from petsc4py import PETSc  # initialised by facepetsc.cli with the command line's PETSc options
-from scipy.sparse.csgraph import connected_components
 
 from facepetsc.errors import InputError, NumericalError
 
 from .options import SCALAR_PREFIX, knob, knobs_in_effect
 
 CHECK_KNOBS = ("facepetsc_backward_error_tol", "facepetsc_refine_max_it", "facepetsc_residual_slack")
-# a motion the constraints hold only at this relative level counts as free (rounding) ...
-SINGULAR_RATIO = 1e-10
-# ... and below this one as held too weakly for double precision
-WEAK_RATIO = 1e-6
 # packages that factor sequential matrices only
 SEQUENTIAL_SOLVERS = {"cholmod", "umfpack", "klu", "superlu", "petsc", "spqr", "mkl_pardiso", "lusol",
                       "bas", "essl", "matlab", "cusparse"}
@@ -58,205 +49,6 @@ MONITOR_OPTIONS = ("ksp_monitor", "ksp_monitor_true_residual", "ksp_converged_re
 def check_options() -> dict[str, float]:
     """The check tolerances: the options database's, else their defaults (KNOB_DEFAULTS)."""
     return {key: float(knob(key)) for key in CHECK_KNOBS}
-
-
-# ------------------------------------------------------------ structure
-
-
-def _affine_rows(dofmap, dofs, centre, scale):
-    """Each DOF's value on the affine modes (1, (u-uc)/L, (v-vc)/L), unit rows (n, 3)."""
-    nv = dofmap.nv
-    rows = np.zeros((len(dofs), 3))
-    vertex = dofs < 3 * nv
-    comp = dofs % 3
-    vid = dofs // 3
-    value = vertex & (comp == 0)
-    p = dofmap.points[vid[value]]
-    rows[value, 0] = 1.0
-    rows[value, 1:] = (p - centre[value]) / scale[value, None]
-    rows[vertex & (comp == 1), 1] = 1.0
-    rows[vertex & (comp == 2), 2] = 1.0
-    edge = ~vertex
-    rows[edge, 1:] = dofmap.edge_normals()[dofs[edge] - 3 * nv]
-    return rows / np.linalg.norm(rows, axis=1)[:, None]
-
-
-def _snapped(point, scale):
-    """A point (u, v) as a message prints it: coordinates at rounding level of the
-    region's size are 0.0 (the tolerance that puts a prescribed vertex on the line)."""
-    point = np.array(point, dtype=float)
-    point[np.abs(point) <= 1e-9 * scale] = 0.0
-    return point
-
-
-def _describe(c, centre, scale, points, prescribed_vertices):
-    """Words for the motion w = c0 + c1 (u-uc)/L + c2 (v-vc)/L."""
-    c = np.asarray(c, dtype=float)
-    c = c / np.abs(c).max()
-    if np.hypot(c[1], c[2]) <= 1e-8:
-        return "a translation (the same w added everywhere)"
-    g = c[1:] / np.hypot(c[1], c[2])
-    through = centre - c[0] * scale * c[1:] / (c[1] ** 2 + c[2] ** 2)
-    shown = _snapped(through, scale)
-    axis = np.array([-g[1], g[0]])
-    # rounding-level components are zero (an SVD gives -7e-18 or +7e-18 depending on the BLAS),
-    # then one sign for a line: the first non-zero component positive
-    axis[np.abs(axis) <= 1e-12] = 0.0
-    axis = axis * np.sign(axis[np.flatnonzero(axis)[0]])
-    # the z flag: a number that rounds to zero prints without a sign
-    text = (f"a tilt about the line through (u, v) = ({shown[0]:z.4g}, {shown[1]:z.4g}) "
-            f"along ({axis[0]:z.3f}, {axis[1]:z.3f})")
-    if len(prescribed_vertices):
-        # the motion vanishes on the line: name the prescribed vertex it turns about when there is one
-        d = np.abs((points[prescribed_vertices] - through) @ g)
-        on = prescribed_vertices[d <= 1e-9 * scale]
-        if len(on) == 1:
-            text += f" (through prescribed vertex {int(on[0])})"
-    return text
-
-
-def unconstrained_motions(dofmap, active, fixed, alpha, beta, nodal_stiffness=None) -> list[tuple[str, str]]:
-    """The zero-energy motions of the free DOFs the constraints do not stop.
-
-    dofmap: fem.DofMap; active: the triangles with a free DOF; fixed (ndof,) bool;
-    alpha, beta (nt, 3); nodal_stiffness (ndof,) or None. Returns a list of
-    (kind, sentence), kind "singular" (free to rounding) or "weak" (held at a
-    relative level below WEAK_RATIO); empty when every motion is held."""
-    nt = len(dofmap.triangles)
-    a = np.broadcast_to(np.asarray(alpha, dtype=float), (nt, 3))[active]
-    b = np.broadcast_to(np.asarray(beta, dtype=float), (nt, 3))[active]
-    held = fixed.copy()
-    if nodal_stiffness is not None:
-        held |= np.asarray(nodal_stiffness, dtype=float).reshape(dofmap.ndof, -1)[:, 0] > 0
-    cell_dofs = dofmap.cell_dofs[active]
-    zero = ~(a.any(axis=1) | b.any(axis=1))
-    found = []
-    if zero.all():
-        return [("singular", "alpha = beta = 0 on every free triangle: the surface has no stiffness "
-                             "(set alpha or beta > 0 in the plan's [material])")]
-    stiff = np.zeros(dofmap.ndof, dtype=bool)
-    stiff[cell_dofs[~zero].ravel()] = True
-    loose = np.zeros(dofmap.ndof, dtype=bool)
-    loose[cell_dofs[zero].ravel()] = True
-    loose &= ~stiff & ~held
-    if loose.any():
-        first = int(np.flatnonzero(loose)[0])
-        where = (f"vertex {first // 3}" if first < 3 * dofmap.nv
-                 else f"edge {first - 3 * dofmap.nv}")
-        found.append(("singular", f"{int(loose.sum())} free DOF(s) (the first at {where}) belong only to "
-                                  f"triangles with alpha = beta = 0: nothing resists them"))
-    # regions: stiff triangles linked through shared free DOFs (a bipartite graph triangle - DOF)
-    cells = np.flatnonzero(~zero)
-    cd = cell_dofs[cells]
-    free_entry = ~fixed[cd]
-    nc = len(cells)
-    rows = np.repeat(np.arange(nc), 12)[free_entry.ravel()]
-    cols = nc + cd.ravel()[free_entry.ravel()]
-    n = nc + dofmap.ndof
-    graph = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
-    _, labels = connected_components(graph, directed=False)
-    _, region = np.unique(labels[:nc], return_inverse=True)
-    nreg = int(region.max()) + 1
-    ac, bc = a[cells], b[cells]
-    bend_pd = (bc > 0).all(axis=1)
-    stretch_pd = (ac[:, 0] > 0) & (ac[:, 2] > 0) & (4 * ac[:, 0] * ac[:, 2] > ac[:, 1] ** 2)
-    # a region with a triangle whose energy is neither: more zero-energy motions
-    # than the affine ones; left to the residual check
-    unknown = np.bincount(region, weights=~(bend_pd | stretch_pd), minlength=nreg) > 0
-    # region centre and size from its triangles' vertices
-    tri = dofmap.triangles[active][cells]
-    cnt = np.bincount(region, minlength=nreg) * 3.0
-    centre = np.stack([np.bincount(np.repeat(region, 3), weights=dofmap.points[tri.ravel(), k], minlength=nreg)
-                       for k in range(2)], axis=1) / cnt[:, None]
-    span = dofmap.points[tri.ravel()] - centre[np.repeat(region, 3)]
-    scale = np.sqrt(np.bincount(np.repeat(region, 3), weights=(span ** 2).sum(axis=1), minlength=nreg) / cnt)
-    scale = np.maximum(scale, 1e-300)
-    # constraint rows: (region, held DOF) pairs
-    held_entry = held[cd]
-    pair_region = np.repeat(region, 12)[held_entry.ravel()]
-    pair_dof = cd.ravel()[held_entry.ravel()]
-    if len(pair_dof):
-        key = np.unique(pair_region * dofmap.ndof + pair_dof)
-        pair_region, pair_dof = key // dofmap.ndof, key % dofmap.ndof
-    rows = _affine_rows(dofmap, pair_dof, centre[pair_region], scale[pair_region])
-    order = np.argsort(pair_region, kind="stable")
-    bounds = np.searchsorted(pair_region[order], np.arange(nreg + 1))
-    # stretching energy of the tilts (per unit tilt in the scaled coordinates)
-    p = dofmap.points
-    area = np.abs(np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]])) / 2
-    stretch = np.zeros((nreg, 3, 3))
-    for (i, j), col in (((1, 1), 0), ((2, 2), 2), ((1, 2), 1)):
-        stretch[:, i, j] = np.bincount(region, weights=area * ac[:, col] / (2 if i != j else 1), minlength=nreg)
-    stretch[:, 2, 1] = stretch[:, 1, 2]
-    prescribed_vertices = np.flatnonzero(fixed[0:3 * dofmap.nv:3])
-    for k in np.flatnonzero(~unknown):
-        block = rows[order[bounds[k]:bounds[k + 1]]]
-        if len(block):
-            _, s, vt = np.linalg.svd(block, full_matrices=False)
-            s = np.concatenate([s, np.zeros(3 - len(s))])
-            vt = np.concatenate([vt, np.linalg.svd(vt, full_matrices=True)[2][len(vt):]]) if len(vt) < 3 else vt
-        else:
-            s, vt = np.zeros(3), np.eye(3)
-        top = max(s[0], 1.0)
-        small = s <= WEAK_RATIO * top
-        if not small.any():
-            continue
-        basis = vt[small].T
-        q = basis.T @ stretch[k] @ basis
-        qtop = np.trace(stretch[k])
-        mu, w = np.linalg.eigh(q)
-        free = [(basis @ w[:, j], float(np.linalg.norm(block @ (basis @ w[:, j])) / top) if len(block) else 0.0)
-                for j in range(len(mu)) if not (qtop > 0 and mu[j] > 1e-12 * qtop)]
-        if not free:
-            continue
-        ntri = int((region == k).sum())
-        where = (f"free region {k + 1} of {nreg} ({ntri} triangles)" if nreg > 1
-                 else f"the free region ({ntri} triangles)")
-        level = max(lv for _, lv in free)
-        text = _describe_all([c for c, _ in free], centre[k], scale[k], p, prescribed_vertices)
-        if level <= SINGULAR_RATIO:
-            found.append(("singular", f"{text} costs no energy in {where}: no prescribed DOF or spring stops it"))
-        else:
-            found.append(("weak", f"{text} is held only weakly in {where} (to {level:.0e} of the region's "
-                                  "size: the prescribed DOFs nearly allow it)"))
-    return found
-
-
-def _describe_all(modes, centre, scale, points, prescribed_vertices):
-    """Words for a set of free affine motions (1 to 3 of them)."""
-    if len(modes) == 3:
-        return "a translation or a tilt in any direction (w = a + b u + c v)"
-    if len(modes) == 2:
-        m = np.array(modes)
-        grad = m[:, 1:]
-        if abs(np.linalg.det(grad)) > 1e-8 * np.abs(grad).max() ** 2:
-            # both vanish at one point: every tilt about it
-            xy = np.linalg.solve(grad, -m[:, 0])
-            point = centre + scale * xy
-            shown = _snapped(point, scale)
-            text = f"a tilt in any direction about (u, v) = ({shown[0]:z.4g}, {shown[1]:z.4g})"
-            if len(prescribed_vertices):
-                d = np.linalg.norm(points[prescribed_vertices] - point, axis=1)
-                near = prescribed_vertices[d <= 1e-9 * scale]
-                if len(near):
-                    text += f" (prescribed vertex {int(near[0])}, whose w alone is held)"
-            return text
-        return " and ".join(_describe(c, centre, scale, points, prescribed_vertices) for c in modes)
-    return _describe(modes[0], centre, scale, points, prescribed_vertices)
-
-
-def check_structure(dofmap, active, fixed, alpha, beta, nodal_stiffness=None) -> None:
-    """NumericalError naming the first free or weakly held motion, if any."""
-    motions = unconstrained_motions(dofmap, active, fixed, alpha, beta, nodal_stiffness)
-    if not motions:
-        return
-    singular = [text for kind, text in motions if kind == "singular"]
-    more = f" ({len(motions) - 1} more)" if len(motions) > 1 else ""
-    if singular:
-        raise NumericalError(f"singular system: {singular[0]}{more}. Prescribe w at three vertices not on a "
-                             "line, clamp part of the boundary, or add stretching (alpha > 0)")
-    raise NumericalError(f"ill-conditioned system (not singular): {motions[0][1]}{more}; double precision "
-                         "cannot resolve it. Prescribe DOFs that are farther apart")
 
 
 # ------------------------------------------------------------ residual

@@ -12,10 +12,11 @@ from scipy.spatial import Delaunay
 
 from facepetsc import fem, mesh
 from facepetsc.errors import InputError, NumericalError
-from facepetsc.solvers import checks
-from facepetsc.solvers.checks import options_in_effect, unconstrained_motions
+from facepetsc.solvers.checks import options_in_effect
+from facepetsc.solvers.surface import structure as checks
 from facepetsc.solvers.surface.api import solve
 from facepetsc.solvers.surface.assembly import FEMSystem
+from facepetsc.solvers.surface.structure import unconstrained_motions
 
 ELEMENTS = ["paper", "hct"]
 

@@ -24,7 +24,8 @@ from facepetsc.errors import InputError, NumericalError
 from facepetsc.fem import DofMap
 
 from ..mpi import collective
-from .assembly import FEMSystem, check_anchored, check_structure
+from .assembly import FEMSystem
+from .structure import check_anchored, check_structure
 
 
 def normalise_prescribed(prescribed: tuple | None, ndof: int, ncomp: int) -> tuple[np.ndarray, np.ndarray]:

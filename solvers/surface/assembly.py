@@ -21,13 +21,11 @@ import time
 import numpy as np
 import scipy.sparse as sp
 from petsc4py import PETSc  # initialised by facepetsc.cli with the command line's PETSc options
-from scipy.sparse.csgraph import connected_components
 
 from facepetsc import fem
 from facepetsc import mesh as meshlib
 from facepetsc.errors import InputError, NumericalError
 
-from .. import checks
 from ..checks import (
     SolveCheck,
     check_solver_options,
@@ -36,7 +34,7 @@ from ..checks import (
 )
 from ..log_stages import log_stage
 from ..mpi import collective, mpi_comm
-from .partition import dual_graph, partition_triangles
+from .partition import partition_triangles
 
 
 def set_default_solver(ksp):
@@ -452,30 +450,3 @@ class FEMSystem:
             if obj is not None:
                 obj.destroy()
         self.ksp = self.mat = None
-
-
-def check_anchored(system, nodal_stiffness=None):
-    """Raise NumericalError if some connected free region has no rigid value DOF
-    and no spring: its energy is translation invariant, K is singular."""
-    dm = system.dofmap
-    tris = dm.triangles[system.active]
-    xadj, adjncy = dual_graph(tris)
-    graph = sp.csr_matrix((np.ones(len(adjncy)), adjncy, xadj), shape=(len(tris),) * 2)
-    ncomp, labels = connected_components(graph, directed=False)
-    anchored_vertex = system.fixed[0:3 * dm.nv:3].copy()
-    if nodal_stiffness is not None:
-        anchored_vertex |= np.asarray(nodal_stiffness)[0:3 * dm.nv:3] > 0
-    anchored = np.zeros(ncomp, dtype=bool)
-    np.logical_or.at(anchored, np.repeat(labels, 3), anchored_vertex[tris.ravel()])
-    if not anchored.all():
-        sizes = np.bincount(labels, minlength=ncomp)[~anchored]
-        raise NumericalError(
-            f"singular system: {int((~anchored).sum())} free region(s) ({sizes.tolist()} triangles) "
-            "have no rigid vertex value (w) and no spring: a translation costs no energy. "
-            "Make part of the boundary rigid.")
-
-
-def check_structure(system, alpha, beta, nodal_stiffness=None):
-    """NumericalError naming a motion the energy leaves free or holds too weakly
-    (solvers/checks.py): the singular systems a factorisation would still 'solve'."""
-    checks.check_structure(system.dofmap, system.active, system.fixed, alpha, beta, nodal_stiffness)

@@ -51,9 +51,10 @@ from ..log_stages import log_stage
 from ..maps import read_map, variation_factor
 from ..mpi import collective, mpi_comm
 from ..options import SCALAR_PREFIX
-from .assembly import FEMSystem, check_structure
+from .assembly import FEMSystem
 from .initialisation import init_lsq, init_range, init_seed, surface_distance
 from .spring_system import BlockSpringSolver, spring_blocks
+from .structure import check_structure
 from .tissue_rays import cast_rays, class_tables
 
 MIN_SPRING_LENGTH_MM = 1.0  # a spring to bone right under the skin: its stiffness ~ 1 / l stays bounded
