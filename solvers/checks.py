@@ -1,30 +1,32 @@
-"""Is a linear solve believable? The checks of every solver path, both models.
+"""Is a linear solve believable? The checks every solve of both models runs.
 
-Before the solve, the solver options (check_solver_options); the C1 system's
-structure, the motions its energy leaves free, is the surface model's own
-check (solvers/surface/structure.py).
+Before any work, the solver options, each solve under its own options prefix
+(check_solver_options; solvers/options.py SOLVER_PREFIXES): the checks read
+the database without querying it, so they never count an option as used.
+The C1 system's structure, the motions its energy leaves free, is the
+surface model's own check before its solve (solvers/surface/structure.py).
 
-The true residual, after every KSP solve. A direct solve is judged by the
-componentwise backward error (Oettli-Prager)
+After every KSP solve, its converged reason (check_converged) and its true
+residual r = b - A x. A direct solve is judged by the componentwise backward
+error (Oettli-Prager)
 
-    omega = max_i |b - K x|_i / (|K| |x| + |b|)_i,
+    omega = max_i |b - A x|_i / (|A| |x| + |b|)_i,
 
 which scaling of rows and of DOFs (values against derivatives) cannot fool,
 and improved by iterative refinement with the same factor when it is too
 large; ||r|| / ||b|| cannot be met in double precision by accurate solutions
-of systems with cond(K) ~ 1e13 and is not used for them. An iterative KSP is
-held to what it reported: the true (unpreconditioned) residual must meet its
-rtol, unless its solution is as good as a direct one (omega below the
-tolerance).
+of systems with cond(A) ~ 1e13 and is not used for them (SolveCheck). An
+iterative KSP is held to what it reported (check_residual): the true
+residual must meet its rtol, ||r|| <= slack max(rtol ||b||, atol), unless
+its solution is as good as a direct one (omega at or below the tolerance,
+where |A| is at hand). The same rule for every iterative solve: the surface
+model's scalar solve (SolveCheck), its block-3 spring CG and the volume
+model's CG.
 
 Options (PETSc options database; defaults and meanings in solvers/options.py KNOBS):
   -facepetsc_backward_error_tol  1e-12   accept a solution with omega at or below this
   -facepetsc_refine_max_it       3       iterative refinement steps of a direct solve
-  -facepetsc_residual_slack      10      an iterative KSP's true residual may exceed rtol*||b|| by this
-
-The solver options are checked before any work, each solve under its own
-options prefix (solvers/options.py SOLVER_PREFIXES); the checks read the
-database without querying it, so they never count an option as used.
+  -facepetsc_residual_slack      10      an iterative KSP's true residual may exceed max(rtol ||b||, atol) by this
 """
 from __future__ import annotations
 
@@ -51,7 +53,17 @@ def check_options() -> dict[str, float]:
     return {key: float(knob(key)) for key in CHECK_KNOBS}
 
 
-# ------------------------------------------------------------ residual
+# ------------------------------------------------------------ after the solve
+
+
+KSP_REASONS = {getattr(PETSc.KSP.ConvergedReason, k): k for k in dir(PETSc.KSP.ConvergedReason)
+               if not k.startswith("_") and isinstance(getattr(PETSc.KSP.ConvergedReason, k), int)}
+NORM_NAMES = {v: k.lower() for k, v in vars(PETSc.KSP.NormType).items() if isinstance(v, int)}
+
+
+def ksp_reason_name(reason: int) -> str:
+    """The name of a KSP converged reason (CONVERGED_RTOL, DIVERGED_ITS, ...)."""
+    return KSP_REASONS.get(reason, str(reason))
 
 
 def is_direct(ksp) -> bool:
@@ -64,6 +76,72 @@ def wants_ksp_output(prefix: str = "") -> bool:
     through KSPSolve so it prints."""
     opts = PETSc.Options()
     return any(opts.hasName(prefix + name) for name in MONITOR_OPTIONS)
+
+
+def _solver_words(ksp) -> str:
+    p = ksp.getOptionsPrefix() or ""
+    return f"-{p}ksp_type {ksp.getType()} -{p}pc_type {ksp.getPC().getType()}"
+
+
+def check_converged(ksp, what: str = "KSP") -> str:
+    """The converged reason of the KSP's last solve, by name; NumericalError when it diverged.
+
+    Args:
+        ksp: the solver, after KSPSolve.
+        what: the solve's name in the message.
+    """
+    reason = ksp.getConvergedReason()
+    if reason < 0:
+        raise NumericalError(f"{what} did not converge: {ksp_reason_name(reason)} after "
+                             f"{ksp.getIterationNumber()} iterations ({_solver_words(ksp)})")
+    return ksp_reason_name(reason)
+
+
+def check_residual(ksp, rnorm: float, bnorm: float, reason: str = "converged", omega: float | None = None,
+                   at_least: float = 0.0, what: str = "", remedy: str = "") -> float:
+    """Accept an iterative solve's true residual, or raise NumericalError (one column).
+
+    Held to what the KSP was asked: ||r|| <= slack max(rtol ||b||, atol)
+    (-facepetsc_residual_slack), or at_least ||b|| where that is more; a solution
+    whose backward error omega is at or below -facepetsc_backward_error_tol is as
+    good as a direct one and passes too.
+
+    Args:
+        ksp: the solver (its tolerances, prefix and norm type).
+        rnorm, bnorm: ||b - A x|| and ||b|| (2-norms over all ranks).
+        reason: the KSP's converged reason, for the message.
+        omega: the componentwise backward error, None where |A| is not at hand.
+        at_least: a relative allowance below which the residual always passes.
+        what: the solve's name at the start of the message ("" none).
+        remedy: a last clause naming what would work instead ("" none).
+
+    Returns:
+        The relative residual ||r|| / ||b|| (||r|| when b = 0).
+    """
+    rel = rnorm / bnorm if bnorm > 0 else rnorm
+    if not np.isfinite(rnorm):
+        raise NumericalError(f"{what + ': ' if what else ''}the solution has NaN/Inf entries: the system is "
+                             f"singular or the solver broke down ({_solver_words(ksp)})")
+    options = check_options()
+    rtol, atol, _, _ = ksp.getTolerances()
+    slack = options["facepetsc_residual_slack"]
+    allowed = max(slack * max(rtol * bnorm, atol), at_least * bnorm)
+    if rnorm <= allowed or (omega is not None and omega <= options["facepetsc_backward_error_tol"]):
+        return rel
+    p, norm = ksp.getOptionsPrefix() or "", ksp.getNormType()
+    if norm == PETSc.KSP.NormType.NONE:
+        cause = "the KSP tested no residual at all"
+    elif norm != PETSc.KSP.NormType.UNPRECONDITIONED:
+        cause = (f"the {NORM_NAMES.get(norm, norm)} norm the KSP tested hides an ill-conditioned system "
+                 f"(-{p}ksp_norm_type unpreconditioned tests the true one)")
+    else:
+        cause = "its own residual drifted from the true one: the system is singular or badly conditioned"
+    limit = f"{slack:g} x rtol {rtol:.0e}" + (f", at least {at_least:.0e}" if at_least else "")
+    backward = f"; backward error {omega:.1e}" if omega is not None else ""
+    raise NumericalError(
+        f"{what + ': ' if what else ''}{_solver_words(ksp)} reported {reason}, but the true residual leaves a "
+        f"relative residual of {rel:.2e} (||b - A x|| / ||b||; allowed {limit}{backward}): {cause}"
+        + (f"; {remedy}" if remedy else ""))
 
 
 def csr_abs_matvec(mat, mpicomm) -> Callable[[np.ndarray], np.ndarray]:
@@ -80,16 +158,28 @@ def csr_abs_matvec(mat, mpicomm) -> Callable[[np.ndarray], np.ndarray]:
 
 
 class SolveCheck:
-    """The true residual of K x = b after a KSP solve, on every rank.
+    """The true residual of A x = b after a KSP solve, on every rank.
 
-    ksp: the solver (its operator is K); mpicomm: mpi4py communicator;
-    abs_matvec: |K| |x| for owned rows (nlocal, ncomp) (default: from K's CSR)."""
+    A direct solve is judged by its backward error and refined with its factor
+    (the |A| |x| it needs: abs_matvec, else from A's CSR, built when first
+    needed); an iterative one by check_residual, with the backward error as
+    further evidence when abs_matvec is given.
 
-    def __init__(self, ksp, mpicomm, abs_matvec: Callable[[np.ndarray], np.ndarray] | None = None):
+    Args:
+        ksp: the solver (its operator is A).
+        mpicomm: the mpi4py communicator.
+        abs_matvec: |A| |x| for owned rows (nlocal, ncomp) -> (nlocal, ncomp), or None.
+        what, remedy: check_residual's words for this solve.
+    """
+
+    def __init__(self, ksp, mpicomm, abs_matvec: Callable[[np.ndarray], np.ndarray] | None = None,
+                 what: str = "", remedy: str = ""):
         self.ksp = ksp
         self.mpicomm = mpicomm
         self.mat = ksp.getOperators()[0]
-        self.abs_matvec = abs_matvec or csr_abs_matvec(self.mat, mpicomm)
+        self.abs_matvec = abs_matvec
+        self.with_omega = abs_matvec is not None or is_direct(ksp)
+        self.what, self.remedy = what, remedy
         self.options = check_options()
 
     def _max(self, value):
@@ -99,7 +189,7 @@ class SolveCheck:
         return float(np.sqrt(self.mpicomm.allreduce(float(np.sum(a * a)))))
 
     def measure(self, b_local, x_local):
-        """(residual (nlocal, ncomp), omega per column, ||r||/||b|| per column)."""
+        """(residual (nlocal, ncomp), omega per column (None without |A|), ||r||/||b|| per column)."""
         x, y = self.mat.createVecs()
         try:
             r = np.empty_like(b_local)
@@ -110,10 +200,14 @@ class SolveCheck:
         finally:
             x.destroy()
             y.destroy()
-        denom = self.abs_matvec(x_local) + np.abs(b_local)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.where(denom > 0, np.abs(r) / denom, np.where(r == 0, 0.0, np.inf))
-        omega = [self._max(ratio[:, c].max(initial=0.0)) for c in range(r.shape[1])]
+        omega = [None] * r.shape[1]
+        if self.with_omega:
+            if self.abs_matvec is None:
+                self.abs_matvec = csr_abs_matvec(self.mat, self.mpicomm)
+            denom = self.abs_matvec(x_local) + np.abs(b_local)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.where(denom > 0, np.abs(r) / denom, np.where(r == 0, 0.0, np.inf))
+            omega = [self._max(ratio[:, c].max(initial=0.0)) for c in range(r.shape[1])]
         rel = []
         for c in range(r.shape[1]):
             bn = self._norm2(b_local[:, c])
@@ -123,87 +217,55 @@ class SolveCheck:
     def verify(self, b_local, x_local, reasons=None) -> dict[str, Any]:
         """Accept x (refining it in place for a direct solve) or raise NumericalError.
 
-        b_local, x_local (nlocal, ncomp) owned rows. Returns backward_error,
-        relative_residual (lists per column) and refinements."""
-        tol = self.options["facepetsc_backward_error_tol"]
+        Args:
+            b_local, x_local: (nlocal, ncomp) owned rows of the right-hand sides and solutions.
+            reasons: the KSP's converged reason per column (for the message), or None.
+
+        Returns:
+            backward_error, relative_residual (lists per column) and refinements.
+        """
         b_local = np.asarray(b_local, dtype=float).reshape(len(b_local), -1)
         bad = self._max((~np.isfinite(x_local)).sum())
         if bad:
             raise NumericalError(f"the solution has {int(bad)} NaN/Inf entries: the system is singular "
                                  "or the solver broke down")
         r, omega, rel = self.measure(b_local, x_local)
-        ksp, pc = self.ksp, self.ksp.getPC()
-        p = ksp.getOptionsPrefix() or ""
         steps = 0
-        if is_direct(ksp):
-            d, e = self.mat.createVecs()
-            try:
-                while max(omega) > tol and steps < int(self.options["facepetsc_refine_max_it"]):
-                    for c in range(r.shape[1]):
-                        e.array[:] = r[:, c]
-                        ksp.solve(e, d)
-                        x_local[:, c] += d.array
-                    steps += 1
-                    r, omega, rel = self.measure(b_local, x_local)
-            finally:
-                d.destroy()
-                e.destroy()
+        if is_direct(self.ksp):
+            tol = self.options["facepetsc_backward_error_tol"]
+            while max(omega) > tol and steps < int(self.options["facepetsc_refine_max_it"]):
+                self._refine(x_local, r)
+                steps += 1
+                r, omega, rel = self.measure(b_local, x_local)
             if max(omega) > tol:
+                p, pc = self.ksp.getOptionsPrefix() or "", self.ksp.getPC()
                 raise NumericalError(
                     f"the direct solve's backward error |b - K x|_i / (|K| |x| + |b|)_i is {max(omega):.1e} "
                     f"after {steps} refinement step(s), above {tol:.0e}: K is too ill-conditioned for the "
-                    f"factorisation (-{p}pc_factor_mat_solver_type {pc.getFactorSolverType()}); it is not singular "
-                    "by structure (every motion is held)")
+                    f"factorisation (-{p}pc_factor_mat_solver_type {pc.getFactorSolverType()}); it is not "
+                    "singular by structure (every motion is held)")
         else:
-            rtol, atol, _, _ = ksp.getTolerances()
-            slack = self.options["facepetsc_residual_slack"]
             for c in range(r.shape[1]):
-                bn = self._norm2(b_local[:, c])
-                if omega[c] <= tol or self._norm2(r[:, c]) <= slack * max(rtol * bn, atol):
-                    continue
-                reason = reasons[c] if reasons else "converged"
-                norm = ksp.getNormType()
-                norm_name = {v: k for k, v in vars(PETSc.KSP.NormType).items() if isinstance(v, int)}.get(norm, norm)
-                raise NumericalError(
-                    f"-{p}ksp_type {ksp.getType()} -{p}pc_type {pc.getType()} reported {reason}, but the true residual "
-                    f"||b - K x|| / ||b|| is {rel[c]:.1e}, not below rtol {rtol:.0e} (backward error "
-                    f"{omega[c]:.1e}): the {str(norm_name).lower()} norm the KSP tested hides an ill-conditioned "
-                    f"system. Use the direct default (-{p}ksp_type preonly -{p}pc_type cholesky) or "
-                    f"-{p}ksp_norm_type unpreconditioned")
+                check_residual(self.ksp, self._norm2(r[:, c]), self._norm2(b_local[:, c]),
+                               reasons[c] if reasons else "converged", omega[c], what=self.what, remedy=self.remedy)
         return {"backward_error": omega, "relative_residual": rel, "refinements": steps}
+
+    def _refine(self, x_local, r):
+        """One step of iterative refinement with the factor: x += A^-1 r, column by column (in place)."""
+        d, e = self.mat.createVecs()
+        try:
+            for c in range(r.shape[1]):
+                e.array[:] = r[:, c]
+                self.ksp.solve(e, d)
+                x_local[:, c] += d.array
+        finally:
+            d.destroy()
+            e.destroy()
 
 
 def _mpi_max():
     from mpi4py import MPI
     return MPI.MAX
-
-
-def solve_checked(ksp, b, x, mpicomm, check: SolveCheck | None = None) -> dict[str, Any]:
-    """KSPSolve b -> x (PETSc Vecs), then the reason and the true-residual check.
-
-    For other solvers on PETSc (the volumetric model): raises NumericalError on
-    divergence or an unbelievable solution; x is refined in place."""
-    ksp.solve(b, x)
-    reason = ksp.getConvergedReason()
-    name = ksp_reason_name(reason)
-    if reason < 0:
-        p = ksp.getOptionsPrefix() or ""
-        raise NumericalError(f"KSP did not converge: {name} after {ksp.getIterationNumber()} iterations "
-                             f"(-{p}ksp_type {ksp.getType()} -{p}pc_type {ksp.getPC().getType()})")
-    check = check or SolveCheck(ksp, mpicomm)
-    x_local = np.array(x.array, copy=True).reshape(-1, 1)
-    info = check.verify(np.array(b.array).reshape(-1, 1), x_local, [name])
-    x.array[:] = x_local[:, 0]
-    info.update(reason=name, iterations=ksp.getIterationNumber())
-    return info
-
-
-KSP_REASONS = {getattr(PETSc.KSP.ConvergedReason, k): k for k in dir(PETSc.KSP.ConvergedReason)
-               if not k.startswith("_") and isinstance(getattr(PETSc.KSP.ConvergedReason, k), int)}
-
-
-def ksp_reason_name(reason: int) -> str:
-    return KSP_REASONS.get(reason, str(reason))
 
 
 # ------------------------------------------------------------ options

@@ -26,12 +26,7 @@ from facepetsc import fem
 from facepetsc import mesh as meshlib
 from facepetsc.errors import InputError, NumericalError
 
-from ..checks import (
-    SolveCheck,
-    check_solver_options,
-    ksp_reason_name,
-    wants_ksp_output,
-)
+from ..checks import SolveCheck, check_converged, check_solver_options, wants_ksp_output
 from ..log_stages import log_stage
 from ..mpi import collective, mpi_comm
 from .partition import partition_triangles
@@ -356,7 +351,9 @@ class FEMSystem:
             out = None if wants_ksp_output(self.options_prefix) else self._direct_multi_solve(rhs_local)
             if out is None:
                 out = self._ksp_solve_columns(rhs_local)
-            self.solve_check = SolveCheck(self.ksp, self.mpicomm, self._abs_matvec).verify(
+            p = self.options_prefix
+            remedy = f"use the direct default (-{p}ksp_type preonly -{p}pc_type cholesky)"
+            self.solve_check = SolveCheck(self.ksp, self.mpicomm, self._abs_matvec, remedy=remedy).verify(
                 rhs_local, out, self.ksp_reasons)
         self.timings["solve_s"] = time.perf_counter() - t0
         return out
@@ -369,14 +366,8 @@ class FEMSystem:
             for c in range(rhs_local.shape[1]):
                 b.array[:] = rhs_local[:, c]
                 self.ksp.solve(b, x)
-                reason = self.ksp.getConvergedReason()
-                reasons.append(ksp_reason_name(reason))
                 iterations.append(self.ksp.getIterationNumber())
-                if reason < 0:
-                    p, pc_type = self.options_prefix, self.ksp.getPC().getType()
-                    raise NumericalError(f"KSP did not converge: {ksp_reason_name(reason)} "
-                                         f"after {self.ksp.getIterationNumber()} iterations "
-                                         f"(-{p}ksp_type {self.ksp.getType()} -{p}pc_type {pc_type})")
+                reasons.append(check_converged(self.ksp))
                 out[:, c] = x.array
         finally:
             x.destroy()

@@ -55,13 +55,12 @@ from mpi4py import MPI
 from petsc4py import PETSc
 from scipy.sparse.linalg import splu
 
-from facepetsc.errors import NumericalError
-
-from ..checks import KSP_REASONS
+from ..checks import check_converged, check_residual, ksp_reason_name
 from ..log_stages import log_stage
 from ..options import knob
 
 DEFAULT_RTOL = 1e-5
+# the block CG's true relative residual passes at this level whatever its rtol (check_residual's at_least)
 RESIDUAL_TOL = 1e-6
 
 
@@ -290,13 +289,9 @@ class BlockSpringSolver:
             ax.destroy()
             self.ksp.setInitialGuessNonzero(True)
             self.ksp.solve(b, x)
-            reason = self.ksp.getConvergedReason()
             self.iterations = self.ksp.getIterationNumber()
-            self.reason = KSP_REASONS.get(reason, str(reason))
-            if reason < 0:
-                prefix = self.ksp.getOptionsPrefix() or ""
-                raise NumericalError(f"the block-3 spring system did not converge: {self.reason} after "
-                                     f"{self.iterations} iterations (-{prefix}ksp_type {self.ksp.getType()})")
+            self.reason = ksp_reason_name(self.ksp.getConvergedReason())
+            check_converged(self.ksp, "the block-3 spring system")
             r = self._product(x)
             r.aypx(-1.0, b)  # r = b - A x
             rr, bb = r.norm(), b.norm()
@@ -315,13 +310,11 @@ class BlockSpringSolver:
         return y
 
     def _check_residual(self, rr, bb):
-        """The true residual, against the tolerance asked for (10 x rtol, at least
-        RESIDUAL_TOL): CG's recursive residual can drift from it, and a preconditioned
-        norm (-ksp_norm_type preconditioned) can hide it."""
-        limit = max(RESIDUAL_TOL, 10.0 * self.ksp.getTolerances()[0])
-        if not np.isfinite(rr) or (bb > 0 and rr / bb > limit):
-            raise NumericalError(f"the block-3 spring system left a relative residual of {rr / bb:.2e} "
-                                 f"(allowed {limit:.0e}): the system is singular or badly conditioned")
+        """The true residual ||b - A x|| = rr, ||b|| = bb, held to the tolerance asked for
+        (solvers/checks.py check_residual: slack x rtol, here at least RESIDUAL_TOL): CG's
+        recursive residual can drift from it, and a preconditioned norm
+        (-ksp_norm_type preconditioned) can hide it."""
+        check_residual(self.ksp, rr, bb, self.reason, at_least=RESIDUAL_TOL, what="the block-3 spring system")
 
     def destroy(self):
         self.local = None

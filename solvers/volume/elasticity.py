@@ -37,7 +37,7 @@ from petsc4py import PETSc
 from facepetsc import hex8
 from facepetsc.errors import InputError, NumericalError
 
-from ..checks import KSP_REASONS
+from ..checks import SolveCheck, check_converged, ksp_reason_name
 from ..log_stages import log_stage
 from ..mpi import mpi_comm
 
@@ -417,7 +417,7 @@ class VoxelElasticity:
             self._say(f"preconditioner set up in {self.timings['pc_setup_s']:.1f} s; "
                       f"solving (-ksp_type {ksp.getType()})")
         with log_stage("facepetsc: solve"):
-            self._ksp_solve(ksp, a, b, x)
+            self._ksp_solve(ksp, b, x)
 
     def _create_ksp(self):
         """CG + GAMG on the true residual, then the options database (un-prefixed: this solve gives the answer)."""
@@ -432,27 +432,19 @@ class VoxelElasticity:
         ksp.setFromOptions()
         return ksp
 
-    def _ksp_solve(self, ksp, a, b, x):
-        """KSPSolve, then the converged reason and the true residual."""
+    def _ksp_solve(self, ksp, b, x):
+        """KSPSolve, then the converged reason and the true residual (solvers/checks.py:
+        an iterative KSP held to its rtol, a direct one refined to its backward error)."""
         t1 = time.perf_counter()
         ksp.solve(b, x)
         self.timings["ksp_solve_s"] = time.perf_counter() - t1
-        reason = ksp.getConvergedReason()
-        self.reason = KSP_REASONS.get(reason, str(reason))
         self.iterations = ksp.getIterationNumber()
-        if reason < 0:
-            raise NumericalError(f"KSP did not converge: {self.reason} after {self.iterations} iterations "
-                                 f"(-ksp_type {ksp.getType()} -pc_type {ksp.getPC().getType()})")
-        r = b.duplicate()
-        a.mult(x, r)
-        r.aypx(-1.0, b)
-        bnorm = b.norm()
-        self.residual = r.norm() / bnorm if bnorm > 0 else r.norm()
-        r.destroy()
-        rtol = ksp.getTolerances()[0]
-        if not np.isfinite(self.residual) or (bnorm > 0 and self.residual > max(10.0 * rtol, 1e-12)):
-            raise NumericalError(f"the solve left a true relative residual of {self.residual:.2e} "
-                                 f"(-ksp_rtol {rtol:g}): the preconditioner or the system is broken")
+        self.reason = ksp_reason_name(ksp.getConvergedReason())
+        check_converged(ksp)
+        x_local = np.array(x.array, copy=True).reshape(-1, 1)
+        check = SolveCheck(ksp, self.mpicomm, what="the voxel elasticity")
+        self.residual = check.verify(np.array(b.array).reshape(-1, 1), x_local, [self.reason])["relative_residual"][0]
+        x.array[:] = x_local[:, 0]
 
     def destroy(self):
         for obj in (self.ksp, self.mat, getattr(self, "load", None), self.da):
