@@ -342,8 +342,9 @@ from facepetsc import cli  # noqa: E402
 from facepetsc.ct_frame import CTFrame  # noqa: E402
 from facepetsc.results import ResultFile  # noqa: E402
 from facepetsc.schema import read_model  # noqa: E402
+from facepetsc.solvers.free_skin import surface_free_vertices  # noqa: E402
 from facepetsc.solvers.plan import parse_plan  # noqa: E402
-from facepetsc.solvers.volume.scene import LABEL_NAMES, VolumeScene, surface_free_vertices  # noqa: E402
+from facepetsc.solvers.volume.scene import LABEL_NAMES, VolumeScene  # noqa: E402
 from facepetsc.solvers.volume.simulate import read_labels, slip_teeth_points  # noqa: E402
 
 PHANTOM_PLAN = """

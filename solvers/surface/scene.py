@@ -40,15 +40,16 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from facepetsc import fem, texture
+from facepetsc import fem
 from facepetsc import mesh as meshlib
 from facepetsc.ct_frame import CTFrame
 from facepetsc.cylinder import CylinderSurface
 from facepetsc.errors import InputError
 
 from ..checks import check_solver_options
+from ..free_skin import free_vertices, moving_attachments, skull_segments
 from ..log_stages import log_stage
-from ..maps import read_map, variation_factor
+from ..maps import variation_factor
 from ..mpi import collective, mpi_comm
 from ..options import SCALAR_PREFIX
 from .assembly import FEMSystem
@@ -99,19 +100,12 @@ class Scene:
         self._spring_anatomy(model, plan, hit)
         self.dofmap = fem.DofMap(self.uv, self.tris)
         # bone segments: each attachment point belongs to the first segment containing it
-        self.member = np.full(nv, -1, dtype=np.int64)
-        skull_label = model.get("skull/label")
+        self.member = skull_segments(plan, self.skull0, hit, model.get("skull/label"))
         for s, seg in enumerate(plan.segments):
-            inside = seg.contains(self.skull0, skull_label) & hit & (self.member < 0)
-            if not inside.any():
+            if not np.any(self.member == s):
                 raise InputError(f"plan: segment {seg.name!r} contains no skull attachment point")
-            self.member[inside] = s
-        moving = np.zeros(nv, dtype=bool)
-        for s, seg in enumerate(plan.segments):
-            if seg.moves():
-                moving |= self.member == s
-        self.moving_skull = moving
-        self.free_vertex = self._free_vertices(model)
+        self.moving_skull = moving_attachments(plan, self.member)
+        self.free_vertex = free_vertices(plan, self.uv, self.skin0, (self.si, self.sj, self.sc), self.moving_skull)
         with log_stage("facepetsc: rays"):
             self.rays = self.tissue_rays(mpi_comm(comm)[1])  # set-up, not part of a step's time
         self.spring_sums = self._spring_sums() if plan.loading["spring_model"] == "tissue" else None
@@ -183,18 +177,6 @@ class Scene:
     def segment_transforms(self, fraction):
         """(nseg, 4, 4): each plan segment's rigid transform at `fraction` of the plan."""
         return np.array([seg.matrix(fraction) for seg in self.plan.segments]).reshape(-1, 4, 4)
-
-    def _free_vertices(self, model):
-        b = self.plan.boundary
-        nv = len(self.uv)
-        if b["mode"] == "map":
-            return texture.free_from_rgb(read_map(self.plan.resolve(b["map"]), "boundary map"), self.uv)
-        reach = np.zeros(nv, dtype=bool)
-        reach[self.si[self.moving_skull[self.sj] & (self.sc > 0)]] = True
-        if not reach.any():
-            return reach  # nothing moves: nothing is free
-        dist, _ = cKDTree(self.skin0[reach]).query(self.skin0, distance_upper_bound=b["margin_mm"] + 1e-9)
-        return np.isfinite(dist)
 
     def _materials(self):
         nt = len(self.tris)

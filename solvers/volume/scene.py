@@ -318,35 +318,3 @@ def interpolate_nodes(u, carries, lo, h, frame, points):
     inside &= total[:, 0] > 0
     out[~inside] = 0.0
     return out, inside
-
-
-def surface_free_vertices(model, plan):
-    """The skin the surface model frees for this plan (the same rule as Scene):
-    map mode: the painted texture; auto: skin whose springs reach moving bone,
-    plus the plan's margin."""
-    from scipy.spatial import cKDTree
-
-    from facepetsc import texture
-
-    from ..maps import read_map
-    skin = np.asarray(model["skin/vertices"], dtype=float)
-    b = plan.boundary
-    if b["mode"] == "map":
-        return texture.free_from_rgb(read_map(plan.resolve(b["map"]), "boundary map"),
-                                     np.asarray(model["mesh/uv"], dtype=float))
-    skull = np.asarray(model["skull/vertices"], dtype=float)
-    hit = np.asarray(model.get("skull/hit", np.ones(len(skull))), dtype=bool)
-    skull_label = model.get("skull/label")
-    member = np.full(len(skull), -1, dtype=np.int64)
-    for s, seg in enumerate(plan.segments):
-        member[seg.contains(skull, skull_label) & hit & (member < 0)] = s
-    moving = np.isin(member, [s for s, seg in enumerate(plan.segments) if seg.moves()])
-    si = np.asarray(model["springs/skin_vertex"], dtype=np.int64)
-    sj = np.asarray(model["springs/skull_vertex"], dtype=np.int64)
-    sc = np.asarray(model["springs/stiffness"], dtype=float)
-    reach = np.zeros(len(skin), dtype=bool)
-    reach[si[moving[sj] & (sc > 0)]] = True
-    if not reach.any():
-        return reach
-    dist, _ = cKDTree(skin[reach]).query(skin, distance_upper_bound=b["margin_mm"] + 1e-9)
-    return np.isfinite(dist)

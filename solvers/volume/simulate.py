@@ -26,10 +26,11 @@ from facepetsc.results import ResultWriter
 from facepetsc.schema import atomic_write_text, open_h5, read_model, sha256_file
 
 from ..checks import check_solver_options, options_in_effect
+from ..free_skin import surface_free_vertices
 from ..log_stages import log_stage
 from ..mpi import collective, on_root
 from ..plan import load_plan
-from .scene import LABEL_NAMES, SOFT_CLASSES, VolumeScene, surface_free_vertices
+from .scene import LABEL_NAMES, SOFT_CLASSES, VolumeScene
 
 log = get_logger(__name__)
 
