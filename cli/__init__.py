@@ -87,9 +87,7 @@ class Output:
 
 
 def _simulate_files(args, out):
-    stem = os.path.splitext(out)[0]
-    volume = [stem + "_volume.xdmf"] if getattr(args, "model_kind", "surface") == "volume" else []
-    return [out, results.partial_path(out), stem + ".xdmf", *volume]
+    return [out, results.partial_path(out), *results.xdmf_paths(out, getattr(args, "model_kind", "surface"))]
 
 
 def _export_files(args, out):

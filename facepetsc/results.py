@@ -12,6 +12,8 @@ Conventions shared by every model (surface and volume): root attribute
 `model` ("surface" or "volume"), `/free/vertex` always, per step
 `displacement` (nv, 3) always; the C1 DOF vector `dofs` only for the surface
 model. A step's skin positions are initial skin + displacement (not stored).
+The volume model adds the group `/volume` (ResultWriter.write_volume), its
+voxel grid, with `<out>_volume.xdmf` beside the result.
 """
 from __future__ import annotations
 
@@ -61,8 +63,32 @@ STEP_DATASETS = {
 }
 
 
+# model.h5 root attributes a result carries over (the anatomical and coordinate frame)
+FRAME_ATTRS = ("anterior", "superior", "coordinate_frame", "ct_affine")
+# the volume model's /volume group: its voxel grid (units, meaning, stored type)
+VOLUME_DATASETS = {
+    "labels": ("1", "tissue class per voxel (label_names), after coarsening", np.uint8),
+    "element": ("1", "1 where the voxel is a tissue element of the model", np.uint8),
+    "young": ("relative", "Young's modulus per voxel (0: no element)", np.float32),
+    "displacement": ("mm", "node displacement of the last step, grid frame", np.float32),
+    "prescribed": ("1", "1 where the node's displacement is prescribed", np.uint8),
+    "carries": ("1", "1 where the node touches tissue or bone (interpolation weights)", np.uint8),
+}
+VOLUME_ATTRS = ("origin_mm", "voxel_mm", "rotation", "translation_mm", "label_names")
+VOLUME_DESCRIPTION = ("voxel grid of the volumetric model, in the CT's index-aligned frame "
+                      "q = R^T (p - t): node (k, j, i) at origin + (i, j, k) * voxel_mm")
+VOLUME_STORAGE = {"chunks": True, "compression": "gzip", "compression_opts": 4, "shuffle": True}
+
+
 def partial_path(path: str | os.PathLike) -> str:
     return os.fspath(path) + ".partial"
+
+
+def xdmf_paths(path: str | os.PathLike, model: str = "surface") -> list[str]:
+    """The XDMF files written beside a result: `<stem>.xdmf` (the skin's steps) and,
+    for the volume model, `<stem>_volume.xdmf` (its voxel grid)."""
+    stem = os.path.splitext(os.fspath(path))[0]
+    return [stem + ".xdmf"] + ([stem + "_volume.xdmf"] if model == "volume" else [])
 
 
 def step_name(k: int) -> str:
@@ -138,6 +164,7 @@ class ResultWriter:
     def __init__(self, path: str | os.PathLike, h5: h5py.File):
         self.path = os.fspath(path)
         self.h5 = h5
+        self.volume_written = False   # write_volume ran: finish writes its XDMF too
         _OPEN.add(self)
 
     @classmethod
@@ -233,9 +260,34 @@ class ResultWriter:
         for key, value in attrs.items():
             self.h5.attrs[key] = _attr_value(value)
 
+    def write_volume(self, grid: Mapping[str, Any], fields: Mapping[str, np.ndarray]) -> None:
+        """The volume model's `/volume` group (replaced if present), docs/schema.md.
+
+        Args:
+            grid: its attributes, VOLUME_ATTRS (origin_mm (x, y, z) of node (0, 0, 0),
+                voxel_mm, rotation R and translation_mm t of q = R^T (p - t), label_names).
+            fields: every dataset of VOLUME_DATASETS (voxel or node arrays), stored as its type.
+        """
+        missing = [k for k in (*VOLUME_ATTRS, *VOLUME_DATASETS) if k not in grid and k not in fields]
+        if missing:
+            raise InputError(f"the /volume group needs {missing}")
+        if "volume" in self.h5:
+            del self.h5["volume"]
+        g = self.h5.create_group("volume")
+        for key in VOLUME_ATTRS:
+            g.attrs[key] = _attr_value(grid[key])
+        g.attrs["description"] = VOLUME_DESCRIPTION
+        for name, (_, _, dtype) in VOLUME_DATASETS.items():
+            write_dataset(g, name, np.asarray(fields[name]).astype(dtype), table=VOLUME_DATASETS,
+                          data_options=VOLUME_STORAGE)
+        self.volume_written = True
+
     def finish(self) -> None:
-        """The XDMF beside the result, then close (flushed) and rename to the final name."""
+        """The XDMF files beside the result (xdmf_paths: the skin's, and the voxel grid's
+        after write_volume), then close (flushed) and rename to the final name."""
         write_xdmf(self.path, self.h5)
+        if self.volume_written:
+            write_volume_xdmf(self.path, self.h5)
         self.h5.close()
         _OPEN.discard(self)
         os.replace(partial_path(self.path), self.path)
@@ -305,7 +357,32 @@ def write_xdmf(path: str | os.PathLike, h5: h5py.File) -> None:
             '<Grid Name="skin" GridType="Collection" CollectionType="Temporal">'
             f'<Information Name="coordinate_frame" Value="{frame}"/>'
             + "".join(grids) + "</Grid></Domain></Xdmf>\n")
-    atomic_write_text(os.path.splitext(os.fspath(path))[0] + ".xdmf", text)
+    atomic_write_text(xdmf_paths(path)[0], text)
+
+
+def write_volume_xdmf(path: str | os.PathLike, h5: h5py.File) -> None:
+    """XDMF (3DCoRectMesh) of `/volume` beside `path`, `<stem>_volume.xdmf`: the label
+    per voxel, the displacement per node (grid frame)."""
+    g = h5["volume"]
+    nn = g["displacement"].shape[:3]
+    ne = g["labels"].shape
+    origin = g.attrs["origin_mm"]           # x y z
+    h = float(g.attrs["voxel_mm"])
+    fname = os.path.basename(os.fspath(path))
+    text = (
+        '<?xml version="1.0" ?>\n<Xdmf Version="3.0"><Domain><Grid Name="volume" GridType="Uniform">'
+        f'<Topology TopologyType="3DCoRectMesh" Dimensions="{nn[0]} {nn[1]} {nn[2]}"/>'
+        '<Geometry GeometryType="ORIGIN_DXDYDZ">'
+        f'<DataItem Dimensions="3" Format="XML">{origin[2]} {origin[1]} {origin[0]}</DataItem>'
+        f'<DataItem Dimensions="3" Format="XML">{h} {h} {h}</DataItem></Geometry>'
+        '<Attribute Name="displacement_mm" AttributeType="Vector" Center="Node">'
+        f'<DataItem Dimensions="{nn[0]} {nn[1]} {nn[2]} 3" NumberType="Float" Precision="4" Format="HDF">'
+        f'{fname}:/volume/displacement</DataItem></Attribute>'
+        '<Attribute Name="label" AttributeType="Scalar" Center="Cell">'
+        f'<DataItem Dimensions="{ne[0]} {ne[1]} {ne[2]}" NumberType="UChar" Precision="1" Format="HDF">'
+        f'{fname}:/volume/labels</DataItem></Attribute>'
+        '</Grid></Domain></Xdmf>\n')
+    atomic_write_text(xdmf_paths(path, "volume")[1], text)
 
 
 class ResultFile:

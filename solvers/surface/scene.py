@@ -174,10 +174,6 @@ class Scene:
         if not all(k in model for k in ray_keys):
             self._ray_model = None
 
-    def segment_transforms(self, fraction):
-        """(nseg, 4, 4): each plan segment's rigid transform at `fraction` of the plan."""
-        return np.array([seg.matrix(fraction) for seg in self.plan.segments]).reshape(-1, 4, 4)
-
     def _materials(self):
         nt = len(self.tris)
         m = self.plan.material
