@@ -31,8 +31,6 @@ OBLIQUE_TOL = 2e-3
 # The frames a model's positions can be in (docs/schema.md).
 FRAME_LPS = "LPS"
 FRAME_INDEX_MM = "CT-index-mm"
-INDEX_MM_ANTERIOR = np.array([0.0, -1.0, 0.0])
-INDEX_MM_SUPERIOR = np.array([0.0, 0.0, -1.0])
 
 
 class OrientationError(InputError):
@@ -128,11 +126,6 @@ class InternalGeometry:
 
     def vectors_to_frame(self, vectors: np.ndarray) -> np.ndarray:
         return np.asarray(vectors, float) @ self.mm_to_frame[:3, :3].T
-
-    def frame_to_index(self, points: np.ndarray) -> np.ndarray:
-        """Frame mm points (..., 3) -> fractional internal index (k, j, i)."""
-        inv = np.linalg.inv(self.ct_affine)
-        return np.asarray(points, float) @ inv[:3, :3].T + inv[:3, 3]
 
 
 def _unit(v):

@@ -66,23 +66,7 @@ MAX_STEPS = 1000
 TOP_KEYS = {"segment", "teeth", "boundary", "material", "loading"}
 SPRING_MODELS = ("tissue", "coupled", "paper")
 
-# k_c. tissue: a spring's axial stiffness is k_c (k_i / n_i) c / l, l its soft
-# length (a ray's k_c k_i s c / (N_i l)). Calibrated with ray_share against the
-# volumetric reference (2 mm voxels, bonded teeth) on the shipped CT's 8 mm
-# lower-jaw plan. The fit flattens above 5e-4 (0.95 mm RMS over the free skin;
-# 1e-3 to 5e-3: 0.91-0.89 mm, where the springs dominate the surface and
-# halving k_c moves the skin by 0.1 mm RMS): the default is the stiffest k_c
-# of the grid whose 7k and 39k meshes stay within 0.3 mm RMS of each other
-# (1e-3: 0.33 mm), 0.07 mm from the fit's minimum, so the surface's own alpha,
-# beta keep their weight. Checks: the
-# 5 mm upper-jaw plan 0.53 mm, the phantom 1.31 mm (`facepetsc bench
-# calibrate-springs`, docs/surgery.md). Without rays (ray_share = 0) the best
-# was 5e-5: 1.68, 0.86 and 1.76 mm.
-# coupled: the springs dominate alpha, beta = 0.01, 0.02 by orders of
-# magnitude, so k_c = 1 pins the skin to the bone where springs attach.
-# paper: forces ~ k_c c |t| per unit area against K ~ alpha: calibrated on the
-# shipped CT (7k triangles, one step) so that the soft-tissue chin follows an
-# 8 mm advance 1:1; on the phantom the same k_c gives 0.25 (docs/surgery.md).
+# k_c per spring model; how each default was measured: docs/surgery.md, "The defaults of loading.force_scale"
 DEFAULT_FORCE_SCALE = {"tissue": 5e-4, "coupled": 1.0, "paper": 8.2e-8}
 # tissue: transverse / axial stiffness of a spring; fitted with k_c (0.35 and 1 fit worse). It is
 # G / M of a laterally confined layer, (1 - 2 nu) / (2 (1 - nu)) = 0.09 at nu = 0.45.
