@@ -40,6 +40,9 @@ from facepetsc.errors import InputError, NumericalError
 
 from .options import SCALAR_PREFIX, knob, knobs_in_effect
 
+__all__ = ["check_solver_options", "check_converged", "check_residual", "SolveCheck", "KSP_REASONS", "ksp_reason_name",
+           "is_direct", "wants_ksp_output", "options_in_effect", "ksp_settings", "check_options", "SEQUENTIAL_SOLVERS"]
+
 CHECK_KNOBS = ("facepetsc_backward_error_tol", "facepetsc_refine_max_it", "facepetsc_residual_slack")
 # packages that factor sequential matrices only
 SEQUENTIAL_SOLVERS = {"cholmod", "umfpack", "klu", "superlu", "petsc", "spqr", "mkl_pardiso", "lusol",

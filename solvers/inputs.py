@@ -10,6 +10,8 @@ import numpy as np
 
 from facepetsc.errors import InputError
 
+__all__ = ["validate_model"]
+
 # datasets (when present) that must be finite: positions, parameters, stiffness
 FINITE = ("mesh/uv", "skin/vertices", "skull/vertices", "skin/normals", "skin/area_weight", "springs/stiffness",
           "range/theta", "range/z", "bone/vertices")

@@ -31,6 +31,8 @@ from petsc4py import PETSc  # initialised by facepetsc.cli with the command line
 
 from .petsc_c import hide_log_stage
 
+__all__ = ["log_stage", "stage"]
+
 _STAGES: dict = {}
 
 

@@ -4,6 +4,8 @@
 from facepetsc import texture
 from facepetsc.errors import InputError
 
+__all__ = ["read_map", "variation_factor"]
+
 MIN_MAP_PIXELS = 8
 
 

@@ -18,6 +18,9 @@ from __future__ import annotations
 import difflib
 from dataclasses import dataclass
 
+__all__ = ["Knob", "KNOBS", "KNOB_DEFAULTS", "SCALAR_PREFIX", "SOLVER_PREFIXES", "knob", "knobs_in_effect",
+           "help_text", "print_help", "unused_options", "wants_unused_warning", "unused_warning", "prefix_epilog"]
+
 
 @dataclass(frozen=True)
 class Knob:

@@ -16,6 +16,8 @@ import os
 
 from petsc4py import PETSc  # initialised by facepetsc.cli with the command line's PETSc options
 
+__all__ = ["options_left", "hide_log_stage"]
+
 _INT = ctypes.c_int64 if PETSc.IntType().itemsize == 8 else ctypes.c_int32
 
 

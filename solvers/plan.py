@@ -50,6 +50,10 @@ import numpy as np
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger
 
+__all__ = ["Plan", "Segment", "Region", "parse_plan", "load_plan", "coefficient_triple", "SPRING_MODELS", "MAX_STEPS",
+           "DEFAULT_FORCE_SCALE", "DEFAULT_TRANSVERSE_RATIO", "DEFAULT_RAY_SHARE", "DEFAULT_RAY_HALF_ANGLE_DEG",
+           "DEFAULT_RAY_REACH_MM", "MAX_RAY_REACH_MM", "CLINICAL_TRANSLATION_MM", "CLINICAL_ROTATION_DEG"]
+
 log = get_logger(__name__)
 
 SEGMENT_KEYS = {"name": str, "box_min_mm": "vec3", "box_max_mm": "vec3", "halfspaces": list, "label": int,

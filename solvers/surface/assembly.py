@@ -31,6 +31,8 @@ from ..log_stages import log_stage
 from ..mpi import collective, mpi_comm
 from .partition import partition_triangles
 
+__all__ = ["FEMSystem", "set_default_solver", "tune_factor"]
+
 
 def set_default_solver(ksp):
     """Robust direct Cholesky by MUMPS, set on the KSP before its setFromOptions():
@@ -58,11 +60,20 @@ def tune_factor(ksp):
 
 
 class FEMSystem:
-    """K a = F on the free DOFs of one mesh, distributed over a communicator.
+    """K a = F on the free DOFs of one mesh, distributed over a communicator (collective:
+    build, assemble and solve it on every rank).
 
-    points (nv, 2), triangles (nt, 3): the (u, v) mesh; fixed_dofs: global
-    DOF indices that are prescribed (rigid); element: 'paper' or 'hct';
-    options_prefix: the KSP's ('' when this solve gives the answer).
+    assemble builds K (again only the changed triangles' element matrices), rhs the
+    owned rows of F, solve the free DOFs, full_vector the whole DOF vector.
+
+    Args:
+        points: (nv, 2) the (u, v) mesh's vertices; triangles: (nt, 3), counter-clockwise.
+        fixed_dofs: global DOF indices that are prescribed (rigid).
+        element: 'paper' or 'hct' (facepetsc.element).
+        order: the quadrature order (None: the element's default).
+        comm: the PETSc or mpi4py communicator (default: PETSc.COMM_WORLD).
+        dofmap: the mesh's fem.DofMap when the caller has it (its mesh already checked).
+        options_prefix: the KSP's options prefix ('' when this solve gives the answer).
     """
 
     def __init__(self, points, triangles, fixed_dofs, element="paper", order=None, comm=None, dofmap=None,
@@ -178,12 +189,16 @@ class FEMSystem:
     def assemble(self, alpha, beta, nodal_stiffness=None, changed_cells=None):
         """Element matrices and the PETSc Mat.
 
-        alpha, beta: (nt, 3) per triangle of the whole mesh (or (3,) for all).
-        nodal_stiffness: optional (ndof,) added to the diagonal (springs).
-        changed_cells: global triangle indices whose coefficients changed since
-        the last call: only their element matrices are recomputed (the rest is
-        reused) and the values are rewritten in place. Returns how many element
-        matrices this rank recomputed."""
+        Args:
+            alpha, beta: (nt, 3) per triangle of the whole mesh (or (3,) for all).
+            nodal_stiffness: (ndof,) added to the diagonal (springs), or None.
+            changed_cells: global triangle indices whose coefficients changed since
+                the last call: only their element matrices are recomputed (the rest is
+                reused) and the values are rewritten in place; None: all.
+
+        Returns:
+            How many element matrices this rank recomputed.
+        """
         with log_stage("facepetsc: assembly"):
             return self._assemble(alpha, beta, nodal_stiffness, changed_cells)
 
@@ -242,11 +257,18 @@ class FEMSystem:
         return np.asarray(global_vector)[self.free_dofs[self.rstart:self.rend]]
 
     def rhs(self, prescribed_values=None, f_const=None, f_vertex=None, nodal_load=None, ncomp=1):
-        """Owned rows of F_free - K_fr a_fixed, (nlocal, ncomp).
+        """The right-hand side F_free - K_fr a_fixed.
 
-        prescribed_values: (ndof[, ncomp]) values at the fixed DOFs (others ignored);
-        f_const (nt[, ncomp]) per-triangle load; f_vertex (nv[, ncomp]) a
-        per-vertex load interpolated linearly; nodal_load (ndof[, ncomp]) added as is."""
+        Args:
+            prescribed_values: (ndof[, ncomp]) values at the fixed DOFs (others ignored), or None.
+            f_const: (nt[, ncomp]) a per-triangle load, or None.
+            f_vertex: (nv[, ncomp]) a per-vertex load interpolated linearly, or None.
+            nodal_load: (ndof[, ncomp]) added as is, or None.
+            ncomp: the number of load columns.
+
+        Returns:
+            Its owned rows, (nlocal, ncomp).
+        """
         dm = self.dofmap
         out = np.zeros((self.nlocal, ncomp))
         if nodal_load is not None:
@@ -337,10 +359,16 @@ class FEMSystem:
                                  "the matrix is singular or not positive definite")
 
     def solve(self, rhs_local):
-        """Solve for each column of rhs_local (nlocal, ncomp): one set-up, ncomp solves,
-        then the true-residual check (solvers/checks.py; a direct solve refined if needed).
+        """Solve for each column: one set-up, ncomp solves, then the true-residual check
+        (solvers/checks.py; a direct solve refined if needed).
 
-        Returns the free solution's owned rows; sets ksp_reasons, ksp_iterations, solve_check."""
+        Args:
+            rhs_local: (nlocal, ncomp) the owned rows of the right-hand sides (rhs).
+
+        Returns:
+            The free solution's owned rows (nlocal, ncomp); ksp_reasons, ksp_iterations
+            and solve_check describe the solve.
+        """
         if self.ksp is None or not self._factored:
             self.setup_solver()
             self._factored = True
@@ -424,7 +452,15 @@ class FEMSystem:
         return out
 
     def full_vector(self, free_local, prescribed_values=None):
-        """Whole DOF vector (ndof, ncomp) on every rank from the owned free rows."""
+        """The whole DOF vector on every rank (collective).
+
+        Args:
+            free_local: (nlocal[, ncomp]) the owned free rows (solve's answer).
+            prescribed_values: (ndof[, ncomp]) the fixed DOFs' values, or None (zero).
+
+        Returns:
+            (ndof, ncomp).
+        """
         free_local = np.asarray(free_local, dtype=float).reshape(self.nlocal, -1)
         ncomp = free_local.shape[1]
         parts = self.mpicomm.allgather(free_local)

@@ -58,6 +58,8 @@ from .spring_system import BlockSpringSolver, spring_blocks
 from .structure import check_structure
 from .tissue_rays import cast_rays, class_tables
 
+__all__ = ["Scene", "check_scene_solver_options", "scalar_prefix", "MIN_SPRING_LENGTH_MM"]
+
 MIN_SPRING_LENGTH_MM = 1.0  # a spring to bone right under the skin: its stiffness ~ 1 / l stays bounded
 
 
@@ -77,7 +79,19 @@ def check_scene_solver_options(spring_model, size):
 
 
 class Scene:
-    """Everything a plan needs on a model, identical on every rank."""
+    """A plan on a model: everything the surface model's steps need, identical on every
+    rank (collective: build it, step it and close it on every rank).
+
+    Built once per job: the segments' attachment points, the free region
+    (solvers/free_skin.py), the materials, the initial C1 DOFs a_init, the tissue
+    springs and their rays, and the distributed FEMSystem of the free DOFs (None when
+    nothing is free). run_step(k, ...) then solves loading step k.
+
+    Args:
+        model: the model (schema.read_model's dict; solvers/inputs.py checks it).
+        plan: the Plan.
+        comm: the PETSc or mpi4py communicator (default: PETSc.COMM_WORLD).
+    """
 
     def __init__(self, model, plan, comm=None):
         with log_stage("facepetsc: scene"):
@@ -407,7 +421,19 @@ class Scene:
             self.block_solver.factor()
 
     def run_step(self, k, d_prev, skull_prev, factor_prev):
-        """One loading step; returns (d, skull, factor, info)."""
+        """Loading step k (collective).
+
+        Args:
+            k: the step, 1..steps (it applies k / steps of the plan's moves).
+            d_prev: (ndof, 3) the displacement from a_init after step k - 1.
+            skull_prev: (nv, 3) the attachment points after step k - 1.
+            factor_prev: (nt,) the surface's stiffening after step k - 1, or None (the
+                first step of this process: every triangle is assembled).
+
+        Returns:
+            (d, skull, factor, info): the displacement, attachment points and stiffening
+            after step k, and the step's figures (the result's step attributes).
+        """
         n = self.plan.loading["steps"]
         t0 = time.perf_counter()
         if self.system is None:

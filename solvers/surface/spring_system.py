@@ -59,6 +59,9 @@ from ..checks import check_converged, check_residual, ksp_reason_name
 from ..log_stages import log_stage
 from ..options import knob
 
+__all__ = ["BlockSpringSolver", "LocalLevel", "spring_blocks", "vertex_sums", "local_equilibrium", "DEFAULT_RTOL",
+           "RESIDUAL_TOL"]
+
 DEFAULT_RTOL = 1e-5
 # the block CG's true relative residual passes at this level whatever its rtol (check_residual's at_least)
 RESIDUAL_TOL = 1e-6

@@ -21,6 +21,8 @@ CT-grid labels the volumetric reference coarsens.
 """
 import numpy as np
 
+__all__ = ["cast_rays", "class_tables", "sphere_directions", "RAY_DIRECTIONS", "RAY_STEP_MM"]
+
 RAY_DIRECTIONS = 200     # over the whole sphere: ~66 rays in a 70 degree cone (200 to 800: < 0.01 mm RMS, measured)
 RAY_STEP_MM = 1.0        # march step (the CT's finest spacing; 0.5 mm changed the skin by < 0.01 mm RMS)
 EXIT_SAMPLES = 3         # soft samples a ray must have crossed before outside air counts as leaving the body

@@ -41,6 +41,8 @@ from ..checks import SolveCheck, check_converged, ksp_reason_name
 from ..log_stages import log_stage
 from ..mpi import mpi_comm
 
+__all__ = ["VoxelElasticity", "DEFAULT_RTOL", "SLIP_PENALTY"]
+
 DEFAULT_RTOL = 1e-4   # chosen from what it buys: the skin within 0.05 mm of rtol 1e-8 (docs/benchmarks.md)
 # slip penalty, times a typical diagonal entry: the normal constraint is met to ~1/penalty
 # relative. 1e2 moves the shipped CT's skin by < 0.01 mm against 1e4 while CG needs 3x
@@ -50,11 +52,22 @@ CHUNK = 8192            # elements per insertion call (bounds the memory of elem
 
 
 class VoxelElasticity:
-    """K u = f on a voxel grid; one instance per grid and material.
+    """K u = f of small-strain elasticity on a voxel grid, distributed as a DMDA; one
+    instance per grid and material (collective: build and solve it on every rank).
 
-    young: (nez, ney, nex) Young's modulus per voxel, 0 = no element;
-    spacing: (hx, hy, hz) mm; origin: coordinates of node (0, 0, 0), (x, y, z).
     Arrays are global (every rank passes the same); each rank reads only its part.
+    set_loads gives the body force and slip normals, solve the displacement for a set
+    of prescribed nodes (the matrix and preconditioner kept while they stay the same).
+
+    Args:
+        young: (nez, ney, nex) Young's modulus per voxel, 0 = no element.
+        spacing: (hx, hy, hz) voxel size, mm.
+        origin: (x, y, z) coordinates of node (0, 0, 0).
+        poisson: Poisson's ratio of every element, in [0, 0.5).
+        full_integration: the volumetric part with 2x2x2 Gauss points too (the element
+            that locks, for comparison; facepetsc.hex8) instead of one.
+        comm: the PETSc or mpi4py communicator (default: PETSc.COMM_WORLD).
+        slip_penalty: the slip nodes' normal penalty, times a typical diagonal entry.
     """
 
     def __init__(self, young, spacing, origin=(0.0, 0.0, 0.0), poisson=0.45, full_integration=False, comm=None,
@@ -129,8 +142,12 @@ class VoxelElasticity:
     # ------------------------------------------------------------ assembly
 
     def set_loads(self, body_force=None, slip_normals=None):
-        """A body force (callable (n, 3) points -> (n, 3) force per volume) and
-        slip nodes' unit normals ((nnz, nny, nnx, 3), 0 elsewhere) for later solves."""
+        """The loads of later solves.
+
+        Args:
+            body_force: callable (n, 3) points -> (n, 3) force per volume, or None.
+            slip_normals: (nnz, nny, nnx, 3) the slip nodes' unit normals, 0 elsewhere, or None.
+        """
         self._body_force = body_force
         self.slip_normals = None if slip_normals is None else np.asarray(slip_normals, dtype=float)
         self._prescribed = None
@@ -304,14 +321,20 @@ class VoxelElasticity:
     # ------------------------------------------------------------ solve
 
     def solve(self, prescribed, values, slip_values=None):
-        """Displacement at all nodes (nnz, nny, nnx, 3) on every rank.
+        """The displacement for these prescribed nodes (collective). Nodes touching no
+        element must be prescribed (their rows are empty). Later solves with the same
+        prescribed nodes reuse the matrix and the preconditioner.
 
-        prescribed: (nnz, nny, nnx) bool, nodes whose displacement is given;
-        values: (nnz, nny, nnx, 3) those displacements (others ignored);
-        slip_values: (nnz, nny, nnx, 3) displacement whose normal component the
-        slip nodes take (the slip normals of set_loads). Nodes touching no
-        element must be prescribed (their rows are empty). Later solves with
-        the same prescribed nodes reuse the matrix and the preconditioner."""
+        Args:
+            prescribed: (nnz, nny, nnx) bool, the nodes whose displacement is given.
+            values: (nnz, nny, nnx, 3) those displacements (others ignored).
+            slip_values: (nnz, nny, nnx, 3) displacement whose normal component the
+                slip nodes take (the slip normals of set_loads), or None.
+
+        Returns:
+            The displacement at all nodes (nnz, nny, nnx, 3), on every rank; reason,
+            iterations, residual and timings describe the solve.
+        """
         t0 = time.perf_counter()
         prescribed = np.asarray(prescribed, dtype=bool)
         if prescribed.shape != self.node_shape:

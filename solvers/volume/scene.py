@@ -39,6 +39,9 @@ from facepetsc.errors import InputError
 from ..log_stages import log_stage
 from .elasticity import VoxelElasticity
 
+__all__ = ["VolumeScene", "interpolate_nodes", "coarsen", "anchored_tissue", "voxels_to_nodes", "membership",
+           "LABEL_NAMES", "SOFT_CLASSES", "AIR_CLASSES"]
+
 LABEL_NAMES = ("outside_air", "inner_air", "dark_fat", "bright_fat", "muscle", "skin", "bone")
 SOFT_CLASSES = ("dark_fat", "bright_fat", "muscle", "skin")
 AIR_CLASSES = ("outside_air", "inner_air")
