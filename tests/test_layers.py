@@ -4,7 +4,7 @@ solvers/, its two wings surface/ and volume/ (one model each) stand on the
 modules both use and never import each other.
 
 Every module of the tree is parsed with `ast` (nothing is imported), each
-import is resolved to an installed module name (facepetsc.solvers.api ...),
+import is resolved to an installed module name (facepetsc.solvers.surface.api ...),
 and an import of a higher layer or of a sibling room fails the test.
 """
 import ast

@@ -3,7 +3,7 @@
 Example (a simply supported unit square plate under uniform load)::
 
     from facepetsc import fem, mesh
-    from facepetsc.solvers.api import solve
+    from facepetsc.solvers.surface.api import solve
     points, tris = mesh.refine_red(*mesh.unit_square_symmetric(), 3)
     dm = fem.DofMap(points, tris)
     bv, _ = dm.boundary()
