@@ -62,3 +62,23 @@ def pytest_runtest_makereport(item, call):
 def comm():
     """The world communicator (all ranks of this pytest run)."""
     return COMM
+
+
+@pytest.fixture(scope="session")
+def phantom_ct(tmp_path_factory):
+    """The small phantom head CT (48 x 96 x 96 voxels, .npz), written once per run: the path.
+    Under mpirun each rank writes its own copy into its own folder (pytest_configure)."""
+    from facepetsc import cli
+    ct = str(tmp_path_factory.mktemp("phantom") / "ct.npz")
+    assert cli.main(["phantom", "--out", ct, "--shape", "48,96,96", "-q"]) == 0
+    return ct
+
+
+@pytest.fixture(scope="session")
+def model_path(phantom_ct):
+    """phantom_ct preprocessed once per run into a model of 1500 triangles, beside it: the path.
+    Shared by every test file that needs a real model; tests read it, none writes it."""
+    from facepetsc import cli
+    model = os.path.join(os.path.dirname(phantom_ct), "model.h5")
+    assert cli.main(["preprocess", phantom_ct, "--out", model, "--triangles", "1500", "-q"]) == 0
+    return model

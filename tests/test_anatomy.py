@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 from scipy import ndimage as ndi
 
-from facepetsc import cli
 from facepetsc.mesh import edges
 from facepetsc.preprocess import bone
 from facepetsc.preprocess.phantom import HU, Phantom
@@ -14,13 +13,10 @@ MAX_MM = 40.0
 
 
 @pytest.fixture(scope="module")
-def phantom_model(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("anatomy")
-    ct, model = str(folder / "ct.npz"), str(folder / "model.h5")
-    assert cli.main(["phantom", "--out", ct, "--shape", "48,96,96"]) == 0
-    assert cli.main(["preprocess", ct, "--out", model, "--triangles", "1500", "--quiet"]) == 0
-    data = np.load(ct)
-    return read_model(model), data["volume"].astype(np.float32), np.asarray(data["spacing_mm"], float)
+def phantom_model(phantom_ct, model_path):
+    """(model, CT volume, spacing) of the phantom conftest preprocesses once per run."""
+    data = np.load(phantom_ct)
+    return read_model(model_path), data["volume"].astype(np.float32), np.asarray(data["spacing_mm"], float)
 
 
 def test_bone_surface_lies_on_the_phantoms_bone(phantom_model):

@@ -44,16 +44,6 @@ ENV = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIR
 only_one_rank = pytest.mark.skipif(SIZE > 1, reason="starts its own jobs; run from the 1-rank pass")
 
 
-@pytest.fixture(scope="module")
-def model_path(tmp_path_factory):
-    """A small phantom preprocessed once (its own folder per rank: see conftest)."""
-    folder = tmp_path_factory.mktemp("options")
-    ct, model = str(folder / "ct.npz"), str(folder / "model.h5")
-    assert cli.main(["phantom", "--out", ct, "--shape", "48,96,96", "-q"]) == 0
-    assert cli.main(["preprocess", ct, "--out", model, "--triangles", "1500", "-q"]) == 0
-    return model
-
-
 def plan_file(folder, steps=1, model="tissue", margin=15.0):
     path = folder / f"plan_{model}_{steps}_{margin:g}.toml"
     path.write_text(PLAN.format(steps=steps, model=model, margin=margin))

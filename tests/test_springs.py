@@ -8,7 +8,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 from petsc_testing import petsc_options
 
-from facepetsc import cli, fem
+from facepetsc import fem
 from facepetsc import mesh as meshlib
 from facepetsc.errors import InputError, NumericalError
 from facepetsc.preprocess import springs, tissue
@@ -265,15 +265,6 @@ def test_block_solver_tolerance_is_the_users(comm):
 
 
 # ---------------------------------------------------------------- on the phantom
-
-
-@pytest.fixture(scope="module")
-def model_path(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("springs")
-    ct, model = str(folder / "ct.npz"), str(folder / "model.h5")
-    assert cli.main(["phantom", "--out", ct, "--shape", "48,96,96"]) == 0
-    assert cli.main(["preprocess", ct, "--out", model, "--triangles", "1500", "--quiet"]) == 0
-    return model
 
 
 @pytest.fixture(scope="module")

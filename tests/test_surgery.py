@@ -42,16 +42,6 @@ def plan_text(t=(0.0, -8.0, 0.0), steps=1, model="coupled", margin=15.0, alpha=0
 
 
 @pytest.fixture(scope="module")
-def model_path(tmp_path_factory):
-    """A small phantom preprocessed once (its own folder per rank: see conftest)."""
-    folder = tmp_path_factory.mktemp("surgery")
-    ct, model = str(folder / "ct.npz"), str(folder / "model.h5")
-    assert cli.main(["phantom", "--out", ct, "--shape", "48,96,96"]) == 0
-    assert cli.main(["preprocess", ct, "--out", model, "--triangles", "1500"]) == 0
-    return model
-
-
-@pytest.fixture(scope="module")
 def model(model_path):
     return read_model(model_path)
 

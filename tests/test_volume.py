@@ -358,12 +358,9 @@ MODULI = {"dark_fat": 10.0, "bright_fat": 20.0, "muscle": 100.0, "skin": 200.0}
 
 
 @pytest.fixture(scope="module")
-def phantom_model(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("volume")
-    ct, model = str(folder / "ct.npz"), str(folder / "model.h5")
-    assert cli.main(["phantom", "--out", ct, "--shape", "48,96,96"]) == 0
-    assert cli.main(["preprocess", ct, "--out", model, "--triangles", "1500"]) == 0
-    return model
+def phantom_model(model_path):
+    """The phantom's model, preprocessed once per run (conftest)."""
+    return model_path
 
 
 def phantom_scene(path, t=(0.0, -8.0, 0.0), plan_text=None, comm=None, **kwargs):
