@@ -235,20 +235,24 @@ def part_speed(out, repeat):
          f"per-step FEM time, medians of {repeat} interleaved rounds (load average {os.getloadavg()[0]:.1f})")
 
 
+# --parts name -> the part, called with the output folder and --repeat (in this order by default)
+PARTS = {"anatomy": lambda out, repeat: part_anatomy(out),
+         "plausibility": lambda out, repeat: part_plausibility(out),
+         "steps": lambda out, repeat: part_steps(out),
+         "convergence": lambda out, repeat: part_convergence(out),
+         "speed": part_speed}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="out/bench_springs")
-    ap.add_argument("--parts", nargs="+", default=["anatomy", "plausibility", "steps", "convergence", "speed"],
-                    choices=["anatomy", "plausibility", "steps", "convergence", "speed"])
+    ap.add_argument("--parts", nargs="+", default=list(PARTS), choices=list(PARTS))
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     t0 = time.perf_counter()
     for part in args.parts:
-        if part == "speed":
-            part_speed(args.out, args.repeat)
-        else:
-            globals()[f"part_{part}"](args.out)
+        PARTS[part](args.out, args.repeat)
     print(f"# {time.perf_counter() - t0:.0f} s")
     return 0
 
