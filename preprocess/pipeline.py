@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from typing import Any
+from typing import Any, NamedTuple
 
 import h5py
 import numpy as np
@@ -32,7 +32,7 @@ from . import bone, meshing, springs, surface, tissue
 from .ct_io import Volume, read_labels, read_volume
 from .defaults import FACE_DIRECTIONS
 from .labels import label_points
-from .orientation import FRAME_INDEX_MM, describe
+from .orientation import FRAME_INDEX_MM, InternalGeometry, describe
 
 log = get_logger(__name__)
 
@@ -59,11 +59,54 @@ def check_memory(need_bytes: float, what: str) -> None:
                          f"{have / 2 ** 30:.3g} GiB available")
 
 
-def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> tuple[dict, dict]:
-    """Everything up to the file write; returns (model dict, info dict).
+class RangeMaps(NamedTuple):
+    """The range maps over (slice, ray) of the `range_maps` stage, and the cylinder they are measured on."""
+    axis_xy: np.ndarray      # (2,) the cylinder's axis, internal (x, y) mm
+    theta_seam: float        # the angle of the mesh's seam (behind the head)
+    theta: np.ndarray        # (nt,) the rays' angles, from the seam
+    z_all: np.ndarray        # (nz,) internal z of every slice, mm
+    z_frame: np.ndarray      # (nz,) the model frame's z of every slice, mm
+    rows: np.ndarray         # the slices mapped (indices into z_all)
+    metal: np.ndarray        # (nz,) slices with metal streaks
+    skin_raw: np.ndarray     # (rows, nt) the skin's radius, mm, before any repair
+    skull_r: np.ndarray      # (rows, nt) the skull's radius, mm
 
-    source: a Volume or a CT path; params: preprocess.defaults.default_params()."""
-    p = params
+
+class FaceMaps(NamedTuple):
+    """The `despike` stage's skin radius over the face's slices, and what it repaired."""
+    rows: np.ndarray         # the face's slices (indices into RangeMaps.z_all)
+    skin_r: np.ndarray       # (rows, nt) the repaired skin radius, mm
+    skin_raw: np.ndarray     # (rows, nt) before repair
+    skull_r: np.ndarray      # (rows, nt)
+    spikes: np.ndarray       # (rows, nt) bool: spikes and metal streaks replaced
+    holes: np.ndarray        # (rows, nt) bool: real openings kept (nostrils, lips)
+    streaks: np.ndarray      # (rows, nt) bool: rays a metal streak corrupted, replaced
+    metal_rows: np.ndarray   # (rows,) bool: slices with metal
+    face_range: dict | None  # where the automatic z-range found the face (None with --z-range)
+
+
+class SkinMesh(NamedTuple):
+    """The `mesh` stage's adaptive (u, v) mesh of the skin."""
+    uv: np.ndarray           # (nv, 2) parameter coordinates, mm
+    triangles: np.ndarray    # (nt, 3)
+    vertices: np.ndarray     # (nv, 3) internal mm
+    info: dict               # meshing.adaptive_mesh's report (deviation, angles, target)
+    radius: float            # the reference radius R of the u <-> theta map, mm
+    z: np.ndarray            # (rows,) internal z of the face's slices, mm
+
+
+class Skull(NamedTuple):
+    """The `skull` stage: the bone surface, its teeth, and each skin vertex's attachment on it."""
+    normals: np.ndarray          # (nv, 3) outward skin normals
+    bone_vertices: np.ndarray    # (nb, 3) bone surface, internal mm
+    bone_triangles: np.ndarray   # (mb, 3)
+    bone_teeth: np.ndarray       # (nb,) bool
+    attachment: dict             # bone.attach: points, hit, normals, teeth per skin vertex
+    smoothness: dict             # bone.attachment_smoothness's report
+
+
+def _stopwatch() -> tuple[dict[str, float], Any]:
+    """(times, lap): lap(name) logs and stores the seconds since the previous lap (or the start)."""
     times = {}
     t0 = time.perf_counter()
 
@@ -73,17 +116,71 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
         times[name] = t - t0
         log.info("%s: %.2f s", name, t - t0)
         t0 = t
+    return times, lap
 
+
+def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> tuple[dict, dict]:
+    """Everything up to the file write; returns (model dict, info dict).
+
+    source: a Volume or a CT path; params: preprocess.defaults.default_params().
+    The stages, each timed under its name in info["times"]: read, body_mask,
+    tissue, range_maps, despike, mesh, skull, springs."""
+    p = params
+    times, lap = _stopwatch()
+    vol, labels = read_ct(source, p)
+    lap("read")
+    hu, sp = vol.data, np.asarray(vol.spacing, float)
+    mask, face_theta = face_body_mask(vol, p)
+    lap("body_mask")
+    thresholds, gmm, table = tissue_thresholds(hu, mask, p)
+    bone_thr = float(thresholds[-1])
+    lap("tissue")
+    ranges = skin_range_maps(hu, sp, vol.geometry, mask, face_theta, bone_thr, p)
+    lap("range_maps")
+    face = despiked_face(hu, sp, vol.geometry, ranges, face_theta, p)
+    lap("despike")
+    mesh = skin_mesh(face.skin_r, ranges.z_all[face.rows], ranges, p)
+    lap("mesh")
+    skull = skull_attachments(hu, sp, mesh.vertices, mesh.triangles, ranges.axis_xy, face_theta, bone_thr, p)
+    lap("skull")
+    att = skull.attachment
+    spr = springs.build_springs(hu, sp, mesh.vertices, att["points"], att["hit"], mesh.triangles, thresholds, table,
+                                step=p["stiffness_step_mm"])
+    lap("springs")
+    model = model_tables(mesh, skull, ranges.theta, face.skin_r, thresholds, table, spr, labels, sp, p)
+    used = dict(p)
+    used.update({"thresholds_used": thresholds, "stiffness_table": {n: table[n] for n in tissue.NAMES},
+                 "ntheta": len(ranges.theta), "z_rows": [int(face.rows[0]), int(face.rows[-1])],
+                 **{k: v for k, v in gmm.items()}})
+    if face.face_range is not None:
+        used["face_range"] = face.face_range
+    info = {"volume": vol, "geometry": vol.geometry, "times": times, "mesh": mesh.info, "axis_xy": ranges.axis_xy,
+            "R": mesh.radius, "theta_seam": ranges.theta_seam,
+            "params": used, "spikes_replaced": int(face.spikes.sum()), "holes_kept": int(face.holes.sum()),
+            "streak_replaced": face.streaks,
+            "metal_rows": face.metal_rows, "skin_raw": face.skin_raw, "rows": face.rows,
+            "mask": mask, "misses": int((~att["hit"]).sum()), "skull_range": face.skull_r,
+            "labels": tissue.label_volume(hu, thresholds), "attachment": skull.smoothness}
+    return model, info
+
+
+def read_ct(source: Volume | str | os.PathLike, p: dict[str, Any]) -> tuple[Volume, np.ndarray | None]:
+    """The `read` stage: (the CT in the internal frame, the label map on its grid or None)."""
     modalities = ("CT",) + ((str(p["allow_modality"]).upper(),) if p["allow_modality"] else ())
     vol = source if isinstance(source, Volume) else read_volume(source, p["intensity_offset"], p["slice_tol"],
                                                                 p["series"], modalities)
-    hu, sp = vol.data, np.asarray(vol.spacing, float)
     geo = vol.geometry
     if geo.frame != FRAME_INDEX_MM and p["face_direction"] != "-y":
         raise InputError(f"--face-direction: {vol.source} carries its orientation (the face looks "
                          f"{np.round(geo.anterior, 3).tolist()} in {geo.frame}); the option is for .npz/.h5 volumes")
     labels = read_labels(p["labels"], vol) if p["labels"] else None
-    lap("read")
+    return vol, labels
+
+
+def face_body_mask(vol: Volume, p: dict[str, Any]) -> tuple[np.ndarray, float]:
+    """The `body_mask` stage: (the body's mask (z, y, x) bool, the face's angle about the axis, rad),
+    after the checks of the volume and of the morphology kernels' memory."""
+    hu, sp, geo = vol.data, np.asarray(vol.spacing, float), vol.geometry
     if not np.all(np.isfinite(hu)):
         raise InputError(f"{vol.source}: volume contains NaN/Inf")
     if p["face_direction"] not in FACE_DIRECTIONS:
@@ -99,15 +196,25 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
         check_memory(float(side) ** 2, f"the {key.replace('_mm', '').replace('_', ' ')} ({p[key]:g} mm at "
                                       f"{px:g} mm pixels: a {side}x{side} kernel; is the spacing in mm?)")
     mask = surface.body_mask(hu, sp, p["air_threshold"], p["body_opening_mm"], face_theta, p["face_reconstruct_mm"])
-    lap("body_mask")
+    return mask, face_theta
+
+
+def tissue_thresholds(hu: np.ndarray, mask: np.ndarray, p: dict[str, Any]) -> tuple[np.ndarray, dict, dict]:
+    """The `tissue` stage: (the tissue classes' HU thresholds (the last: bone), the histogram fit's
+    report ({} when --thresholds gives them), the stiffness table)."""
     if p["thresholds"] is not None:
         thresholds = np.asarray(p["thresholds"], float)
         gmm = {}
     else:
         thresholds, gmm = tissue.histogram_thresholds(hu, mask, p["air_threshold"], p["bone_threshold"])
     table = tissue.DEFAULT_STIFFNESS if p["stiffness"] is None else p["stiffness"]
-    bone_thr = float(thresholds[-1])
-    lap("tissue")
+    return thresholds, gmm, table
+
+
+def skin_range_maps(hu: np.ndarray, sp: np.ndarray, geo: InternalGeometry, mask: np.ndarray, face_theta: float,
+                    bone_thr: float, p: dict[str, Any]) -> RangeMaps:
+    """The `range_maps` stage: the rays about the body's axis (as many as the mean radius needs, or
+    --dtheta-deg), the slices (all, or --z-range), and the skin's and skull's radius along each ray."""
     axis_xy = surface.axis_from_mask(mask, sp)
     theta_seam = float(np.mod(face_theta + np.pi, 2 * np.pi))
     area = mask.sum(axis=(1, 2))
@@ -136,9 +243,16 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
     metal = surface.metal_slices(hu, p["metal_hu"], p["metal_min_voxels"])
     skin_raw, skull_r = surface.range_maps(hu, mask, sp, axis_xy, theta, p["air_threshold"], bone_thr,
                                            p["max_spring_length_mm"], canny=p["canny"], slices=rows)
-    lap("range_maps")
+    return RangeMaps(axis_xy, theta_seam, theta, z_all, z_frame, rows, metal, skin_raw, skull_r)
+
+
+def despiked_face(hu: np.ndarray, sp: np.ndarray, geo: InternalGeometry, ranges: RangeMaps, face_theta: float,
+                  p: dict[str, Any]) -> FaceMaps:
+    """The `despike` stage: the skin radius with spikes and metal streaks replaced (real openings
+    kept), cut to the face's slices found on the frontal profile (unless --z-range chose them)."""
+    axis_xy, theta, rows, skin_raw, skull_r = ranges.axis_xy, ranges.theta, ranges.rows, ranges.skin_raw, ranges.skull_r
     skin_r, spikes = surface.despike(skin_raw, p["spike_mm"], tuple(p["spike_window"]))
-    mrows = metal[rows]
+    mrows = ranges.metal[rows]
     skin_r, holes = surface.restore_holes(hu, sp, axis_xy, theta, rows, skin_raw, skin_r, p["air_threshold"],
                                           keep_rows=~mrows)
     spikes &= ~holes
@@ -147,9 +261,10 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
                                          p["metal_hu"])
     skin_r, streaks = surface.streak_repair(skin_r, corrupt, mrows, p["spike_mm"], tuple(p["spike_window"]))
     spikes |= streaks
+    face_range = None
     if p["z_range_mm"] is None:
-        lo, hi, nose = surface.face_z_range(skin_r, z_all[rows], theta, face_theta)
-        zf = z_frame[rows]
+        lo, hi, nose = surface.face_z_range(skin_r, ranges.z_all[rows], theta, face_theta)
+        zf = ranges.z_frame[rows]
         face_range = {"nose_tip_z_mm": float(zf[nose]), "chin_end_z_mm": float(zf[hi]),
                       "forehead_end_z_mm": float(zf[lo]), "frame": geo.frame, "slices": int(hi - lo + 1)}
         log.info("face range from the frontal profile: nose tip at z = %.1f mm, chin end at %.1f mm, forehead "
@@ -157,41 +272,55 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
         sl = slice(lo, hi + 1)
         rows, skin_r, skin_raw, skull_r, spikes = rows[sl], skin_r[sl], skin_raw[sl], skull_r[sl], spikes[sl]
         streaks, mrows = streaks[sl], mrows[sl]
-    lap("despike")
-    z = z_all[rows]
+    return FaceMaps(rows, skin_r, skin_raw, skull_r, spikes, holes, streaks, mrows, face_range)
+
+
+def skin_mesh(skin_r: np.ndarray, z: np.ndarray, ranges: RangeMaps, p: dict[str, Any]) -> SkinMesh:
+    """The `mesh` stage: the adaptive (u, v) mesh of the skin radius skin_r (slices at internal z, mm)
+    on the rays of `ranges` (to --max-deviation, or to --triangles)."""
     bad = ~np.isfinite(skin_r)
     if bad.any():
         k = np.flatnonzero(bad.any(axis=1))
         raise InputError(f"no skin found on {int(bad.sum())} rays in slices z = {z[k[0]]:g}..{z[k[-1]]:g} mm; "
                          f"give a --z-range inside the body")
     R = float(np.median(skin_r))
-    U = u_of_theta(theta, R, theta_seam)
-    P = cylinder_points(axis_xy, skin_r, theta[None, :], z[:, None])
+    U = u_of_theta(ranges.theta, R, ranges.theta_seam)
+    P = cylinder_points(ranges.axis_xy, skin_r, ranges.theta[None, :], z[:, None])
     uv, tris, sel, minfo = meshing.adaptive_mesh(U, z, P, max_dev=None if p["triangles"] else p["max_deviation_mm"],
                                                  budget=p["triangles"], coarse=p["coarse"])
-    skin_v = P.reshape(-1, 3)[sel]
-    lap("mesh")
+    return SkinMesh(uv, tris, P.reshape(-1, 3)[sel], minfo, R, z)
+
+
+def skull_attachments(hu: np.ndarray, sp: np.ndarray, skin_v: np.ndarray, tris: np.ndarray, axis_xy: np.ndarray,
+                      face_theta: float, bone_thr: float, p: dict[str, Any]) -> Skull:
+    """The `skull` stage: the skin's normals, the bone surface near the skin (flying edges at the bone
+    threshold), its teeth, and each skin vertex's attachment at the nearest bone."""
     normals = springs.vertex_normals(skin_v, tris, axis_xy)
     bone_v, bone_t = bone.bone_surface(hu, sp, bone_thr, near=skin_v, reach_mm=p["max_spring_length_mm"])
     anterior = np.array([np.cos(face_theta), np.sin(face_theta), 0.0])
     teeth = bone.tooth_vertices(hu, sp, bone_v, front=(anterior, p["teeth_depth_mm"]), enamel_hu=p["enamel_hu"])
     att = bone.attach(skin_v, bone_v, bone_t, teeth, p["max_spring_length_mm"])
     smooth = bone.attachment_smoothness(skin_v, att["points"], att["hit"], tris)
-    hit = att["hit"]
     log.info("attachments: %d of %d skin vertices without bone within %g mm (held by the surface alone), "
              "%.1f %% of edges reversed, length jump p90 %.1f mm, %d on teeth", smooth["misses"], len(skin_v),
              p["max_spring_length_mm"], 100 * smooth["reversed_fraction"], smooth["length_jump_p90_mm"],
              int(att["teeth"].sum()))
-    lap("skull")
-    spr = springs.build_springs(hu, sp, skin_v, att["points"], hit, tris, thresholds, table,
-                                step=p["stiffness_step_mm"])
-    lap("springs")
+    return Skull(normals, bone_v, bone_t, teeth, att, smooth)
+
+
+def model_tables(mesh: SkinMesh, skull: Skull, theta: np.ndarray, skin_r: np.ndarray, thresholds: np.ndarray,
+                 table: dict, spr: dict[str, np.ndarray], labels: np.ndarray | None, sp: np.ndarray,
+                 p: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The model's datasets (docs/schema.md names, internal frame) from the stages' results."""
+    att = skull.attachment
     model = {
-        "mesh/uv": uv, "mesh/triangles": tris.astype(np.int64), "skin/vertices": skin_v, "skin/normals": normals,
-        "skull/vertices": att["points"], "skull/hit": hit.astype(np.uint8), "skull/normals": att["normals"],
+        "mesh/uv": mesh.uv, "mesh/triangles": mesh.triangles.astype(np.int64), "skin/vertices": mesh.vertices,
+        "skin/normals": skull.normals,
+        "skull/vertices": att["points"], "skull/hit": att["hit"].astype(np.uint8), "skull/normals": att["normals"],
         "skull/teeth": att["teeth"].astype(np.uint8),
-        "bone/vertices": bone_v, "bone/triangles": bone_t, "bone/teeth": teeth.astype(np.uint8),
-        "range/theta": theta, "range/z": z, "range/skin": skin_r,
+        "bone/vertices": skull.bone_vertices, "bone/triangles": skull.bone_triangles,
+        "bone/teeth": skull.bone_teeth.astype(np.uint8),
+        "range/theta": theta, "range/z": mesh.z, "range/skin": skin_r,
         "tissue/names": np.array(tissue.LABEL_NAMES),
         "tissue/stiffness": tissue.label_stiffness(table),
         "tissue/thresholds": thresholds,
@@ -205,19 +334,7 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
             model["bone/label"] = label_points(labels, sp, model["bone/vertices"])
         found = np.unique(model["skull/label"][model["skull/label"] > 0]).tolist()
         log.info("labels: %s on the CT grid; attachment points carry labels %s", p["labels"], found)
-    used = dict(p)
-    used.update({"thresholds_used": thresholds, "stiffness_table": {n: table[n] for n in tissue.NAMES},
-                 "ntheta": nt, "z_rows": [int(rows[0]), int(rows[-1])], **{k: v for k, v in gmm.items()}})
-    if p["z_range_mm"] is None:
-        used["face_range"] = face_range
-    info = {"volume": vol, "geometry": geo, "times": times, "mesh": minfo, "axis_xy": axis_xy, "R": R,
-            "theta_seam": theta_seam,
-            "params": used, "spikes_replaced": int(spikes.sum()), "holes_kept": int(holes.sum()),
-            "streak_replaced": streaks,
-            "metal_rows": mrows, "skin_raw": skin_raw, "rows": rows,
-            "mask": mask, "misses": int((~hit).sum()), "skull_range": skull_r,
-            "labels": tissue.label_volume(hu, thresholds), "attachment": smooth}
-    return model, info
+    return model
 
 
 def write_model(path: str | os.PathLike, model: dict[str, Any], info: dict[str, Any]) -> None:
