@@ -14,11 +14,11 @@ import os
 import numpy as np
 
 from facepetsc.errors import InputError
-from facepetsc.results import ResultFile
 
 from . import landmarks as lm
 from .regions import LABELS as REGION_LABELS
 from .regions import REGIONS, face_regions
+from .step import as_result
 
 # the volumetric model's choices that move its skin by 0.2-0.6 mm RMS each (DESIGN 2.7): shown beside a comparison
 VOLUME_SETTINGS = ("voxel_mm", "poisson", "margin_mm", "moduli", "teeth", "cut")
@@ -32,15 +32,14 @@ def _plain(value):
     return value
 
 
-def read_skin(path, step=None):
-    """What compare needs from one result: skin before, triangles, displacement, free, frame."""
-    with ResultFile(path) as res:
-        st = res.step(step)
-        settings = {k: _plain(res.attrs[k]) for k in VOLUME_SETTINGS if k in res.attrs}
-        return {"path": os.fspath(path), "kind": res.model_kind, "step": st["step"], "settings": settings,
-                "skin": res.initial_skin, "triangles": res.triangles, "displacement": st["displacement"],
-                "free": res.free, "frame": lm.anatomical_frame(res.attrs),
-                "plan": plan_summary(res.attrs.get("plan", ""))}
+def read_skin(source, step=None):
+    """What compare needs from one result (a path, step 1-based, default the last; or a loaded
+    step.Result): skin before, triangles, displacement, free, frame."""
+    r = as_result(source, step)
+    settings = {k: _plain(r.attrs[k]) for k in VOLUME_SETTINGS if k in r.attrs}
+    return {"path": r.path, "kind": r.model_kind, "step": r.step, "settings": settings,
+            "skin": r.skin_before, "triangles": r.triangles, "displacement": r.displacement,
+            "free": r.free, "frame": r.frame, "plan": plan_summary(r.plan)}
 
 
 def plan_summary(text, frame=None, short=False):
@@ -99,13 +98,14 @@ def stats(values):
             "p90_mm": float(np.percentile(v, 90)), "max_mm": float(v.max())}
 
 
-def compare_results(path_a, path_b, step_a=None, step_b=None):
-    """The comparison as a dict (JSON-ready but for the arrays under 'fields')."""
-    a, b = read_skin(path_a, step_a), read_skin(path_b, step_b)
+def compare_results(source_a, source_b, step_a=None, step_b=None):
+    """The comparison as a dict (JSON-ready but for the arrays under 'fields'); each source a
+    result path (with its step) or a loaded step.Result."""
+    a, b = read_skin(source_a, step_a), read_skin(source_b, step_b)
     extent = np.ptp(a["skin"], axis=0).max()
     centre_gap = np.linalg.norm(a["skin"].mean(axis=0) - b["skin"].mean(axis=0))
     if centre_gap > 0.25 * extent:
-        raise InputError(f"{path_a} and {path_b}: the skins lie {centre_gap:.0f} mm apart: not the same face")
+        raise InputError(f"{a['path']} and {b['path']}: the skins lie {centre_gap:.0f} mm apart: not the same face")
     d_b = carry_displacement(b, a["skin"])
     diff = a["displacement"] - d_b
     length = np.linalg.norm(diff, axis=1)

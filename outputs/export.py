@@ -16,7 +16,7 @@ from facepetsc.log import get_logger
 from facepetsc.schema import atomic_write_bytes
 
 from .mesh3d import FORMATS_3D, export_3d
-from .step import load_step
+from .step import Result, as_result
 
 log = get_logger(__name__)
 
@@ -86,31 +86,29 @@ def export_paths(path, out, fmt, skull=False, bone=False):
     return {k: f"{prefix}_{k}.{fmt}" for k in keys}
 
 
-def export_result(path: str | os.PathLike, fmt: str, step: int | None = None, out: str | None = None,
+def export_result(source: str | os.PathLike | Result, fmt: str, step: int | None = None, out: str | None = None,
                   skull: bool = False) -> dict[str, str]:
-    """Write the meshes; returns {key: path}."""
+    """Write the meshes; returns {key: path}. source: a result path (step: 1-based, default the
+    last) or a loaded step.Result."""
     fmt = str(fmt).lower()
     if fmt not in FORMATS:
         raise InputError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
     if fmt in FORMATS_3D:
-        return export_3d(path, fmt, step=step, out=out, bone=skull)
-    data = load_step(path, step, skull=skull)
-    bone = data["bone"]
-    paths = export_paths(path, out, fmt, skull, bone=bone is not None)
-    dmag = np.linalg.norm(data["displacement"], axis=1)
-    base = os.path.basename(os.fspath(path))
-    frame_name, frame_words = data["coordinate_frame"]
-    meshes = {"skin_before": (data["skin_before"], data["triangles"]),
-              "skin_after": (data["skin_after"], data["triangles"])}
-    if bone is not None:
-        meshes["bone_before"] = (bone["vertices"], bone["triangles"])
-        meshes["bone_after"] = (bone["moved"], bone["triangles"])
-    elif skull:
-        meshes["skull_before"] = (data["skull_before"], data["triangles"])
-        meshes["skull_after"] = (data["skull_after"], data["triangles"])
+        return export_3d(source, fmt, step=step, out=out, bone=skull)
+    result = as_result(source, step, skull=skull)
+    meshes = {"skin_before": (result.skin_before, result.triangles),
+              "skin_after": (result.skin_after, result.triangles)}
+    if skull:
+        kind, before, after, triangles, _ = result.skull_meshes()
+        meshes[f"{kind}_before"] = (before, triangles)
+        meshes[f"{kind}_after"] = (after, triangles)
+    paths = export_paths(result.path, out, fmt, skull, bone=result.bone is not None)
+    dmag = np.linalg.norm(result.displacement, axis=1)
+    base = os.path.basename(result.path)
+    frame_name, frame_words = result.coordinate_frame
     for key, target in paths.items():
         surface, when = key.split("_")
-        label = "initial" if when == "before" else f"step {data['step']}"
+        label = "initial" if when == "before" else f"step {result.step}"
         # the frame's name early: an STL header keeps 80 characters
         comment = (f"facepetsc {surface} {when} surgery ({label}), {frame_name} mm, from {base}; "
                    f"coordinates {frame_name}: {frame_words}")

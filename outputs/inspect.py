@@ -19,7 +19,8 @@ from facepetsc.errors import InputError
 from facepetsc.results import ResultFile
 from facepetsc.schema import RESULT_FORMAT, open_h5
 
-from .landmarks import result_landmarks, text_table
+from .landmarks import text_table
+from .step import read_result
 
 
 def _fmt_value(v, width=100):
@@ -227,18 +228,19 @@ def result_summary(path: str | os.PathLike) -> list[str]:
             rows.append([f"{k:04d}", _num(_attr(g, "fraction")), _num(dmax, "{:.4g}"), _num(dmean, "{:.4g}"),
                          _num(a), _num(s), _num(_attr(g, "ksp_iterations"), "{:.0f}"),
                          _num(_attr(g, "patches_recomputed"), "{:.0f}"), _reasons(_attr(g, "ksp_reason"))])
+        landmarks = landmark_summary(result)
     widths = [max(len(r[i]) for r in rows + [header]) for i in range(len(header))]
     lines.append("  " + "  ".join(h.rjust(w) for h, w in zip(header, widths)))
     for r in rows:
         lines.append("  " + "  ".join(c.rjust(w) for c, w in zip(r, widths)))
     lines.append(f"  total: assemble {total_a:.3g} s, solve {total_s:.3g} s")
-    return lines + landmark_summary(path)
+    return lines + landmarks
 
 
-def landmark_summary(path: str | os.PathLike) -> list[str]:
-    """The landmark table of the last step (outputs/landmarks.py), or why there is none."""
+def landmark_summary(res: ResultFile) -> list[str]:
+    """The landmark table of the last step of an open result (outputs/landmarks.py), or why there is none."""
     try:
-        rows, info = result_landmarks(path)
+        rows, info = read_result(res).landmarks
     except InputError as exc:
         return [f"landmarks: not available ({exc})"]
     return text_table(rows, info).splitlines()

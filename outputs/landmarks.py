@@ -47,12 +47,10 @@ less than `MIN_BONE_MOVE_MM`.
 import csv
 import io
 import json
-import os
 
 import numpy as np
 
 from facepetsc.errors import InputError
-from facepetsc.results import ResultFile, step_name
 
 SOFT_LANDMARKS = ("pronasale", "subnasale", "labrale_superius", "stomion", "labrale_inferius",
                   "soft_b_point", "soft_pogonion", "soft_menton")
@@ -597,30 +595,28 @@ def segment_label(s, names):
     return names[s] if s < len(names) else f"segment{s + 1}"
 
 
-def result_landmarks(path, step=None):
-    """(rows, info) for one step of a result file (default the last)."""
-    with ResultFile(path) as res:
-        st = res.step(step)
-        frame = anatomical_frame(res.attrs)
-        before, tri = res.initial_skin, res.triangles
-        attach = None
-        g = res.h5[step_name(st["step"])]
-        if "initial/skull" in res.h5 and "skull" in g:
-            attach = (res.h5["initial/skull"][()].astype(float), g["skull"][()].astype(float))
-        bone = None
-        if "bone/vertices" in res.h5 and "bone/triangles" in res.h5:
-            bv = res.h5["bone/vertices"][()].astype(float)
-            seg = res.h5["bone/segment"][()] if "bone/segment" in res.h5 else None
-            transforms = (g["segment_transforms"][()] if "segment_transforms" in g
-                          else g.attrs.get("segment_transforms"))
-            bone = {"vertices": bv, "triangles": res.h5["bone/triangles"][()].astype(np.int64),
-                    "segment": seg, "transforms": transforms, "names": segment_names(res.attrs.get("plan", ""))}
-    rows, prof, found = movement_rows(before, st["skin"], tri, frame, bone=bone, attach=attach)
-    info = {"path": os.fspath(path), "step": st["step"], "fraction": st["fraction"], "frame": frame,
-            "bone_source": ("bone surface" if bone else "attachment points" if attach
+def step_landmarks(result):
+    """(rows, info) of movement_rows for one loaded step (outputs/step.py Result): the landmarks on
+    its skin before, their bone counterparts on its bone surface (or the attachment points)."""
+    bone = None
+    if result.bone is not None:
+        b = result.bone
+        bone = {"vertices": b.vertices, "triangles": b.triangles, "segment": b.segment, "transforms": b.transforms,
+                "names": segment_names(result.plan)}
+    rows, prof, found = movement_rows(result.skin_before, result.skin_after, result.triangles, result.frame,
+                                      bone=bone, attach=result.attach)
+    info = {"path": result.path, "step": result.step, "fraction": result.fraction, "frame": result.frame,
+            "bone_source": ("bone surface" if bone else "attachment points" if result.attach
                             else "nowhere: the result stores no moved bone"),
             "profile": prof, "found": found}
     return rows, info
+
+
+def result_landmarks(path, step=None):
+    """(rows, info) for one step of a result file (default the last): its loaded Result's landmarks."""
+    # step.py loads through this module's frame and bone helpers: imported here, not at the top
+    from .step import load_result
+    return load_result(path, step).landmarks
 
 
 # ---------------------------------------------------------------- tables

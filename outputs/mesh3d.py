@@ -23,10 +23,9 @@ import numpy as np
 
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger
-from facepetsc.results import ResultFile, step_name
-from facepetsc.schema import atomic_path, coordinate_frame
+from facepetsc.schema import atomic_path
 
-from .landmarks import anatomical_frame, moved_bone
+from .step import as_result
 from .views import polydata, signed_distance
 
 log = get_logger(__name__)
@@ -34,34 +33,22 @@ log = get_logger(__name__)
 FORMATS_3D = ("glb", "vtp")
 
 
-def surfaces(path, step=None):
-    """{name: (points, triangles, {field: values})} of one step, plus info."""
-    with ResultFile(path) as res:
-        st = res.step(step)
-        g = res.h5[step_name(st["step"])]
-        frame = anatomical_frame(res.attrs)
-        before, tri, disp = res.initial_skin, res.triangles, st["displacement"]
-        free = res.free
-        cframe = coordinate_frame(res.attrs)
-        bone = None
-        if "bone/vertices" in res.h5 and "bone/triangles" in res.h5:
-            bv = res.h5["bone/vertices"][()].astype(float)
-            seg = res.h5["bone/segment"][()].astype(np.int64) if "bone/segment" in res.h5 else None
-            transforms = (g["segment_transforms"][()] if "segment_transforms" in g
-                          else g.attrs.get("segment_transforms"))
-            bone = (bv, res.h5["bone/triangles"][()].astype(np.int64), seg, moved_bone(bv, seg, transforms))
-    after = before + disp
+def surfaces(result):
+    """{name: (points, triangles, {field: values})} of one loaded step (step.Result), plus info."""
+    before, tri, disp, after = result.skin_before, result.triangles, result.displacement, result.skin_after
     sd = signed_distance(before, tri, after)
+    free = result.free
     skin_fields = {"displacement_mm": disp, "signed_distance_mm": sd,
                    "free": (free if free is not None else np.ones(len(before), bool)).astype(np.uint8)}
     out = {"skin_before": (before, tri, skin_fields), "skin_after": (after, tri, skin_fields)}
+    bone = result.bone
     if bone is not None:
-        bv, bt, seg, moved = bone
-        fields = {"displacement_mm": moved - bv,
-                  "segment": seg if seg is not None else np.full(len(bv), -1, np.int64)}
-        out["bone_before"] = (bv, bt, fields)
-        out["bone_after"] = (moved, bt, fields)
-    info = {"step": st["step"], "frame": frame, "coordinate_frame": cframe, "bone": bone is not None}
+        fields = {"displacement_mm": bone.moved - bone.vertices,
+                  "segment": bone.segment if bone.segment is not None else np.full(len(bone.vertices), -1, np.int64)}
+        out["bone_before"] = (bone.vertices, bone.triangles, fields)
+        out["bone_after"] = (bone.moved, bone.triangles, fields)
+    info = {"step": result.step, "frame": result.frame, "coordinate_frame": result.coordinate_frame,
+            "bone": bone is not None}
     return out, info
 
 
@@ -103,17 +90,20 @@ def _write_glb(target, points, triangles, fields, info):
     atomic_write_bytes(target, data)
 
 
-def export_3d(path, fmt, step=None, out=None, bone=True):
-    """Write skin (and bone) before/after as glb or vtp; returns {key: path}."""
+def export_3d(source, fmt, step=None, out=None, bone=True):
+    """Write skin (and bone) before/after as glb or vtp; returns {key: path}. source: a result
+    path (step: 1-based, default the last) or a loaded step.Result."""
     fmt = str(fmt).lower()
     if fmt not in FORMATS_3D:
         raise InputError(f"--format {fmt!r}: choose one of {', '.join(FORMATS_3D)}")
-    meshes, info = surfaces(path, step)
+    result = as_result(source, step)
+    path = result.path
+    meshes, info = surfaces(result)
     if bone and not info["bone"]:
         log.info("%s holds no bone surface: skin only", path)
-    stem = os.path.splitext(os.path.basename(os.fspath(path)))[0]
+    stem = os.path.splitext(os.path.basename(path))[0]
     if out is None:
-        prefix = os.path.splitext(os.fspath(path))[0]
+        prefix = os.path.splitext(path)[0]
     elif os.path.isdir(out) or str(out).endswith(os.sep):
         prefix = os.path.join(out, stem)
     else:

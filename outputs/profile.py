@@ -4,13 +4,15 @@ scan in the same plane (it shows the chin-throat contour below the mesh).
 
 Axes: anterior to the right, superior up (the file's anatomical frame), mm.
 """
+import contextlib
 import os
 
+import h5py
 import numpy as np
 
 from facepetsc.schema import open_h5
 
-from . import landmarks as lm
+from .step import as_result
 
 SHORT = {"pronasale": "Prn", "subnasale": "Sn", "labrale_superius": "Ls", "stomion": "Sto",
          "labrale_inferius": "Li", "soft_b_point": "B'", "soft_pogonion": "Pog'", "soft_menton": "Me'"}
@@ -147,34 +149,31 @@ def draw_profile(ax, rows, info, skin_after, model_path=None, font=8.0):
     return note
 
 
-def profile_picture(path, out, step=None, size=(700, 900)):
-    """PNG of the profile of one step of a result; returns the note on the CT outline (or None)."""
+def profile_picture(source, out, step=None, size=(700, 900)):
+    """PNG of the profile of one step of a result (a path, step 1-based, default the last; or a
+    loaded step.Result); returns the note on the CT outline (or None)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from facepetsc.results import ResultFile
-
     from .views import save_figure
-    rows, info = lm.result_landmarks(path, step)
-    with ResultFile(path) as res:
-        after = res.step(info["step"])["skin"]
-        model_path = res.attrs.get("model_path")
-    model_path = model_path.decode() if isinstance(model_path, bytes) else model_path
+    result = as_result(source, step)
+    rows, info = result.landmarks
     fig, ax = plt.subplots(figsize=(size[0] / 100, size[1] / 100), dpi=100)
-    note = draw_profile(ax, rows, info, after, model_path)
+    note = draw_profile(ax, rows, info, result.skin_after, result.model_path)
     ax.set_title(f"mid-sagittal profile, step {info['step']}" + (f"\n({note})" if note else ""), fontsize=10)
     fig.tight_layout()
     save_figure(fig, out)
     return note
 
 
-def volume_slice(path, frame, lateral_origin, a_range, h_range, step_mm=1.0):
+def volume_slice(source, frame, lateral_origin, a_range, h_range, step_mm=1.0):
     """(A, H, forward displacement (mm, NaN outside the tissue)) of a volumetric
     result's node displacement (`/volume/displacement`, the last step) in the
-    plane lateral = lateral_origin, or (None, reason)."""
+    plane lateral = lateral_origin, or (None, reason). source: the result's
+    path, or the result open (an h5py.File, left open)."""
     ant, sup, lat = frame
-    with open_h5(path) as h5:
+    with (contextlib.nullcontext(source) if isinstance(source, h5py.File) else open_h5(source)) as h5:
         if "volume/displacement" not in h5:
             return None, "the result holds no volume displacement"
         g = h5["volume"]
@@ -206,28 +205,28 @@ def volume_slice(path, frame, lateral_origin, a_range, h_range, step_mm=1.0):
     return (A, H, value.reshape(A.shape)), None
 
 
-def volume_slice_picture(path, out, size=(800, 900)):
+def volume_slice_picture(result, out, size=(800, 900), source=None):
     """PNG: the forward tissue displacement of a volumetric result through the
     mid-sagittal plane (last step), the skin profile before/after and the
-    landmarks on top; returns None or the reason there is no picture."""
+    landmarks on top; returns None or the reason there is no picture.
+
+    result: the loaded last step (step.Result: /volume holds the last step's
+    displacement); source: where /volume is read (volume_slice; default result.path)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from facepetsc.results import ResultFile
-
     from .views import save_figure
-    rows, info = lm.result_landmarks(path)
+    rows, info = result.landmarks
     prof = info["profile"]
     a_range = (prof.a.min() - 90.0, prof.a.max() + 15.0)
     h_range = (prof.h.min() - 40.0, prof.h.max() + 10.0)
-    sl, reason = volume_slice(path, info["frame"], prof.origin, a_range, h_range, step_mm=0.5)
+    sl, reason = volume_slice(result.path if source is None else source, info["frame"], prof.origin, a_range, h_range,
+                              step_mm=0.5)
     if sl is None:
         return reason
     A, H, value = sl
-    with ResultFile(path) as res:
-        after = res.step(info["step"])["skin"]
-        last = res.steps[-1]
+    after, last = result.skin_after, result.steps[-1]
     fig, ax = plt.subplots(figsize=(size[0] / 100, size[1] / 100), dpi=100)
     vmax = max(float(np.nanmax(np.abs(value))) if np.isfinite(value).any() else 0.0, 1e-6)
     mesh = ax.pcolormesh(A, H, np.ma.masked_invalid(value), cmap="RdBu_r", vmin=-vmax, vmax=vmax, shading="auto")

@@ -20,6 +20,7 @@ pixel-comparable. Views follow the file's anatomical frame (root attributes
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -28,10 +29,9 @@ from facepetsc.errors import InputError
 from facepetsc.log import get_logger
 from facepetsc.texture import write_rgb
 
-from . import landmarks as lm
 from .compare import plan_summary
-from .step import load_step
-from .views import frame_axes, pyvista, signed_distance
+from .step import Result, as_result
+from .views import frame_axes, polydata, pyvista, signed_distance
 
 log = get_logger(__name__)
 
@@ -84,6 +84,11 @@ class Layout:
                 self.panels[(r, c)] = (bx0 + int(round(w * j / nc)), by0 + int(round(h * i / nr)),
                                        bx0 + int(round(w * (j + 1) / nc)), by0 + int(round(h * (i + 1) / nr)))
 
+    def panel_size(self):
+        """(width, height) in pixels of the first panel (the others' to a pixel)."""
+        x0, y0, x1, y1 = self.panels[(self.rows[0], self.columns[0])]
+        return x1 - x0, y1 - y0
+
     def project(self, row, column, points):
         """(col, row) pixel coordinates (float) of world points in that panel."""
         x0, y0, x1, y1 = self.panels[(row, column)]
@@ -91,12 +96,6 @@ class Layout:
         d = np.asarray(points, dtype=float) - focal
         cx, cy = (x0 + x1) / 2.0, (y0 + y1) / 2.0
         return np.stack([cx + d @ right * scale, cy - d @ up * scale], axis=-1)
-
-
-def _polydata(points, triangles):
-    pv = pyvista()
-    faces = np.hstack([np.full((len(triangles), 1), 3, np.int64), triangles]).ravel()
-    return pv.PolyData(np.asarray(points, dtype=float), faces)
 
 
 def _camera(points, direction, up, aspect, margin=1.2, hmargin=1.35):
@@ -119,32 +118,70 @@ def _title_size(title, pw, ph):
     return max(4, min(int(round(ph * 0.024)), int(pw * 0.95 / (0.9 * max(len(title), 1)))))
 
 
-def _skull_row(data, stepname):
-    """(before points, after points, triangles, per-vertex segment or None,
-    scalar (mm), titles) of the third row: bone surface, or attachment points."""
-    if data.get("bone") is not None:
-        b = data["bone"]
-        moved = np.linalg.norm(b["moved"] - b["vertices"], axis=1)
-        return (b["vertices"], b["moved"], b["triangles"], b["segment"], moved,
-                {"before": "bone before", "after": f"bone after, {stepname}, moving in colour",
-                 "signed_distance": f"bone displacement, max {moved.max():.2f} mm"})
-    smag = np.linalg.norm(data["skull_after"] - data["skull_before"], axis=1)
-    return (data["skull_before"], data["skull_after"], data["triangles"], None, smag,
-            {"before": "spring attachment points (no bone surface) before",
-             "after": f"attachment points after, {stepname}",
-             "signed_distance": f"attachment displacement, max {smag.max():.2f} mm"})
+@dataclass(eq=False)
+class PanelRow:
+    """What one row of the grid shows: a surface before and after, and a scalar on the after one
+    (the coloured column). after_rgb: per-vertex colours of the after panel (the moving segments),
+    else it is drawn in `colour` like the before panel."""
+    name: str                       # "profile", "frontal", "skull"
+    view: str                       # the camera (views.VIEWS)
+    before: np.ndarray
+    after: np.ndarray
+    triangles: np.ndarray
+    titles: dict[str, str]          # column -> panel title
+    scalar_name: str                # the coloured panel's point array and colour bar title (unique per row)
+    scalar: np.ndarray
+    cmap: str
+    clim: tuple[float, float]
+    colour: tuple[float, float, float]
+    after_rgb: np.ndarray | None = None
 
 
-def render_result(path: str | os.PathLike, out: str | os.PathLike, step: int | None = None,
-                  size: tuple[int, int] = (1800, 1200), skull: bool = False, outline: bool = True,
-                  profile: bool = True) -> Layout:
-    """Render one step into the PNG `out` (atomically); returns the Layout."""
-    data = load_step(path, step, skull=skull)
-    pv = pyvista()
+def step_label(result: Result) -> str:
+    """'step K' with its fraction of the planned move, as the titles say it: 'step 2 (100%)'."""
+    label = f"step {result.step}"
+    if result.fraction is not None:
+        label += f" ({float(result.fraction):.0%})"
+    return label
+
+
+def skin_row(result: Result, view: str, sd: np.ndarray, stepname: str) -> PanelRow:
+    """The skin row of one view: before, after, and the signed distance sd (mm) on a symmetric range."""
+    smax = max(float(np.abs(sd).max()) if sd.size else 0.0, 1e-6)
+    titles = {"before": "before", "after": f"after, {stepname}", "signed_distance": "signed distance mm, + forward"}
+    return PanelRow(view, view, result.skin_before, result.skin_after, result.triangles,
+                    {col: f"{view}: {text}" for col, text in titles.items()},
+                    f"{view} mm", sd, SIGNED_CMAP, (-smax, smax), SKIN_RGB)
+
+
+def skull_row(result: Result, stepname: str) -> PanelRow:
+    """The third row, seen in profile: the bone surface before / after with the moving segments
+    coloured / its displacement (mm), or without a bone surface the spring attachment points."""
+    kind, before, after, triangles, segment = result.skull_meshes()
+    moved = np.linalg.norm(after - before, axis=1)
+    if kind == "bone":
+        titles = {"before": "bone before", "after": f"bone after, {stepname}, moving in colour",
+                  "signed_distance": f"bone displacement, max {moved.max():.2f} mm"}
+    else:
+        titles = {"before": "spring attachment points (no bone surface) before",
+                  "after": f"attachment points after, {stepname}",
+                  "signed_distance": f"attachment displacement, max {moved.max():.2f} mm"}
+    rgb = None
+    if segment is not None and np.any(segment >= 0):
+        colours = np.tile(np.array(BONE_RGB), (len(segment), 1))
+        moving = segment >= 0
+        colours[moving] = np.array(SEGMENT_RGB)[segment[moving] % len(SEGMENT_RGB)]
+        rgb = (255 * colours).astype(np.uint8)
+    return PanelRow("skull", "profile", before, after, triangles, titles, "bone mm", moved, "viridis",
+                    (0.0, max(moved.max(), 1e-9)), BONE_RGB, rgb)
+
+
+def picture_layout(size: tuple[int, int], rows: list[str], profile: bool) -> Layout:
+    """The picture's Layout: the header band on top, the grid of `rows` x COLUMNS below it, and on
+    the right the profile plot (when `profile`). The grid takes a whole number of pixels per panel
+    (VTK's viewports are fractions of the window: a fractional panel edge would shift the after
+    panel by a sub-pixel against the before one)."""
     w, h = size
-    rows = ["profile", "frontal"] + (["skull"] if skull else [])
-    # the grid a whole number of pixels per panel (VTK's viewports are fractions of the window:
-    # a fractional panel edge would shift the after panel by a sub-pixel against the before one)
     header = int(round(HEADER * h))
     header += (h - header) % len(rows)
     gw = w - (int(round(PROFILE_WIDTH * w)) if profile else 0)
@@ -153,35 +190,24 @@ def render_result(path: str | os.PathLike, out: str | os.PathLike, step: int | N
     layout.extra["header"] = (0, 0, w, header)
     if profile:
         layout.extra["profile_plot"] = (gw, header, w, h)
-    tri = data["triangles"]
-    frame = data["frame"]
-    sd = signed_distance(data["skin_before"], tri, data["skin_after"])
-    smax = max(float(np.abs(sd).max()) if sd.size else 0.0, 1e-6)
-    dmax = float(np.linalg.norm(data["displacement"], axis=1).max()) if len(tri) else 0.0
-    stepname = f"step {data['step']}"
-    if data.get("fraction") is not None:
-        stepname += f" ({float(data['fraction']):.0%})"
-    # each row framed on what it shows (skin rows on the skin, the bone row on the bone)
-    framed = {"profile": np.vstack([data["skin_before"], data["skin_after"]])}
-    framed["frontal"] = framed["profile"]
-    if skull:
-        sk_before, sk_after, sk_tri, sk_seg, sk_mag, sk_titles = _skull_row(data, stepname)
-        framed["skull"] = np.vstack([sk_before, sk_after])
-    x0, y0, x1, y1 = layout.panels[(rows[0], COLUMNS[0])]
-    pw, ph = x1 - x0, y1 - y0
+    return layout
+
+
+def draw_grid(rows: list[PanelRow], frame, layout: Layout, depth: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """(RGB (h, w, 3) uint8, depth buffer or None) of the grid box of `layout`, one PanelRow per row
+    (off-screen, parallel cameras: every panel of a row shares one, framed on what the row shows);
+    fills layout.cameras."""
+    pv = pyvista()
+    gx0, gy0, gx1, gy1 = layout.box
+    pw, ph = layout.panel_size()
     aspect = pw / ph
     font = max(6, int(round(ph * 0.03)))
-
-    plotter = pv.Plotter(off_screen=True, window_size=(gw, h - header), shape=(len(rows), len(COLUMNS)),
+    plotter = pv.Plotter(off_screen=True, window_size=(gx1 - gx0, gy1 - gy0), shape=(len(rows), len(COLUMNS)),
                          border=False, lighting="light_kit")
     plotter.set_background(BACKGROUND)
-    titles = {"before": "before", "after": f"after, {stepname}",
-              "signed_distance": "signed distance mm, + forward"}
-    kw = dict(smooth_shading=True, specular=0.25, specular_power=20, ambient=0.12, diffuse=0.85)
     for i, row in enumerate(rows):
-        view = "profile" if row == "skull" else row
-        direction, up = frame_axes(frame, view)
-        allpts = framed[row]
+        direction, up = frame_axes(frame, row.view)
+        allpts = np.vstack([row.before, row.after])
         focal0, right, up, half = _camera(allpts, direction, up, aspect)
         for j, col in enumerate(COLUMNS):
             # the coloured panel: zoomed out 1.25x, the object centred at 40 % of the width,
@@ -189,40 +215,9 @@ def render_result(path: str | os.PathLike, out: str | os.PathLike, step: int | N
             coloured = col == "signed_distance"
             scale = 1.25 if coloured else 1.0
             focal = focal0 + right * (0.2 * scale * half * aspect if coloured else 0.0)
-            layout.cameras[(row, col)] = (focal, right, up, (ph / 2.0) / (scale * half))
+            layout.cameras[(row.name, col)] = (focal, right, up, (ph / 2.0) / (scale * half))
             plotter.subplot(i, j)
-            bar = dict(vertical=True, position_x=0.80, position_y=0.08, width=0.07, height=0.66,
-                       title_font_size=font, label_font_size=font, n_labels=5, fmt="%.1f", color="black")
-            if row == "skull":
-                pts = sk_before if col == "before" else sk_after
-                title = sk_titles[col]
-                mesh = _polydata(pts, sk_tri)
-                if coloured:
-                    mesh.point_data["bone mm"] = sk_mag
-                    plotter.add_mesh(mesh, scalars="bone mm", cmap="viridis", clim=(0.0, max(sk_mag.max(), 1e-9)),
-                                     scalar_bar_args=dict(title="bone mm", **bar), **kw)
-                elif col == "after" and sk_seg is not None and np.any(sk_seg >= 0):
-                    colours = np.tile(np.array(BONE_RGB), (len(sk_seg), 1))
-                    moving = sk_seg >= 0
-                    colours[moving] = np.array(SEGMENT_RGB)[sk_seg[moving] % len(SEGMENT_RGB)]
-                    mesh.point_data["rgb"] = (255 * colours).astype(np.uint8)
-                    plotter.add_mesh(mesh, scalars="rgb", rgb=True, **kw)
-                else:
-                    plotter.add_mesh(mesh, color=BONE_RGB, **kw)
-            else:
-                pts = data["skin_before"] if col == "before" else data["skin_after"]
-                title = f"{view}: {titles[col]}"
-                mesh = _polydata(pts, tri)
-                if coloured:
-                    label = f"{view} mm"            # one bar per row: pyvista keys its bars by title
-                    mesh.point_data[label] = sd
-                    plotter.add_mesh(mesh, scalars=label, cmap=SIGNED_CMAP, clim=(-smax, smax),
-                                     scalar_bar_args=dict(title=label, **bar), **kw)
-                else:
-                    plotter.add_mesh(mesh, color=SKIN_RGB, **kw)
-            tsize = _title_size(title, pw, ph)
-            plotter.add_text(title, position=(0.02, 1.0 - 2.4 * tsize / ph), viewport=True,
-                             font_size=tsize, color="black")
+            _draw_panel(plotter, row, col, pw, ph, font)
             cam = plotter.camera
             cam.SetParallelProjection(True)
             cam.SetFocalPoint(*focal)
@@ -231,29 +226,72 @@ def render_result(path: str | os.PathLike, out: str | os.PathLike, step: int | N
             cam.SetParallelScale(scale * half)
             plotter.renderer.ResetCameraClippingRange()
     grid = plotter.screenshot(return_img=True)
-    depth = plotter.get_image_depth(fill_value=np.nan) if outline else None
+    zbuffer = plotter.get_image_depth(fill_value=np.nan) if depth else None
     plotter.close()
-    if grid.shape[:2] != (h - header, gw):
-        raise RuntimeError(f"renderer returned {grid.shape[1]}x{grid.shape[0]}, asked for {gw}x{h - header}")
+    if grid.shape[:2] != (gy1 - gy0, gx1 - gx0):
+        raise RuntimeError(f"renderer returned {grid.shape[1]}x{grid.shape[0]}, asked for {gx1 - gx0}x{gy1 - gy0}")
+    return grid[..., :3], zbuffer
+
+
+def _draw_panel(plotter, row, col, pw, ph, font):
+    """Column `col` of a PanelRow into the plotter's current subplot (pw x ph pixels): the mesh,
+    coloured by the row's scalar with a colour bar in the signed-distance column, and the title."""
+    kw = dict(smooth_shading=True, specular=0.25, specular_power=20, ambient=0.12, diffuse=0.85)
+    mesh = polydata(row.before if col == "before" else row.after, row.triangles)
+    if col == "signed_distance":
+        bar = dict(vertical=True, position_x=0.80, position_y=0.08, width=0.07, height=0.66,
+                   title_font_size=font, label_font_size=font, n_labels=5, fmt="%.1f", color="black")
+        mesh.point_data[row.scalar_name] = row.scalar     # one bar per row: pyvista keys its bars by title
+        plotter.add_mesh(mesh, scalars=row.scalar_name, cmap=row.cmap, clim=row.clim,
+                         scalar_bar_args=dict(title=row.scalar_name, **bar), **kw)
+    elif col == "after" and row.after_rgb is not None:
+        mesh.point_data["rgb"] = row.after_rgb
+        plotter.add_mesh(mesh, scalars="rgb", rgb=True, **kw)
+    else:
+        plotter.add_mesh(mesh, color=row.colour, **kw)
+    title = row.titles[col]
+    tsize = _title_size(title, pw, ph)
+    plotter.add_text(title, position=(0.02, 1.0 - 2.4 * tsize / ph), viewport=True, font_size=tsize, color="black")
+
+
+def render_result(source: str | os.PathLike | Result, out: str | os.PathLike, step: int | None = None,
+                  size: tuple[int, int] = (1800, 1200), skull: bool = False, outline: bool = True,
+                  profile: bool = True) -> Layout:
+    """Render one step into the PNG `out` (atomically); returns the Layout.
+
+    source: a result path (step: 1-based, default the last) or a loaded step.Result."""
+    result = as_result(source, step, skull=skull)
+    w, h = size
+    rows = ["profile", "frontal"] + (["skull"] if skull else [])
+    layout = picture_layout(size, rows, profile)
+    stepname = step_label(result)
+    sd = signed_distance(result.skin_before, result.triangles, result.skin_after)
+    panels = [skin_row(result, view, sd, stepname) for view in ("profile", "frontal")]
+    if skull:
+        panels.append(skull_row(result, stepname))
+    grid, depth = draw_grid(panels, result.frame, layout, depth=outline)
+    gx0, gy0, gx1, gy1 = layout.box
     img = np.full((h, w, 3), 255, np.uint8)
-    img[header:, :gw] = grid[..., :3]
+    img[gy0:gy1, gx0:gx1] = grid
     if outline:
-        full = np.full((h, gw), np.nan)
-        full[header:] = depth
-        _draw_outlines(img, full, layout, [r for r in rows if r != "frontal"], max(1, int(round(ph / 250))))
-    _draw_header(img, layout.extra["header"], data, stepname)
+        full = np.full((h, gx1), np.nan)
+        full[gy0:] = depth
+        _draw_outlines(img, full, layout, [r for r in rows if r != "frontal"],
+                       max(1, int(round(layout.panel_size()[1] / 250))))
+    _draw_header(img, layout.extra["header"], result, stepname)
     if profile:
-        _draw_profile(img, layout.extra["profile_plot"], path, data)
+        _draw_profile(img, layout.extra["profile_plot"], result)
     write_rgb(out, img)
+    dmax = float(np.linalg.norm(result.displacement, axis=1).max()) if len(result.triangles) else 0.0
     log.info("wrote %s (%dx%d, step %d of %d, max |displacement| %.3g mm, signed distance %.3g..%.3g mm)",
-             out, w, h, data["step"], data["steps_done"], dmax, sd.min(), sd.max())
+             out, w, h, result.step, result.steps_done, dmax, sd.min(), sd.max())
     return layout
 
 
-def _draw_header(img, box, data, stepname):
+def _draw_header(img, box, result, stepname):
     """The plan's name and moves, and the step, in the header band."""
     x0, y0, x1, y1 = box
-    name, moves = plan_summary(data.get("plan", ""), data.get("frame"), short=True)
+    name, moves = plan_summary(result.plan, result.frame, short=True)
     lines = [f"plan: {name} ({stepname})", "moves: " + ("; ".join(moves) or "none")]
     lines = [text.replace("°", " deg") for text in lines]          # Hershey fonts are ASCII
     height = max(y1 - y0, 1)
@@ -265,7 +303,7 @@ def _draw_header(img, box, data, stepname):
                     cv2.FONT_HERSHEY_SIMPLEX, s, (0, 0, 0), 1, cv2.LINE_AA)
 
 
-def _draw_profile(img, box, path, data):
+def _draw_profile(img, box, result):
     """The mid-sagittal profile plot (outputs/profile.py) pasted into `box`."""
     import matplotlib
     matplotlib.use("Agg")
@@ -278,8 +316,8 @@ def _draw_profile(img, box, path, data):
     with plt.rc_context({"font.size": font, "legend.fontsize": font * 0.9}):
         fig, ax = plt.subplots(figsize=((x1 - x0) / dpi, (y1 - y0) / dpi), dpi=dpi)
         try:
-            rows, info = lm.result_landmarks(path, data["step"])
-            note = draw_profile(ax, rows, info, data["skin_after"], data.get("model_path"), font=font)
+            rows, info = result.landmarks
+            note = draw_profile(ax, rows, info, result.skin_after, result.model_path, font=font)
             ax.set_title("mid-sagittal profile" + (f"\n({note})" if note else ""), fontsize=font)
         except InputError as exc:
             ax.set_axis_off()

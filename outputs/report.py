@@ -32,6 +32,7 @@ from facepetsc.schema import atomic_write_text
 from . import compare
 from . import landmarks as lm
 from .plan_terms import describe_plan, plan_title
+from .step import read_result
 
 log = get_logger(__name__)
 
@@ -69,52 +70,51 @@ def _json_attr(value):
     return value
 
 
-def run_summary(path, step=None):
-    """The model and solver facts of a result (dict) and its warnings (list)."""
+def run_summary(res, result):
+    """The model and solver facts of a result (dict) and its warnings (list): res the open
+    ResultFile (every step's attributes), result its loaded step (step.Result)."""
     warnings = []
-    with ResultFile(path) as res:
-        attrs = res.attrs
-        st = res.step(step)
-        free = res.free
-        steps = []
-        for k in res.steps:
-            g = res.h5[step_name(k)]
-            a = {key: _json_attr(v) for key, v in g.attrs.items()}
-            d = np.linalg.norm(g["displacement"][()], axis=1)
-            reasons = _as_list(a.get("ksp_reason", []))
-            bad = [r for r in reasons if isinstance(r, str) and not r.startswith("CONVERGED")]
-            bad += [r for r in reasons if isinstance(r, (int, float)) and r < 0]
-            if bad:
-                warnings.append(f"step {k}: KSP did not converge ({', '.join(map(str, bad))})")
-            steps.append({"step": k, "fraction": a.get("fraction"), "max_mm": float(d.max()),
-                          "assemble_s": a.get("assemble_s"), "solve_s": a.get("solve_s"),
-                          "ksp": ",".join(map(str, _as_list(a.get("ksp_iterations", [])))),
-                          "reason": ", ".join(sorted(set(map(str, reasons))))})
-        info = {
-            # file names only: a folder may be named after the patient
-            "file": os.path.basename(os.fspath(path)), "model kind": res.model_kind,
-            "model file": os.path.basename(str(_attr(attrs, "model_path", _attr(attrs, "model", "")))),
-            "coordinate frame": _attr(attrs, "coordinate_frame", "CT-index-mm (assumed: attribute absent)"),
-            "mesh": f"{res.nv} vertices, {len(res.triangles)} triangles",
-            "free region": (f"{int(free.sum())} of {res.nv} vertices ({100.0 * free.mean():.1f} %)"
-                            if free is not None else "not stored"),
-            "element": _attr(attrs, "element", "-"), "spring model": _attr(attrs, "spring_model", "-"),
-            "ranks": _attr(attrs, "ranks", "-"),
-            "PETSc options": "below",
-            "steps": (f"{len(res.steps)} written of {_attr(attrs, 'steps', len(res.steps))} planned; "
-                      f"shown: step {st['step']}"),
-            "total time": (f"{float(_attr(attrs, 'total_s')):.3g} s" if "total_s" in attrs else "-"),
-            "bone surface": ("yes" if "bone/vertices" in res.h5
-                             else "no (bone movement from the spring attachment points)"),
-        }
-        extra = _json_attr(attrs.get("warnings", "[]"))
-        if isinstance(extra, list):
-            warnings += [str(w) for w in extra]
-        elif extra:
-            warnings.append(str(extra))
-        if "bone/vertices" not in res.h5:
-            warnings.append("no bone surface in the result: hard-tissue landmarks are not located; "
-                            "the soft/hard ratios use the bone movement at the spring attachment points")
+    attrs = res.attrs
+    free = result.free
+    steps = []
+    for k in res.steps:
+        g = res.h5[step_name(k)]
+        a = {key: _json_attr(v) for key, v in g.attrs.items()}
+        d = np.linalg.norm(g["displacement"][()], axis=1)
+        reasons = _as_list(a.get("ksp_reason", []))
+        bad = [r for r in reasons if isinstance(r, str) and not r.startswith("CONVERGED")]
+        bad += [r for r in reasons if isinstance(r, (int, float)) and r < 0]
+        if bad:
+            warnings.append(f"step {k}: KSP did not converge ({', '.join(map(str, bad))})")
+        steps.append({"step": k, "fraction": a.get("fraction"), "max_mm": float(d.max()),
+                      "assemble_s": a.get("assemble_s"), "solve_s": a.get("solve_s"),
+                      "ksp": ",".join(map(str, _as_list(a.get("ksp_iterations", [])))),
+                      "reason": ", ".join(sorted(set(map(str, reasons))))})
+    info = {
+        # file names only: a folder may be named after the patient
+        "file": os.path.basename(result.path), "model kind": res.model_kind,
+        "model file": os.path.basename(str(_attr(attrs, "model_path", _attr(attrs, "model", "")))),
+        "coordinate frame": _attr(attrs, "coordinate_frame", "CT-index-mm (assumed: attribute absent)"),
+        "mesh": f"{res.nv} vertices, {len(res.triangles)} triangles",
+        "free region": (f"{int(free.sum())} of {res.nv} vertices ({100.0 * free.mean():.1f} %)"
+                        if free is not None else "not stored"),
+        "element": _attr(attrs, "element", "-"), "spring model": _attr(attrs, "spring_model", "-"),
+        "ranks": _attr(attrs, "ranks", "-"),
+        "PETSc options": "below",
+        "steps": (f"{len(res.steps)} written of {_attr(attrs, 'steps', len(res.steps))} planned; "
+                  f"shown: step {result.step}"),
+        "total time": (f"{float(_attr(attrs, 'total_s')):.3g} s" if "total_s" in attrs else "-"),
+        "bone surface": ("yes" if "bone/vertices" in res.h5
+                         else "no (bone movement from the spring attachment points)"),
+    }
+    extra = _json_attr(attrs.get("warnings", "[]"))
+    if isinstance(extra, list):
+        warnings += [str(w) for w in extra]
+    elif extra:
+        warnings.append(str(extra))
+    if "bone/vertices" not in res.h5:
+        warnings.append("no bone surface in the result: hard-tissue landmarks are not located; "
+                        "the soft/hard ratios use the bone movement at the spring attachment points")
     return info, steps, warnings
 
 
@@ -250,97 +250,125 @@ def bone_landmark_rows(rows):
 
 def build_report(path, out, reference=None, step=None, pictures=True, size=(1500, 1000), case_label=None):
     """Write the HTML report (atomically); returns its path. size: of the prediction picture;
-    case_label: an optional label shown in the title (nothing names the patient otherwise)."""
-    from .profile import profile_picture, volume_slice_picture
-    from .render import render_result
-    rows, lm_info = lm.result_landmarks(path, step)
-    info, steps, warnings = run_summary(path, step)
+    case_label: an optional label shown in the title (nothing names the patient otherwise).
+
+    The result is opened once: its step is loaded once (step.Result, the landmarks computed
+    once) and handed to every picture and table; each picture is drawn once."""
     with ResultFile(path) as res:
-        plan_text = _attr(res.attrs, "plan", "")
-        petsc = petsc_option_rows(res.attrs.get("petsc_options", ""))
-        spring_model = _attr(res.attrs, "spring_model", "")
-        # the bone row when there is bone (or attachment points) to draw
-        skull = "bone/vertices" in res.h5 or ("initial/skull" in res.h5
-                                              and "skull" in res.h5[step_name(lm_info["step"])])
-    plan_name, _ = plan_title(plan_text)
-    label = str(case_label).strip() if case_label else ""
-    for row in rows:
-        if row["status"] != "ok":
-            warnings.append(f"{row['label']}: {row['status']}")
-        if "bone_note" in row:
-            warnings.append(f"{lm.LABELS[row['bone_source']]}: {row['bone_note']}")
-    heading = (f'<span id="case_label">{html.escape(label)}</span> · ' if label else "")
-    parts = [f"<h1>{heading}Predicted face: {html.escape(plan_name)}</h1>",
-             f'<p class="small">{html.escape(os.path.basename(info["file"]))}, step {lm_info["step"]}; report made '
-             f'{datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}</p>',
-             f'<p id="accuracy" class="note">{html.escape(accuracy_text(info["model kind"], spring_model))}</p>']
-    parts += _plan_html(plan_text, lm_info["frame"])
-    comparison = None
-    with tempfile.TemporaryDirectory() as tmp, _muted("facepetsc.outputs.render"):
+        result = read_result(res, step, skull=None)
+        rows, lm_info = result.landmarks
+        info, steps, warnings = run_summary(res, result)
+        for row in rows:
+            if row["status"] != "ok":
+                warnings.append(f"{row['label']}: {row['status']}")
+            if "bone_note" in row:
+                warnings.append(f"{lm.LABELS[row['bone_source']]}: {row['bone_note']}")
+        plan_name, _ = plan_title(result.plan)
+        label = str(case_label).strip() if case_label else ""
+        parts = _title_html(label, plan_name, info, lm_info["step"], _attr(result.attrs, "spring_model", ""))
+        parts += _plan_html(result.plan, lm_info["frame"])
+        comparison = compare.compare_results(result, reference) if reference is not None else None
         if pictures:
-            parts.append("<h2>Pictures</h2>")
-            png = os.path.join(tmp, "prediction.png")
-            # the profile plot once: its own picture below, not also beside the views
-            render_result(path, png, step=lm_info["step"], size=size, skull=skull, profile=False)
-            parts.append(_img(png, "before, after and the signed distance after - before (mm, + = forward/outward)"))
-            png = os.path.join(tmp, "profile.png")
-            note = profile_picture(path, png, step=lm_info["step"], size=(int(0.47 * size[0]), int(0.9 * size[1])))
-            parts.append(_img(png, "mid-sagittal profile, landmarks and their movement (mm, along the face direction)"
-                              + (f"; {note}" if note else "")))
-            if info["model kind"] == "volume":
-                png = os.path.join(tmp, "slice.png")
-                reason = volume_slice_picture(path, png, size=(int(0.53 * size[0]), int(0.9 * size[1])))
-                if reason is None:
-                    parts.append(_img(png, "volumetric model: forward tissue displacement through the "
-                                           "mid-sagittal plane (mm, last step)"))
-                else:
-                    warnings.append(f"no volume slice picture: {reason}")
-        if reference is not None:
-            comparison = compare.compare_results(path, reference, step, None)
-            if pictures:
-                png = os.path.join(tmp, "difference.png")
-                compare.render_difference(comparison, png, size=(size[0], int(0.47 * size[1])))
-                parts.append(_img(png, f"|d - d_reference| against {os.path.basename(os.fspath(reference))}"))
-        parts.append("<h2>Landmarks</h2>")
-        parts.append(f'<p class="small">mm; d_anterior is the movement along the face direction; bone movement '
-                     f'from {html.escape(lm_info["bone_source"])}; ratio = soft / bone movement along the face '
-                     f'direction, undefined when the bone moved less than {lm.MIN_BONE_MOVE_MM:g} mm. '
-                     f'Definitions: docs/outputs.md.</p>')
-        parts.append(_table("landmark_summary", SUMMARY_COLUMNS, summary_rows(rows), text_cols=(0, 6)))
-        bone = bone_landmark_rows(rows)
-        if bone:
-            parts.append('<p class="small">Bone landmarks (on the bone surface before surgery, the file\'s '
-                         'coordinates in mm): each moves with the plan segment that carries it.</p>')
-            parts.append(_table("bone_landmarks", BONE_COLUMNS, bone, text_cols=(0, 1, 2, 7), wrap_cols=(7,)))
-        text_cols = tuple(lm.CSV_COLUMNS.index(c) for c in lm.TEXT_COLUMNS)
-        parts.append('<details><summary>all columns (the CSV: positions before and after, every component)'
-                     '</summary><div style="overflow-x:auto">'
-                     + _table("landmarks", lm.CSV_COLUMNS, lm.table_cells(rows), text_cols) + "</div></details>")
-        if comparison is not None:
-            parts.append("<h2>Comparison with the reference</h2>")
-            ref = comparison["b"]
-            parts.append(f'<p class="small">reference: {html.escape(os.path.basename(ref["path"]))} '
-                         f'({html.escape(ref["model"])}, step {ref["step"]}{html.escape(compare.settings_text(ref))}); '
-                         f'|d - d_reference| over the free skin and per region (regions from the landmarks). '
-                         f'The volumetric reference has its own uncertainty: its voxel size, where its region is '
-                         f'cut, Poisson ratio and stiffness map each move the skin by 0.2-0.6 mm RMS.</p>')
-            parts.append(_table("comparison", compare.COLUMNS, compare.comparison_rows(comparison)))
-    parts.append("<h2>Model and solver</h2>")
-    parts.append(_table("summary", ("item", "value"), list(info.items()), text_cols=(0, 1)))
-    parts.append('<p class="small">PETSc options in effect (defaults included), one per line:</p>')
-    parts.append(_table("petsc_options", ("option", "value"), petsc, text_cols=(0, 1), wrap_cols=(1,)))
-    parts.append(_table("steps", ("step", "fraction", "max |d| mm", "assemble s", "solve s", "KSP its", "KSP reason"),
-                        [(s["step"], s["fraction"], f"{s['max_mm']:.3f}", _num(s["assemble_s"]), _num(s["solve_s"]),
-                          s["ksp"], s["reason"]) for s in steps], text_cols=(6,)))
-    parts.append("<h2>Warnings</h2>")
-    parts.append("<ul>" + "".join(f'<li class="warn">{html.escape(w)}</li>' for w in warnings) + "</ul>"
-                 if warnings else "<p>none</p>")
+            parts += _pictures_html(res, result, comparison, reference, size, warnings)
+    parts += _landmarks_html(rows, lm_info)
+    if comparison is not None:
+        parts += _comparison_html(comparison)
+    parts += _summary_html(info, petsc_option_rows(result.attrs.get("petsc_options", "")), steps, warnings)
     doc = ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
            f"<title>facepetsc report: {html.escape(label + ' · ' if label else '')}{html.escape(plan_name)}</title>"
            f"<style>{CSS}</style></head><body>" + "\n".join(parts) + "</body></html>\n")
     atomic_write_text(out, doc)
     log.info("wrote %s", out)
     return out
+
+
+def _title_html(label, plan_name, info, step, spring_model):
+    """The heading (case label, plan), the file and step line, and what the figures are worth."""
+    heading = (f'<span id="case_label">{html.escape(label)}</span> · ' if label else "")
+    return [f"<h1>{heading}Predicted face: {html.escape(plan_name)}</h1>",
+            f'<p class="small">{html.escape(os.path.basename(info["file"]))}, step {step}; report made '
+            f'{datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}</p>',
+            f'<p id="accuracy" class="note">{html.escape(accuracy_text(info["model kind"], spring_model))}</p>']
+
+
+def _pictures_html(res, result, comparison, reference, size, warnings):
+    """The pictures section, each picture drawn once into a temporary folder and embedded: the
+    prediction (with the bone row when there is bone or attachment points to draw; the profile plot
+    not beside it: it has its own picture), the profile, the volume slice of a volumetric result
+    (a missing one adds a warning), the difference from the reference."""
+    from .profile import profile_picture, volume_slice_picture
+    from .render import render_result
+    parts = ["<h2>Pictures</h2>"]
+    with tempfile.TemporaryDirectory() as tmp, _muted("facepetsc.outputs.render"):
+        png = os.path.join(tmp, "prediction.png")
+        skull = result.bone is not None or result.attach is not None
+        render_result(result, png, size=size, skull=skull, profile=False)
+        parts.append(_img(png, "before, after and the signed distance after - before (mm, + = forward/outward)"))
+        png = os.path.join(tmp, "profile.png")
+        note = profile_picture(result, png, size=(int(0.47 * size[0]), int(0.9 * size[1])))
+        parts.append(_img(png, "mid-sagittal profile, landmarks and their movement (mm, along the face direction)"
+                          + (f"; {note}" if note else "")))
+        if result.model_kind == "volume":
+            png = os.path.join(tmp, "slice.png")
+            # /volume holds the last step: the slice is drawn with the last step's skin and landmarks
+            last = result if result.step == res.steps[-1] else read_result(res)
+            reason = volume_slice_picture(last, png, size=(int(0.53 * size[0]), int(0.9 * size[1])), source=res.h5)
+            if reason is None:
+                parts.append(_img(png, "volumetric model: forward tissue displacement through the "
+                                       "mid-sagittal plane (mm, last step)"))
+            else:
+                warnings.append(f"no volume slice picture: {reason}")
+        if comparison is not None:
+            png = os.path.join(tmp, "difference.png")
+            compare.render_difference(comparison, png, size=(size[0], int(0.47 * size[1])))
+            parts.append(_img(png, f"|d - d_reference| against {os.path.basename(os.fspath(reference))}"))
+    return parts
+
+
+def _landmarks_html(rows, lm_info):
+    """The landmark tables: the short one, the bone landmarks, and all the CSV's columns."""
+    parts = ["<h2>Landmarks</h2>"]
+    parts.append(f'<p class="small">mm; d_anterior is the movement along the face direction; bone movement '
+                 f'from {html.escape(lm_info["bone_source"])}; ratio = soft / bone movement along the face '
+                 f'direction, undefined when the bone moved less than {lm.MIN_BONE_MOVE_MM:g} mm. '
+                 f'Definitions: docs/outputs.md.</p>')
+    parts.append(_table("landmark_summary", SUMMARY_COLUMNS, summary_rows(rows), text_cols=(0, 6)))
+    bone = bone_landmark_rows(rows)
+    if bone:
+        parts.append('<p class="small">Bone landmarks (on the bone surface before surgery, the file\'s '
+                     'coordinates in mm): each moves with the plan segment that carries it.</p>')
+        parts.append(_table("bone_landmarks", BONE_COLUMNS, bone, text_cols=(0, 1, 2, 7), wrap_cols=(7,)))
+    text_cols = tuple(lm.CSV_COLUMNS.index(c) for c in lm.TEXT_COLUMNS)
+    parts.append('<details><summary>all columns (the CSV: positions before and after, every component)'
+                 '</summary><div style="overflow-x:auto">'
+                 + _table("landmarks", lm.CSV_COLUMNS, lm.table_cells(rows), text_cols) + "</div></details>")
+    return parts
+
+
+def _comparison_html(comparison):
+    """The comparison with the reference: which it is, and |d - d_reference| by region."""
+    ref = comparison["b"]
+    return ["<h2>Comparison with the reference</h2>",
+            f'<p class="small">reference: {html.escape(os.path.basename(ref["path"]))} '
+            f'({html.escape(ref["model"])}, step {ref["step"]}{html.escape(compare.settings_text(ref))}); '
+            f'|d - d_reference| over the free skin and per region (regions from the landmarks). '
+            f'The volumetric reference has its own uncertainty: its voxel size, where its region is '
+            f'cut, Poisson ratio and stiffness map each move the skin by 0.2-0.6 mm RMS.</p>',
+            _table("comparison", compare.COLUMNS, compare.comparison_rows(comparison))]
+
+
+def _summary_html(info, petsc, steps, warnings):
+    """The model and solver summary, the PETSc options one per row, the steps, the warnings."""
+    return ["<h2>Model and solver</h2>",
+            _table("summary", ("item", "value"), list(info.items()), text_cols=(0, 1)),
+            '<p class="small">PETSc options in effect (defaults included), one per line:</p>',
+            _table("petsc_options", ("option", "value"), petsc, text_cols=(0, 1), wrap_cols=(1,)),
+            _table("steps", ("step", "fraction", "max |d| mm", "assemble s", "solve s", "KSP its", "KSP reason"),
+                   [(s["step"], s["fraction"], f"{s['max_mm']:.3f}", _num(s["assemble_s"]), _num(s["solve_s"]),
+                     s["ksp"], s["reason"]) for s in steps], text_cols=(6,)),
+            "<h2>Warnings</h2>",
+            "<ul>" + "".join(f'<li class="warn">{html.escape(w)}</li>' for w in warnings) + "</ul>"
+            if warnings else "<p>none</p>"]
 
 
 SUMMARY_COLUMNS = ("landmark", "forward mm", "up mm", "|d| mm", "bone forward mm", "soft/bone", "note")

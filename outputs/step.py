@@ -1,48 +1,130 @@
-"""The step of a result file that render and export show, read through
-facepetsc.results.ResultFile and checked."""
+"""One step of a result file, loaded once: what the outputs show of it, read
+through facepetsc.results.ResultFile and checked.
+
+render, export (and mesh3d), landmarks, profile, compare, report and inspect
+take a loaded Result (as_result) or a result path (then they load it here), so
+a command that draws several pictures and tables of one result (report) opens
+it once and computes its landmarks once.
+"""
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
 
+from facepetsc.errors import InputError
 from facepetsc.results import ResultFile, step_name
 from facepetsc.schema import coordinate_frame
 
-from .landmarks import anatomical_frame, moved_bone
+from . import landmarks as lm
 
 
 def _text(value: Any) -> str:
     return value.decode(errors="replace") if isinstance(value, bytes) else str(value or "")
 
 
-def load_step(path: str | os.PathLike, step: int | None = None, skull: bool = False) -> dict[str, Any]:
-    """What render/export need from a result file, validated.
+@dataclass(frozen=True, eq=False)
+class Bone:
+    """The bone surface a result holds (/bone) and where the step's segment transforms put it."""
+    vertices: np.ndarray            # (nb, 3) mm, before surgery
+    triangles: np.ndarray           # (mb, 3) int64
+    segment: np.ndarray | None      # (nb,) int64 plan segment carrying each vertex (-1 fixed); None: not stored
+    transforms: Any                 # the step's segment_transforms (array or JSON text), None: not stored
+    moved: np.ndarray               # (nb, 3) mm after the step
 
-    step: 1-based step number, default the last one written. Returns a dict:
-    triangles, skin_before, skin_after, displacement, step, steps_done,
-    free (or None), fraction, frame (anterior, superior, lateral), coordinate_frame
-    ((name, words): schema.coordinate_frame), plan (TOML
-    text), model_path; with skull: bone (vertices, triangles, segment, moved)
-    when the result holds the bone surface, else skull_before/skull_after
-    (the spring attachment points)."""
-    with ResultFile(path) as result:
-        has_bone = "bone/vertices" in result.h5 and "bone/triangles" in result.h5
-        st = result.step(step, skull=skull and not has_bone)
-        out = {"triangles": result.triangles, "skin_before": result.initial_skin, "skin_after": st["skin"],
-               "displacement": st["displacement"], "step": st["step"], "steps_done": result.steps_done,
-               "free": result.free, "fraction": st["fraction"], "frame": anatomical_frame(result.attrs),
-               "coordinate_frame": coordinate_frame(result.attrs),
-               "plan": _text(result.attrs.get("plan", "")), "model_path": _text(result.attrs.get("model_path", "")),
-               "bone": None}
-        if skull and has_bone:
-            g = result.h5[step_name(st["step"])]
-            bv = result.h5["bone/vertices"][()].astype(float)
-            seg = result.h5["bone/segment"][()].astype(np.int64) if "bone/segment" in result.h5 else None
-            transforms = g["segment_transforms"][()] if "segment_transforms" in g else g.attrs.get("segment_transforms")
-            out["bone"] = {"vertices": bv, "triangles": result.h5["bone/triangles"][()].astype(np.int64),
-                           "segment": seg, "moved": moved_bone(bv, seg, transforms)}
-        elif skull:
-            out["skull_before"], out["skull_after"] = st["skull_before"], st["skull"]
-    return out
+
+@dataclass(frozen=True, eq=False)
+class Result:
+    """One step of a result file, as read once (load_result, read_result).
+
+    Positions are in mm in the file's coordinates (`coordinate_frame`: (name,
+    words), schema.coordinate_frame); `frame` is the anatomical (anterior,
+    superior, lateral) of landmarks.anatomical_frame."""
+    path: str
+    model_kind: str                 # "surface" or "volume"
+    attrs: dict[str, Any]           # the root attributes
+    step: int                       # 1-based, the step loaded
+    steps: list[int]                # the finished steps
+    steps_done: int
+    fraction: Any                   # the step's fraction of the planned move (None when not stored)
+    triangles: np.ndarray           # (nt, 3) skin triangles
+    skin_before: np.ndarray         # (nv, 3)
+    displacement: np.ndarray        # (nv, 3) of the step
+    skin_after: np.ndarray          # (nv, 3) skin_before + displacement
+    free: np.ndarray | None         # (nv,) bool, None when not stored
+    frame: tuple[np.ndarray, np.ndarray, np.ndarray]
+    coordinate_frame: tuple[str, str]
+    plan: str                       # the plan's TOML text
+    model_path: str                 # the model file the result was made from ("" when not stored)
+    bone: Bone | None               # the bone surface, None when the result holds none
+    attach: tuple[np.ndarray, np.ndarray] | None    # the spring attachment points before, after the step
+
+    @cached_property
+    def landmarks(self) -> tuple[list[dict], dict]:
+        """(rows, info) of landmarks.step_landmarks, computed on first use, once."""
+        return lm.step_landmarks(self)
+
+    def skull_meshes(self) -> tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """(kind, before, after, triangles, per-vertex segment or None) of the skull as the pictures
+        and exports show it: the bone surface ("bone"), or without one the spring attachment points
+        on the skin's triangles ("skull"); an InputError when the result holds neither."""
+        if self.bone is not None:
+            b = self.bone
+            return "bone", b.vertices, b.moved, b.triangles, b.segment
+        if self.attach is None:
+            raise InputError(f"{self.path}: --skull: the result holds neither a bone surface nor the "
+                             f"attachment points of step {self.step}")
+        return "skull", self.attach[0], self.attach[1], self.triangles, None
+
+
+def read_result(res: ResultFile, step: int | None = None, skull: bool | None = False) -> Result:
+    """The Result of one step of an open result file (default the last finished step).
+
+    skull: True: the skull is wanted (render/export --skull): without a bone
+    surface the attachment points are read checked, an InputError when absent;
+    None: the same when the result holds them; False: the attachment points
+    as stored (the landmarks' bone movement without a bone surface)."""
+    has_bone = "bone/vertices" in res.h5 and "bone/triangles" in res.h5
+    st = res.step(step, skull=bool(skull) and not has_bone)
+    g = res.h5[step_name(st["step"])]
+    stored = "initial/skull" in res.h5 and "skull" in g
+    if skull is None and stored and not has_bone:
+        st = res.step(st["step"], skull=True)
+    if "skull" in st:
+        attach = (st["skull_before"], st["skull"])
+    elif stored:
+        attach = (res.h5["initial/skull"][()].astype(float), g["skull"][()].astype(float))
+    else:
+        attach = None
+    bone = None
+    if has_bone:
+        bv = res.h5["bone/vertices"][()].astype(float)
+        seg = res.h5["bone/segment"][()].astype(np.int64) if "bone/segment" in res.h5 else None
+        transforms = g["segment_transforms"][()] if "segment_transforms" in g else g.attrs.get("segment_transforms")
+        bone = Bone(bv, res.h5["bone/triangles"][()].astype(np.int64), seg, transforms,
+                    lm.moved_bone(bv, seg, transforms))
+    return Result(path=res.path, model_kind=res.model_kind, attrs=res.attrs, step=st["step"], steps=list(res.steps),
+                  steps_done=res.steps_done, fraction=st["fraction"], triangles=res.triangles,
+                  skin_before=res.initial_skin, displacement=st["displacement"], skin_after=st["skin"],
+                  free=res.free, frame=lm.anatomical_frame(res.attrs), coordinate_frame=coordinate_frame(res.attrs),
+                  plan=_text(res.attrs.get("plan", "")), model_path=_text(res.attrs.get("model_path", "")),
+                  bone=bone, attach=attach)
+
+
+def load_result(path: str | os.PathLike, step: int | None = None, skull: bool | None = False) -> Result:
+    """read_result of the result file at `path` (opened and closed here)."""
+    with ResultFile(path) as res:
+        return read_result(res, step, skull)
+
+
+def as_result(source: str | os.PathLike | Result, step: int | None = None, skull: bool | None = False) -> Result:
+    """`source` itself when it is a loaded Result (its step and skull were chosen when it was
+    loaded), else load_result(source, step, skull)."""
+    if isinstance(source, Result):
+        if step is not None and int(step) != source.step:
+            raise ValueError(f"{source.path}: step {source.step} is loaded, not step {step}")
+        return source
+    return load_result(source, step, skull)
