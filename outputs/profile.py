@@ -205,23 +205,25 @@ def volume_slice(source, frame, lateral_origin, a_range, h_range, step_mm=1.0):
     return (A, H, value.reshape(A.shape)), None
 
 
-def volume_slice_picture(result, out, size=(800, 900), source=None):
+def volume_slice_picture(source, out, size=(800, 900), volume=None):
     """PNG: the forward tissue displacement of a volumetric result through the
     mid-sagittal plane (last step), the skin profile before/after and the
     landmarks on top; returns None or the reason there is no picture.
 
-    result: the loaded last step (step.Result: /volume holds the last step's
-    displacement); source: where /volume is read (volume_slice; default result.path)."""
+    source: a result path, or its last step loaded (step.Result: /volume holds
+    the last step's displacement); volume: the result open (an h5py.File) to
+    read /volume from, default its path (volume_slice)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from .views import save_figure
+    result = as_result(source)
     rows, info = result.landmarks
     prof = info["profile"]
     a_range = (prof.a.min() - 90.0, prof.a.max() + 15.0)
     h_range = (prof.h.min() - 40.0, prof.h.max() + 10.0)
-    sl, reason = volume_slice(result.path if source is None else source, info["frame"], prof.origin, a_range, h_range,
+    sl, reason = volume_slice(result.path if volume is None else volume, info["frame"], prof.origin, a_range, h_range,
                               step_mm=0.5)
     if sl is None:
         return reason

@@ -312,7 +312,7 @@ def _pictures_html(res, result, comparison, reference, size, warnings):
             png = os.path.join(tmp, "slice.png")
             # /volume holds the last step: the slice is drawn with the last step's skin and landmarks
             last = result if result.step == res.steps[-1] else read_result(res)
-            reason = volume_slice_picture(last, png, size=(int(0.53 * size[0]), int(0.9 * size[1])), source=res.h5)
+            reason = volume_slice_picture(last, png, size=(int(0.53 * size[0]), int(0.9 * size[1])), volume=res.h5)
             if reason is None:
                 parts.append(_img(png, "volumetric model: forward tissue displacement through the "
                                        "mid-sagittal plane (mm, last step)"))
