@@ -18,6 +18,9 @@ from __future__ import annotations
 import difflib
 from dataclasses import dataclass
 
+__all__ = ["Knob", "KNOBS", "KNOB_DEFAULTS", "SCALAR_PREFIX", "SOLVER_PREFIXES", "knob", "knobs_in_effect",
+           "help_text", "print_help", "unused_options", "wants_unused_warning", "unused_warning", "prefix_epilog"]
+
 
 @dataclass(frozen=True)
 class Knob:
@@ -42,7 +45,7 @@ KNOBS = (
 )
 KNOB_DEFAULTS = {knob.name: knob.default for knob in KNOBS}
 
-# the tissue model's nested solve (solvers/spring_system.py says why the name)
+# the tissue model's nested solve (solvers/surface/spring_system.py says why the name)
 SCALAR_PREFIX = "scalar_"
 # (models, prefix, the solve it reaches): `facepetsc simulate --help`, -help and the README
 SOLVER_PREFIXES = (

@@ -22,9 +22,9 @@ stiffness c_k, area weight k_i and force scale k_c:
   layer is stiff, a thick one soft) and transverse stiffness tau k, tangent
   k (s s^T + tau (I - s s^T)); springs ending on teeth act along the tooth's
   normal only. (K (x) I_3 + S) d = sum_j S_ij T_j, a block-3 system
-  (solvers/spring_system.py). Pulled obliquely, the skin moves sideways and
+  (solvers/surface/spring_system.py). Pulled obliquely, the skin moves sideways and
   vertically too; the whole skull translated still moves the whole skin.
-  Distributed attachment (solvers/tissue_rays.py): a share s = `ray_share`
+  Distributed attachment (solvers/surface/tissue_rays.py): a share s = `ray_share`
   of each free vertex's stiffness goes to rays through the tissue to all the
   bone the vertex sees in a cone about its inward normal (moving and fixed);
   the main spring and struts keep 1 - s.
@@ -40,20 +40,25 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from facepetsc import fem, texture
+from facepetsc import fem
 from facepetsc import mesh as meshlib
+from facepetsc.ct_frame import CTFrame
 from facepetsc.cylinder import CylinderSurface
 from facepetsc.errors import InputError
 
-from .assembly import FEMSystem, check_structure, collective, mpi_comm
-from .checks import check_solver_options
+from ..checks import check_solver_options
+from ..free_skin import free_vertices, moving_attachments, skull_segments
+from ..log_stages import log_stage
+from ..maps import variation_factor
+from ..mpi import collective, mpi_comm
+from ..options import SCALAR_PREFIX
+from .assembly import FEMSystem
 from .initialisation import init_lsq, init_range, init_seed, surface_distance
-from .log_stages import log_stage
-from .maps import read_map, variation_factor
-from .options import SCALAR_PREFIX
 from .spring_system import BlockSpringSolver, spring_blocks
+from .structure import check_structure
 from .tissue_rays import cast_rays, class_tables
-from .volume_model import CTFrame
+
+__all__ = ["Scene", "check_scene_solver_options", "scalar_prefix", "MIN_SPRING_LENGTH_MM"]
 
 MIN_SPRING_LENGTH_MM = 1.0  # a spring to bone right under the skin: its stiffness ~ 1 / l stays bounded
 
@@ -74,7 +79,19 @@ def check_scene_solver_options(spring_model, size):
 
 
 class Scene:
-    """Everything a plan needs on a model, identical on every rank."""
+    """A plan on a model: everything the surface model's steps need, identical on every
+    rank (collective: build it, step it and close it on every rank).
+
+    Built once per job: the segments' attachment points, the free region
+    (solvers/free_skin.py), the materials, the initial C1 DOFs a_init, the tissue
+    springs and their rays, and the distributed FEMSystem of the free DOFs (None when
+    nothing is free). run_step(k, ...) then solves loading step k.
+
+    Args:
+        model: the model (schema.read_model's dict; solvers/inputs.py checks it).
+        plan: the Plan.
+        comm: the PETSc or mpi4py communicator (default: PETSc.COMM_WORLD).
+    """
 
     def __init__(self, model, plan, comm=None):
         with log_stage("facepetsc: scene"):
@@ -97,19 +114,12 @@ class Scene:
         self._spring_anatomy(model, plan, hit)
         self.dofmap = fem.DofMap(self.uv, self.tris)
         # bone segments: each attachment point belongs to the first segment containing it
-        self.member = np.full(nv, -1, dtype=np.int64)
-        skull_label = model.get("skull/label")
+        self.member = skull_segments(plan, self.skull0, hit, model.get("skull/label"))
         for s, seg in enumerate(plan.segments):
-            inside = seg.contains(self.skull0, skull_label) & hit & (self.member < 0)
-            if not inside.any():
+            if not np.any(self.member == s):
                 raise InputError(f"plan: segment {seg.name!r} contains no skull attachment point")
-            self.member[inside] = s
-        moving = np.zeros(nv, dtype=bool)
-        for s, seg in enumerate(plan.segments):
-            if seg.moves():
-                moving |= self.member == s
-        self.moving_skull = moving
-        self.free_vertex = self._free_vertices(model)
+        self.moving_skull = moving_attachments(plan, self.member)
+        self.free_vertex = free_vertices(plan, self.uv, self.skin0, (self.si, self.sj, self.sc), self.moving_skull)
         with log_stage("facepetsc: rays"):
             self.rays = self.tissue_rays(mpi_comm(comm)[1])  # set-up, not part of a step's time
         self.spring_sums = self._spring_sums() if plan.loading["spring_model"] == "tissue" else None
@@ -177,22 +187,6 @@ class Scene:
         self._ray_model = {k: model[k] for k in ray_keys + ("attrs", "bone/label") if k in model}
         if not all(k in model for k in ray_keys):
             self._ray_model = None
-
-    def segment_transforms(self, fraction):
-        """(nseg, 4, 4): each plan segment's rigid transform at `fraction` of the plan."""
-        return np.array([seg.matrix(fraction) for seg in self.plan.segments]).reshape(-1, 4, 4)
-
-    def _free_vertices(self, model):
-        b = self.plan.boundary
-        nv = len(self.uv)
-        if b["mode"] == "map":
-            return texture.free_from_rgb(read_map(self.plan.resolve(b["map"]), "boundary map"), self.uv)
-        reach = np.zeros(nv, dtype=bool)
-        reach[self.si[self.moving_skull[self.sj] & (self.sc > 0)]] = True
-        if not reach.any():
-            return reach  # nothing moves: nothing is free
-        dist, _ = cKDTree(self.skin0[reach]).query(self.skin0, distance_upper_bound=b["margin_mm"] + 1e-9)
-        return np.isfinite(dist)
 
     def _materials(self):
         nt = len(self.tris)
@@ -281,7 +275,7 @@ class Scene:
             r["length"], MIN_SPRING_LENGTH_MM)
 
     def tissue_rays(self, mpicomm):
-        """The free vertices' ray springs (solvers/tissue_rays.py) with their bone
+        """The free vertices' ray springs (solvers/surface/tissue_rays.py) with their bone
         ends' segment (-1 fixed), teeth flag and bone normal; None without rays.
         Each rank casts the rays of a contiguous share of the vertices; gathered in
         rank order they are the one-rank list, identical on every rank."""
@@ -427,7 +421,19 @@ class Scene:
             self.block_solver.factor()
 
     def run_step(self, k, d_prev, skull_prev, factor_prev):
-        """One loading step; returns (d, skull, factor, info)."""
+        """Loading step k (collective).
+
+        Args:
+            k: the step, 1..steps (it applies k / steps of the plan's moves).
+            d_prev: (ndof, 3) the displacement from a_init after step k - 1.
+            skull_prev: (nv, 3) the attachment points after step k - 1.
+            factor_prev: (nt,) the surface's stiffening after step k - 1, or None (the
+                first step of this process: every triangle is assembled).
+
+        Returns:
+            (d, skull, factor, info): the displacement, attachment points and stiffening
+            after step k, and the step's figures (the result's step attributes).
+        """
         n = self.plan.loading["steps"]
         t0 = time.perf_counter()
         if self.system is None:

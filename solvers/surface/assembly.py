@@ -21,55 +21,17 @@ import time
 import numpy as np
 import scipy.sparse as sp
 from petsc4py import PETSc  # initialised by facepetsc.cli with the command line's PETSc options
-from scipy.sparse.csgraph import connected_components
 
 from facepetsc import fem
 from facepetsc import mesh as meshlib
 from facepetsc.errors import InputError, NumericalError
 
-from . import checks
-from .checks import (
-    KSP_REASONS,  # noqa: F401 (solvers/volume.py imports it from here)
-    SolveCheck,
-    check_solver_options,
-    ksp_reason_name,
-    wants_ksp_output,
-)
-from .log_stages import log_stage
-from .partition import dual_graph, partition_triangles
+from ..checks import SolveCheck, check_converged, check_solver_options, wants_ksp_output
+from ..log_stages import log_stage
+from ..mpi import collective, mpi_comm
+from .partition import partition_triangles
 
-
-def mpi_comm(comm):
-    """(PETSc communicator, mpi4py communicator) from either kind or None."""
-    if comm is None:
-        comm = PETSc.COMM_WORLD
-    if isinstance(comm, PETSc.Comm):
-        return comm, comm.tompi4py()
-    return PETSc.Comm(comm), comm  # an mpi4py communicator
-
-
-def collective(mpicomm, func, *args, **kwargs):
-    """Run func on every rank; if it raises anywhere, raise on every rank.
-
-    Keeps ranks from going alone into the next collective call (a deadlock)."""
-    error = None
-    try:
-        result = func(*args, **kwargs)
-    except Exception as exc:  # re-raised below, on all ranks
-        error, result = exc, None
-    messages = mpicomm.allgather(None if error is None else f"{type(error).__name__}: {error}")
-    if error is not None:
-        raise error
-    failed = [(r, m) for r, m in enumerate(messages) if m is not None]
-    if failed:
-        rank, message = failed[0]
-        raise NumericalError(f"rank {rank} failed: {message}")
-    return result
-
-
-def on_root(mpicomm, func, *args, **kwargs):
-    """Run func on rank 0 only (file output); an error there is raised on every rank."""
-    return collective(mpicomm, func if mpicomm.rank == 0 else (lambda *a, **k: None), *args, **kwargs)
+__all__ = ["FEMSystem", "set_default_solver", "tune_factor"]
 
 
 def set_default_solver(ksp):
@@ -98,11 +60,20 @@ def tune_factor(ksp):
 
 
 class FEMSystem:
-    """K a = F on the free DOFs of one mesh, distributed over a communicator.
+    """K a = F on the free DOFs of one mesh, distributed over a communicator (collective:
+    build, assemble and solve it on every rank).
 
-    points (nv, 2), triangles (nt, 3): the (u, v) mesh; fixed_dofs: global
-    DOF indices that are prescribed (rigid); element: 'paper' or 'hct';
-    options_prefix: the KSP's ('' when this solve gives the answer).
+    assemble builds K (again only the changed triangles' element matrices), rhs the
+    owned rows of F, solve the free DOFs, full_vector the whole DOF vector.
+
+    Args:
+        points: (nv, 2) the (u, v) mesh's vertices; triangles: (nt, 3), counter-clockwise.
+        fixed_dofs: global DOF indices that are prescribed (rigid).
+        element: 'paper' or 'hct' (facepetsc.element).
+        order: the quadrature order (None: the element's default).
+        comm: the PETSc or mpi4py communicator (default: PETSc.COMM_WORLD).
+        dofmap: the mesh's fem.DofMap when the caller has it (its mesh already checked).
+        options_prefix: the KSP's options prefix ('' when this solve gives the answer).
     """
 
     def __init__(self, points, triangles, fixed_dofs, element="paper", order=None, comm=None, dofmap=None,
@@ -218,12 +189,16 @@ class FEMSystem:
     def assemble(self, alpha, beta, nodal_stiffness=None, changed_cells=None):
         """Element matrices and the PETSc Mat.
 
-        alpha, beta: (nt, 3) per triangle of the whole mesh (or (3,) for all).
-        nodal_stiffness: optional (ndof,) added to the diagonal (springs).
-        changed_cells: global triangle indices whose coefficients changed since
-        the last call: only their element matrices are recomputed (the rest is
-        reused) and the values are rewritten in place. Returns how many element
-        matrices this rank recomputed."""
+        Args:
+            alpha, beta: (nt, 3) per triangle of the whole mesh (or (3,) for all).
+            nodal_stiffness: (ndof,) added to the diagonal (springs), or None.
+            changed_cells: global triangle indices whose coefficients changed since
+                the last call: only their element matrices are recomputed (the rest is
+                reused) and the values are rewritten in place; None: all.
+
+        Returns:
+            How many element matrices this rank recomputed.
+        """
         with log_stage("facepetsc: assembly"):
             return self._assemble(alpha, beta, nodal_stiffness, changed_cells)
 
@@ -282,11 +257,18 @@ class FEMSystem:
         return np.asarray(global_vector)[self.free_dofs[self.rstart:self.rend]]
 
     def rhs(self, prescribed_values=None, f_const=None, f_vertex=None, nodal_load=None, ncomp=1):
-        """Owned rows of F_free - K_fr a_fixed, (nlocal, ncomp).
+        """The right-hand side F_free - K_fr a_fixed.
 
-        prescribed_values: (ndof[, ncomp]) values at the fixed DOFs (others ignored);
-        f_const (nt[, ncomp]) per-triangle load; f_vertex (nv[, ncomp]) a
-        per-vertex load interpolated linearly; nodal_load (ndof[, ncomp]) added as is."""
+        Args:
+            prescribed_values: (ndof[, ncomp]) values at the fixed DOFs (others ignored), or None.
+            f_const: (nt[, ncomp]) a per-triangle load, or None.
+            f_vertex: (nv[, ncomp]) a per-vertex load interpolated linearly, or None.
+            nodal_load: (ndof[, ncomp]) added as is, or None.
+            ncomp: the number of load columns.
+
+        Returns:
+            Its owned rows, (nlocal, ncomp).
+        """
         dm = self.dofmap
         out = np.zeros((self.nlocal, ncomp))
         if nodal_load is not None:
@@ -377,10 +359,16 @@ class FEMSystem:
                                  "the matrix is singular or not positive definite")
 
     def solve(self, rhs_local):
-        """Solve for each column of rhs_local (nlocal, ncomp): one set-up, ncomp solves,
-        then the true-residual check (solvers/checks.py; a direct solve refined if needed).
+        """Solve for each column: one set-up, ncomp solves, then the true-residual check
+        (solvers/checks.py; a direct solve refined if needed).
 
-        Returns the free solution's owned rows; sets ksp_reasons, ksp_iterations, solve_check."""
+        Args:
+            rhs_local: (nlocal, ncomp) the owned rows of the right-hand sides (rhs).
+
+        Returns:
+            The free solution's owned rows (nlocal, ncomp); ksp_reasons, ksp_iterations
+            and solve_check describe the solve.
+        """
         if self.ksp is None or not self._factored:
             self.setup_solver()
             self._factored = True
@@ -391,7 +379,9 @@ class FEMSystem:
             out = None if wants_ksp_output(self.options_prefix) else self._direct_multi_solve(rhs_local)
             if out is None:
                 out = self._ksp_solve_columns(rhs_local)
-            self.solve_check = SolveCheck(self.ksp, self.mpicomm, self._abs_matvec).verify(
+            p = self.options_prefix
+            remedy = f"use the direct default (-{p}ksp_type preonly -{p}pc_type cholesky)"
+            self.solve_check = SolveCheck(self.ksp, self.mpicomm, self._abs_matvec, remedy=remedy).verify(
                 rhs_local, out, self.ksp_reasons)
         self.timings["solve_s"] = time.perf_counter() - t0
         return out
@@ -404,14 +394,8 @@ class FEMSystem:
             for c in range(rhs_local.shape[1]):
                 b.array[:] = rhs_local[:, c]
                 self.ksp.solve(b, x)
-                reason = self.ksp.getConvergedReason()
-                reasons.append(ksp_reason_name(reason))
                 iterations.append(self.ksp.getIterationNumber())
-                if reason < 0:
-                    p, pc_type = self.options_prefix, self.ksp.getPC().getType()
-                    raise NumericalError(f"KSP did not converge: {ksp_reason_name(reason)} "
-                                         f"after {self.ksp.getIterationNumber()} iterations "
-                                         f"(-{p}ksp_type {self.ksp.getType()} -{p}pc_type {pc_type})")
+                reasons.append(check_converged(self.ksp))
                 out[:, c] = x.array
         finally:
             x.destroy()
@@ -468,7 +452,15 @@ class FEMSystem:
         return out
 
     def full_vector(self, free_local, prescribed_values=None):
-        """Whole DOF vector (ndof, ncomp) on every rank from the owned free rows."""
+        """The whole DOF vector on every rank (collective).
+
+        Args:
+            free_local: (nlocal[, ncomp]) the owned free rows (solve's answer).
+            prescribed_values: (ndof[, ncomp]) the fixed DOFs' values, or None (zero).
+
+        Returns:
+            (ndof, ncomp).
+        """
         free_local = np.asarray(free_local, dtype=float).reshape(self.nlocal, -1)
         ncomp = free_local.shape[1]
         parts = self.mpicomm.allgather(free_local)
@@ -485,30 +477,3 @@ class FEMSystem:
             if obj is not None:
                 obj.destroy()
         self.ksp = self.mat = None
-
-
-def check_anchored(system, nodal_stiffness=None):
-    """Raise NumericalError if some connected free region has no rigid value DOF
-    and no spring: its energy is translation invariant, K is singular."""
-    dm = system.dofmap
-    tris = dm.triangles[system.active]
-    xadj, adjncy = dual_graph(tris)
-    graph = sp.csr_matrix((np.ones(len(adjncy)), adjncy, xadj), shape=(len(tris),) * 2)
-    ncomp, labels = connected_components(graph, directed=False)
-    anchored_vertex = system.fixed[0:3 * dm.nv:3].copy()
-    if nodal_stiffness is not None:
-        anchored_vertex |= np.asarray(nodal_stiffness)[0:3 * dm.nv:3] > 0
-    anchored = np.zeros(ncomp, dtype=bool)
-    np.logical_or.at(anchored, np.repeat(labels, 3), anchored_vertex[tris.ravel()])
-    if not anchored.all():
-        sizes = np.bincount(labels, minlength=ncomp)[~anchored]
-        raise NumericalError(
-            f"singular system: {int((~anchored).sum())} free region(s) ({sizes.tolist()} triangles) "
-            "have no rigid vertex value (w) and no spring: a translation costs no energy. "
-            "Make part of the boundary rigid.")
-
-
-def check_structure(system, alpha, beta, nodal_stiffness=None):
-    """NumericalError naming a motion the energy leaves free or holds too weakly
-    (solvers/checks.py): the singular systems a factorisation would still 'solve'."""
-    checks.check_structure(system.dofmap, system.active, system.fixed, alpha, beta, nodal_stiffness)

@@ -3,7 +3,7 @@
 Example (a simply supported unit square plate under uniform load)::
 
     from facepetsc import fem, mesh
-    from facepetsc.solvers.api import solve
+    from facepetsc.solvers.surface.api import solve
     points, tris = mesh.refine_red(*mesh.unit_square_symmetric(), 3)
     dm = fem.DofMap(points, tris)
     bv, _ = dm.boundary()
@@ -23,7 +23,9 @@ from facepetsc import mesh as meshlib
 from facepetsc.errors import InputError, NumericalError
 from facepetsc.fem import DofMap
 
-from .assembly import FEMSystem, check_anchored, check_structure, collective
+from ..mpi import collective
+from .assembly import FEMSystem
+from .structure import check_anchored, check_structure
 
 
 def normalise_prescribed(prescribed: tuple | None, ndof: int, ncomp: int) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,206 @@
+"""`facepetsc simulate model.h5 --plan plan.toml --model volume --out ref.h5`.
+
+The volumetric reference (solvers/volume/scene.py) run as a batch job under
+mpirun: every rank reads the model's label volume and the plan, the voxel
+system is distributed, rank 0 writes the result (solvers/job.py, the surface
+job's output path). The result has the surface model's schema (per step
+`displacement` at the skin vertices, `free/vertex`, root attribute
+`model = "volume"`) plus `/volume`: the voxel grid's labels and the node
+displacement of the last step, with `<out>_volume.xdmf` for ParaView
+(facepetsc/results.py, docs/schema.md).
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import time
+
+import numpy as np
+from petsc4py import PETSc
+
+from facepetsc.ct_frame import CTFrame
+from facepetsc.errors import InputError
+from facepetsc.log import get_logger
+from facepetsc.schema import open_h5, read_model
+
+from ..checks import check_solver_options
+from ..free_skin import surface_free_vertices
+from ..job import ResultJob
+from ..log_stages import log_stage
+from ..mpi import collective
+from ..plan import load_plan
+from .scene import LABEL_NAMES, SOFT_CLASSES, VolumeScene
+
+__all__ = ["run_volume_simulation", "read_labels", "young_moduli", "slip_teeth_points", "MODULI_CHOICES"]
+
+log = get_logger(__name__)
+
+MODULI_CHOICES = ("table", "homogeneous")
+
+
+def read_labels(path):
+    """(labels (nz, ny, nx) u1, class names) from a model.h5."""
+    with open_h5(path) as h5:
+        if "tissue/labels" not in h5:
+            raise InputError(f"{path}: no tissue label volume (/tissue/labels); preprocess it again "
+                             "with this version to use --model volume")
+        labels = h5["tissue/labels"][()]
+        names = h5["tissue/labels"].attrs.get("names")
+        if names is None:
+            names = h5["tissue/names"][()]
+        names = [n.decode() if isinstance(n, bytes) else str(n) for n in names]
+    if labels.ndim != 3:
+        raise InputError(f"{path}: /tissue/labels must be 3-D, got shape {labels.shape}")
+    if labels.size and labels.max() >= len(names):
+        raise InputError(f"{path}: /tissue/labels holds class {labels.max()} but only {len(names)} names")
+    return labels, names
+
+
+def young_moduli(model, kind):
+    """Young's modulus per soft class: the model's stiffness table or all equal."""
+    if kind not in MODULI_CHOICES:
+        raise InputError(f"--moduli must be one of {MODULI_CHOICES}, got {kind!r}")
+    if kind == "homogeneous":
+        return {name: 1.0 for name in SOFT_CLASSES}
+    names = [n.decode() if isinstance(n, bytes) else str(n) for n in model.get("tissue/names", [])]
+    stiffness = np.asarray(model.get("tissue/stiffness", []), dtype=float)
+    table = dict(zip(names, stiffness))
+    missing = [n for n in SOFT_CLASSES if n not in table or not np.isfinite(table[n]) or table[n] <= 0]
+    if missing:
+        raise InputError(f"model: the stiffness table lacks positive values for {missing}")
+    return {n: float(table[n]) for n in SOFT_CLASSES}
+
+
+def slip_teeth_points(model, plan):
+    """The bone-surface points --teeth slip treats as teeth: those the model flags
+    (/bone/teeth) and those in the plan's [[teeth]] regions, as the surface
+    model's springs take them; None without a bone surface."""
+    if "bone/vertices" not in model:
+        return None
+    vertices = np.asarray(model["bone/vertices"], float)
+    teeth = plan.teeth_at(vertices, model.get("bone/label"))
+    if "bone/teeth" in model:
+        teeth |= np.asarray(model["bone/teeth"]).astype(bool)
+    return vertices[teeth]
+
+
+def write_volume(writer, scene, u):
+    """The voxel grid and the last step's node field u (grid frame) into the open result file."""
+    writer.write_volume(
+        {"origin_mm": scene.lo, "voxel_mm": scene.h, "rotation": scene.frame.rotation,
+         "translation_mm": scene.frame.translation, "label_names": list(LABEL_NAMES)},
+        {"labels": scene.label, "element": scene.young > 0, "young": scene.young, "displacement": u,
+         "prescribed": scene.prescribed, "carries": scene.tissue_node | scene.bone_node})
+
+
+def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45, margin_mm=None,
+                          teeth="bonded", moduli="table", cut="fixed", quiet=True, comm=None, overwrite=False):
+    """The batch job (collective: call it on every rank).
+
+    The output follows the surface job's path (solvers/job.py, claimed on rank 0
+    before the voxel model is built): a second live run on `out` is refused (lock),
+    an existing result or unfinished `.partial` is kept unless overwrite; a failed
+    run removes only the files it wrote itself (a volume run cannot be resumed).
+
+    Args:
+        model_path, plan_path: model.h5 (with its label volume) and plan.toml.
+        out: result.h5.
+        voxel_mm, poisson, margin_mm, teeth, moduli, cut: the model's options
+            (`simulate --model volume --help`; margin_mm None: the plan's boundary.margin_mm).
+        quiet: no status lines (else rank 0 logs them).
+        comm: the PETSc or mpi4py communicator (default: PETSc.COMM_WORLD).
+        overwrite: replace an existing result or unfinished `.partial`.
+
+    Returns:
+        (skin displacement (nv, 3) after the last step, the VolumeScene), on every rank.
+    """
+
+    def say(message):
+        if not quiet:
+            log.info(message)
+
+    pcomm = comm or PETSc.COMM_WORLD
+    mpicomm = pcomm.tompi4py()
+    t_start = time.perf_counter()
+    with log_stage("facepetsc: input"):
+        model = collective(mpicomm, read_model, model_path)
+        labels, names = collective(mpicomm, read_labels, model_path)
+        plan = collective(mpicomm, load_plan, plan_path)
+    with log_stage("facepetsc: start-up"):
+        # CG + GAMG unless the options say otherwise (solvers/volume/elasticity.py)
+        collective(mpicomm, check_solver_options, mpicomm.size, "", default_pc="gamg", default_package=None)
+        options = {"voxel_mm": voxel_mm, "poisson": poisson,
+                   "margin_mm": plan.boundary["margin_mm"] if margin_mm is None else float(margin_mm),
+                   "teeth": teeth, "moduli": moduli, "cut": cut}
+        table = collective(mpicomm, young_moduli, model, moduli)
+        if cut not in ("fixed", "free"):
+            raise InputError(f"--cut must be 'fixed' or 'free', got {cut!r}")
+        job = ResultJob(mpicomm, out, model_path, plan_path, model="volume", overwrite=overwrite)
+    try:
+        scene, free, bone = _scene(model, labels, names, plan, options, table, pcomm, mpicomm)
+        try:
+            skin = _steps(scene, model, plan, free, bone, options, table, job, say, t_start)
+        finally:
+            with log_stage("facepetsc: output"):
+                scene.destroy()
+    except BaseException:
+        job.abandon()
+        raise
+    finally:
+        job.close()
+    say(f"simulate (volume): wrote {job.out} (and {os.path.splitext(job.out)[0]}.xdmf, _volume.xdmf) "
+        f"in {time.perf_counter() - t_start:.1f} s")
+    return skin, scene
+
+
+def _scene(model, labels, names, plan, options, table, pcomm, mpicomm):
+    """The voxel model of the plan (VolumeScene), the free skin (the surface model's) and
+    the bone surface with its segments (Plan.bone_surface)."""
+    with log_stage("facepetsc: scene"):
+        frame = CTFrame.from_attrs(model["attrs"])
+        slip = options["teeth"] == "slip"
+        teeth_points = collective(mpicomm, slip_teeth_points, model, plan) if slip else None
+        free = surface_free_vertices(model, plan)
+        scene = collective(mpicomm, VolumeScene, labels, names, frame, plan, model["skin/vertices"], free,
+                           voxel_mm=options["voxel_mm"], poisson=options["poisson"], margin_mm=options["margin_mm"],
+                           moduli=table, teeth=options["teeth"], teeth_points=teeth_points,
+                           fixed_faces=options["cut"] == "fixed", segment_labels=model.get("labels/volume"),
+                           comm=pcomm)
+        bone = plan.bone_surface(model)
+    return scene, free, bone
+
+
+def _steps(scene, model, plan, free, bone, options, table, job, say, t_start):
+    """The result file, the steps (each a solve, rank 0 writing it) and the finish:
+    returns the skin displacement (nv, 3) of the last step."""
+    mpicomm = job.mpicomm
+    scene_s = time.perf_counter() - t_start
+    say(f"simulate (volume): {scene.young.shape[::-1]} voxels of {options['voxel_mm']:g} mm from "
+        f"{scene.lo.round(1)} mm, {scene.solver.nelements} tissue elements ({scene.dropped} unattached dropped), "
+        f"{3 * scene.nfree_nodes} free DOFs, {mpicomm.size} rank(s), teeth {options['teeth']}, "
+        f"moduli {options['moduli']}")
+    initial = {"mesh/uv": model["mesh/uv"], "mesh/triangles": model["mesh/triangles"],
+               "initial/skin": model["skin/vertices"], "initial/skull": model["skull/vertices"],
+               "free/vertex": free.astype(np.uint8), **bone}
+    job.create(model, plan, initial, {
+        **options, "region_origin_mm": scene.lo, "region_voxels": np.array(scene.young.shape[::-1]),
+        "elements": scene.solver.nelements, "free_dofs": 3 * scene.nfree_nodes, "dropped_elements": scene.dropped,
+        "scene_s": scene_s}, {"plan": job.plan_path, **options, "young_moduli": table})
+    steps = plan.loading["steps"]
+    for k in range(1, steps + 1):
+        scene.solver.announce = lambda line, k=k: say(f"  step {k}/{steps}: {line}")   # say: nothing when quiet
+        u, skin = scene.solve(k / steps)
+        s = scene.solver
+        info = {"fraction": k / steps, "ksp_reason": json.dumps([s.reason]), "ksp_iterations": s.iterations,
+                "true_residual": s.residual, "assemble_s": s.timings.get("assemble_s", 0.0),
+                "pc_setup_s": s.timings["pc_setup_s"], "solve_s": s.timings["ksp_solve_s"]}
+        say(f"  step {k}/{steps}: max skin displacement {np.linalg.norm(skin, axis=1).max():.3f} mm, "
+            f"{s.iterations} iterations ({s.reason}, true residual {s.residual:.1e}), assemble "
+            f"{info['assemble_s']:.2f} s, PC set-up {info['pc_setup_s']:.2f} s, solve {info['solve_s']:.2f} s")
+        job.write_step(k, {"displacement": skin}, info)
+    with log_stage("facepetsc: output"):
+        peak_mb = mpicomm.allgather(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+    job.finish(add=lambda writer: write_volume(writer, scene, u), ksps=(scene.solver.ksp,),
+               total_s=time.perf_counter() - t_start, peak_rss_mb=np.array(peak_mb))
+    return skin
