@@ -82,3 +82,13 @@ def model_path(phantom_ct):
     model = os.path.join(os.path.dirname(phantom_ct), "model.h5")
     assert cli.main(["preprocess", phantom_ct, "--out", model, "--triangles", "1500", "-q"]) == 0
     return model
+
+
+@pytest.fixture
+def rank0(monkeypatch):
+    """facepetsc's log speaks as rank 0 does (under mpirun the others log errors only)."""
+    from facepetsc import log
+    monkeypatch.setattr(log, "rank", lambda: 0)
+    log.set_verbosity(False)
+    yield
+    log.set_verbosity(False)

@@ -335,14 +335,6 @@ def test_inspect_result_summary(result, capsys):
 
 # ---------------------------------------------------------------- log
 
-@pytest.fixture
-def rank0(monkeypatch):
-    monkeypatch.setattr(log, "rank", lambda: 0)
-    log.set_verbosity(False)
-    yield
-    log.set_verbosity(False)
-
-
 def test_log_levels_and_quiet(rank0, capsys):
     lg = log.get_logger("test")
     assert lg.name == "facepetsc.test" and log.get_logger("facepetsc.x").name == "facepetsc.x"

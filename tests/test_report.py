@@ -314,15 +314,6 @@ def test_report_says_what_the_figures_are(case, tmp_path):
             assert ("'coupled' spring model" in note) == (kind == "coupled")
 
 
-@pytest.fixture
-def rank0(monkeypatch):
-    from facepetsc import log
-    monkeypatch.setattr(log, "rank", lambda: 0)
-    log.set_verbosity(False)
-    yield
-    log.set_verbosity(False)
-
-
 def test_report_draws_the_profile_once_and_logs_one_line(case, tmp_path, rank0, capsys, monkeypatch):
     from facepetsc.outputs import profile, render
     calls = {"render": 0, "profile": 0}
