@@ -95,7 +95,7 @@ def surface(model, plan_text, kc, tau, sliding, ray_share):
     scene = Scene(model, plan)
     d = np.zeros((scene.dofmap.ndof, 3))
     skull, factor, fem_s = scene.skull0.copy(), None, 0.0
-    for k in range(1, plan.loading["steps"] + 1):
+    for k in range(1, plan.loading.steps + 1):
         d, skull, factor, info = scene.run_step(k, d, skull, factor)
         fem_s += info["assemble_s"] + info["solve_s"]
     scene.close()

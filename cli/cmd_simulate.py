@@ -41,10 +41,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from facepetsc.solvers.options import prefix_epilog  # tables only: PETSc is not started here
+    from facepetsc.solvers.plan import plan_epilog
     p = subparsers.add_parser("simulate", help="move bone as a plan says and predict the face (MPI)",
-                              epilog=prefix_epilog())
+                              epilog=plan_epilog() + "\n\n" + prefix_epilog())
     p.add_argument("model", help="model.h5 from facepetsc preprocess")
-    p.add_argument("--plan", required=True, help="plan.toml (see solvers/plan.py, run/plans/)")
+    p.add_argument("--plan", required=True, help="plan.toml (its keys below; docs/plan.md; examples: run/plans/)")
     p.add_argument("--out", required=True, help="result.h5 (result.xdmf is written beside it; an existing result is "
                                                 "refused without --overwrite)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from its last finished step")

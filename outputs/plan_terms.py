@@ -71,11 +71,11 @@ class _Move:
 
     def __init__(self, n, table):
         self.name = str(table.get("name", f"segment{n + 1}"))
-        self.translation = _vector(table.get("translation_mm"), (0.0, 0.0, 0.0))
+        self.translation_mm = _vector(table.get("translation_mm"), (0.0, 0.0, 0.0))
         self.angle = np.radians(float(table.get("rotation_deg", 0.0)))
         axis = _vector(table.get("rotation_axis"), (1.0, 0.0, 0.0))
         self.axis = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 0 else axis
-        self.center = _vector(table.get("rotation_center_mm"), (0.0, 0.0, 0.0))
+        self.rotation_center_mm = _vector(table.get("rotation_center_mm"), (0.0, 0.0, 0.0))
 
 
 def _vector(value, default):
@@ -98,11 +98,11 @@ def plan_segments(text):
 def raw_move(seg):
     """The move as the plan file gives it (the file's coordinates)."""
     parts = []
-    if np.any(seg.translation != 0.0):
-        parts.append(f"translate {_vec(seg.translation)} mm")
+    if np.any(seg.translation_mm != 0.0):
+        parts.append(f"translate {_vec(seg.translation_mm)} mm")
     if seg.angle != 0.0:
         parts.append(f"rotate {_num(np.degrees(seg.angle))}° about axis {_vec(seg.axis)} "
-                     f"through {_vec(seg.center)} mm")
+                     f"through {_vec(seg.rotation_center_mm)} mm")
     return "; ".join(parts) or "no move"
 
 
@@ -112,7 +112,7 @@ def patient_terms(seg, frame, short=False):
     ant, sup, lat = frame
     maxilla = "maxill" in seg.name.lower() or "le fort" in seg.name.lower()
     out = []
-    t = np.asarray(seg.translation, float)
+    t = np.asarray(seg.translation_mm, float)
     ta, ts, tl = float(t @ ant), float(t @ sup), float(t @ lat)
     if abs(ta) >= MIN_MM:
         out.append(f"advance {abs(ta):.1f} mm" if ta > 0 else f"set back {abs(ta):.1f} mm")

@@ -49,14 +49,14 @@ def free_vertices(plan, uv, skin, springs, moving_skull):
         moving_skull: (nv,) bool, the attachment points on moving bone (moving_attachments).
     """
     b = plan.boundary
-    if b["mode"] == "map":
-        return texture.free_from_rgb(read_map(plan.resolve(b["map"]), "boundary map"), uv)
+    if b.mode == "map":
+        return texture.free_from_rgb(read_map(plan.resolve(b.map), "boundary map"), uv)
     si, sj, sc = springs
     reach = np.zeros(len(skin), dtype=bool)
     reach[si[moving_skull[sj] & (sc > 0)]] = True
     if not reach.any():
         return reach  # nothing moves: nothing is free
-    dist, _ = cKDTree(skin[reach]).query(skin, distance_upper_bound=b["margin_mm"] + 1e-9)
+    dist, _ = cKDTree(skin[reach]).query(skin, distance_upper_bound=b.margin_mm + 1e-9)
     return np.isfinite(dist)
 
 

@@ -72,7 +72,7 @@ class ResultJob:
             common = {**frame, "model_path": os.path.abspath(self.model_path),
                       "model_sha256": sha256_file(self.model_path), "plan": plan.text,
                       "petsc_options": json.dumps(options_in_effect()), "ranks": self.mpicomm.size,
-                      "steps": plan.loading["steps"]}
+                      "steps": plan.loading.steps}
             self.writer = ResultWriter.create(self.out, initial, {**common, **attrs}, parameters, model=self.model)
         with log_stage("facepetsc: output"):
             on_root(self.mpicomm, create)
@@ -86,7 +86,7 @@ class ResultJob:
 
         def reopen():
             expect = {"model_sha256": sha256_file(self.model_path), "plan": plan.text}
-            self.writer, done = ResultWriter.resume(self.out, plan.loading["steps"], expect=expect)
+            self.writer, done = ResultWriter.resume(self.out, plan.loading.steps, expect=expect)
             return (done, *self.writer.last_step())
         with log_stage("facepetsc: output"):
             return self.mpicomm.bcast(on_root(self.mpicomm, reopen), root=0)

@@ -1,5 +1,15 @@
-"""The surgical plan (TOML): bone segments and their rigid moves, boundary
-conditions, materials, loading. Validated completely before any work.
+"""The surgical plan (TOML): bone segments and their rigid moves, teeth, boundary
+conditions, materials, loading. Validated completely before any work, and read
+once into typed tables (frozen dataclasses): Segment and Region ([[segment]],
+[[teeth]]), Boundary, Material, Loading, in a Plan.
+
+Every key is declared once, as its table's field (`key`): its TOML form, default,
+unit, allowed values and meaning side by side. One reader (`read_table`) checks
+every table from those declarations, each failure one line naming the key, and
+the reference docs/plan.md is generated from them (`plan_reference`:
+``python -m facepetsc.solvers.plan > docs/plan.md``; tests/test_plan.py keeps the
+two equal, so no key goes undocumented), as is the key list of `facepetsc simulate
+--help` (`plan_epilog`).
 
 Example (run/plans/*.toml)::
 
@@ -41,33 +51,30 @@ Example (run/plans/*.toml)::
     initialisation = "lsq"     # or "seed", "range"
     element = "paper"          # or "hct"
 """
+from __future__ import annotations
+
 import math
 import os
+import textwrap
 import tomllib
+from dataclasses import MISSING, dataclass, field, fields
+from typing import Any, Callable
 
 import numpy as np
 
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger
 
-__all__ = ["Plan", "Segment", "Region", "parse_plan", "load_plan", "coefficient_triple", "SPRING_MODELS", "MAX_STEPS",
-           "DEFAULT_FORCE_SCALE", "DEFAULT_TRANSVERSE_RATIO", "DEFAULT_RAY_SHARE", "DEFAULT_RAY_HALF_ANGLE_DEG",
-           "DEFAULT_RAY_REACH_MM", "MAX_RAY_REACH_MM", "CLINICAL_TRANSLATION_MM", "CLINICAL_ROTATION_DEG"]
+__all__ = ["Plan", "Segment", "Region", "Halfspace", "Boundary", "Material", "MaterialMap", "Loading", "Param",
+           "Kind", "TABLES", "parse_plan", "load_plan", "read_table", "plan_reference", "plan_epilog",
+           "coefficient_triple", "SPRING_MODELS", "MAX_STEPS", "DEFAULT_FORCE_SCALE", "DEFAULT_TRANSVERSE_RATIO",
+           "DEFAULT_RAY_SHARE", "DEFAULT_RAY_HALF_ANGLE_DEG", "DEFAULT_RAY_REACH_MM", "MAX_RAY_REACH_MM",
+           "CLINICAL_TRANSLATION_MM", "CLINICAL_ROTATION_DEG"]
 
 log = get_logger(__name__)
 
-SEGMENT_KEYS = {"name": str, "box_min_mm": "vec3", "box_max_mm": "vec3", "halfspaces": list, "label": int,
-                "translation_mm": "vec3", "rotation_deg": float, "rotation_axis": "vec3",
-                "rotation_center_mm": "vec3"}
-BOUNDARY_KEYS = {"mode": str, "margin_mm": float, "map": str}
-MATERIAL_KEYS = {"alpha": "coef", "beta": "coef", "alpha_map": dict, "beta_map": dict}
-LOADING_KEYS = {"steps": int, "force_scale": float, "spring_model": str, "stiffening": float,
-                "initialisation": str, "element": str, "transverse_ratio": float, "sliding_teeth": bool,
-                "ray_share": float, "ray_half_angle_deg": float, "ray_reach_mm": float}
-REGION_KEYS = {"box_min_mm": "vec3", "box_max_mm": "vec3", "halfspaces": list, "label": int}
 # each step is a factorisation and a stored state (~100 B per skin vertex): 1000 covers any stepped loading
 MAX_STEPS = 1000
-TOP_KEYS = {"segment", "teeth", "boundary", "material", "loading"}
 SPRING_MODELS = ("tissue", "coupled", "paper")
 
 # k_c per spring model; how each default was measured: docs/surgery.md, "The defaults of loading.force_scale"
@@ -90,23 +97,231 @@ CLINICAL_TRANSLATION_MM = 20.0
 CLINICAL_ROTATION_DEG = 30.0
 
 
-class Segment:
-    """A bone segment: a region of the model's space and/or a label of its label map, and a rigid transform."""
+# ---------------------------------------------------------------- how a key is declared and read
 
-    def __init__(self, name, box_min, box_max, halfspaces, translation, angle_deg, axis, center, label=None):
-        self.name = name
-        self.label = label
-        self.box_min, self.box_max = box_min, box_max
-        self.halfspaces = halfspaces
-        self.what = f"segment {name!r}"
-        self.translation = translation
-        self.angle = math.radians(angle_deg)
-        self.axis = axis / np.linalg.norm(axis)
-        self.center = center
+
+@dataclass(frozen=True)
+class Kind:
+    """A key's TOML form: `name` in the docs, `read(value, at)` the field's value
+    from the TOML value (an InputError naming the key, `at`, otherwise), `table` the class of
+    a key whose value is a table or a list of tables."""
+    name: str
+    read: Callable[[Any, str], Any]
+    table: type | None = None
+
+
+def _is_number(x):
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _is_vec3(v):
+    return isinstance(v, list) and len(v) == 3 and all(_is_number(x) for x in v)
+
+
+def _number(v, at):
+    if not _is_number(v) or not math.isfinite(v):
+        raise InputError(f"plan: {at} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def _integer(v, at):
+    if not isinstance(v, int) or isinstance(v, bool):
+        raise InputError(f"plan: {at} must be an integer, got {v!r}")
+    return v
+
+
+def _instance(kind):
+    def read(v, at):
+        if not isinstance(v, kind):
+            raise InputError(f"plan: {at} must be a {kind.__name__}, got {v!r}")
+        return v
+    return read
+
+
+def _vec3(v, at):
+    if not _is_vec3(v):
+        raise InputError(f"plan: {at} must be a list of 3 numbers, got {v!r}")
+    arr = np.asarray(v, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"plan: {at} contains NaN/Inf")
+    return arr
+
+
+def _coefficient(v, at):
+    if not (_is_number(v) or _is_vec3(v)):
+        raise InputError(f"plan: {at} must be a number or a list of 3 numbers, got {v!r}")
+    arr = np.atleast_1d(np.asarray(v, dtype=float))
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise InputError(f"plan: {at} must be finite and non-negative, got {v!r}")
+    return arr
+
+
+NUMBER = Kind("number", _number)
+INTEGER = Kind("integer", _integer)
+TEXT = Kind("string", _instance(str))
+BOOLEAN = Kind("true or false", _instance(bool))
+VEC3 = Kind("[x, y, z]", _vec3)
+COEFFICIENT = Kind("number or [c11, c12, c22]", _coefficient)
+
+
+def table_of(cls):
+    """The kind of a key whose value is one `cls` table ({key = value, ...})."""
+    return Kind("table", lambda v, at: read_table(cls, v, at), cls)
+
+
+def tables_of(cls):
+    """The kind of a key whose value is a list of `cls` tables ([{...}, ...])."""
+    def read(v, at):
+        if not isinstance(v, list):
+            raise InputError(f"plan: {at} must be a list, got {v!r}")
+        return tuple(read_table(cls, t, f"{at}[{i}]") for i, t in enumerate(v))
+    return Kind("list of tables", read, cls)
+
+
+@dataclass(frozen=True)
+class Param:
+    """A key's declaration, beside its table's field (`key`).
+
+    kind: its TOML form (Kind); meaning: one line for the docs; unit: of its number(s);
+    within: the allowed range, checked and quoted: ">= 0", "[0, 1]", "(0, 90]" (floats),
+    "1..1000" (integers); choices: the allowed strings; noun: what the range's message
+    calls a value ("a label value"); why: the range's message ends with it;
+    default_text: the docs' default where the field's default is computed."""
+    kind: Kind
+    meaning: str
+    unit: str = ""
+    within: str = ""
+    choices: tuple = ()
+    noun: str = ""
+    why: str = ""
+    default_text: str = ""
+
+    def allowed(self) -> str:
+        """The allowed values in words ("in [0, 1]", ">= 0", "'auto' or 'map'"); "" for any value of the kind."""
+        if self.choices:
+            quoted = [repr(c) for c in self.choices]
+            return " or ".join([", ".join(quoted[:-1]), quoted[-1]] if len(quoted) > 1 else quoted)
+        if not self.within:
+            return ""
+        text = self.within if self.within[0] in "<>" else f"in {self.within}"
+        return f"{self.noun} {text}" if self.noun else text
+
+    def admits(self, v) -> bool:
+        """Whether a value of the kind is allowed."""
+        if self.choices:
+            return v in self.choices
+        w = self.within
+        if not w:
+            return True
+        if w.startswith(">="):
+            return v >= float(w[2:])
+        if w.startswith(">"):
+            return v > float(w[1:])
+        if ".." in w:
+            low, high = (int(x) for x in w.split(".."))
+            return low <= v <= high
+        low, high = (float(x) for x in w[1:-1].split(","))
+        return (low < v if w[0] == "(" else low <= v) and (v < high if w[-1] == ")" else v <= high)
+
+
+REQUIRED = MISSING
+
+
+def key(kind: Kind, default: Any, meaning: str, **param: Any):
+    """A plan key as a table's field: its kind, default (REQUIRED: none), meaning and the
+    rest of its Param (unit, within, choices, ...)."""
+    return field(default=default, metadata={"param": Param(kind, meaning, **param)})
+
+
+def _check_keys(table, allowed, where):
+    if not isinstance(table, dict):
+        raise InputError(f"plan: [{where}] must be a table")
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise InputError(f"plan: unknown key(s) {unknown} in [{where}]; allowed: {sorted(allowed)}")
+
+
+def read_table(cls, table, where, **defaults):
+    """A plan table (dict from the TOML) read as `cls`, a table dataclass: unknown keys
+    refused, every declared key read by its kind and checked against its range, a
+    required one missing refused, then the table's own rules between its keys
+    (cls.check). `defaults` replace declared defaults (a segment's name: its place).
+    Every refusal is one InputError line naming the key as `where.key`."""
+    declared = {f.name: f for f in fields(cls)}
+    _check_keys(table, declared, where)
+    values = dict(defaults)
+    for name, f in declared.items():
+        p = f.metadata["param"]
+        if name not in table:
+            if f.default is REQUIRED and name not in values:
+                raise InputError(f"plan: {where} needs {name}")
+            continue
+        at = f"{where}.{name}"
+        v = p.kind.read(table[name], at)
+        if not p.admits(v):
+            raise InputError(f"plan: {at} must be {p.allowed()}, got {v!r}" + (f" {p.why}" if p.why else ""))
+        values[name] = v
+    obj = cls(**values)
+    obj.check(where)
+    return obj
+
+
+class _Table:
+    """A plan table: a frozen dataclass whose fields are its keys, each declared by `key`."""
+
+    def __post_init__(self):
+        for f in fields(self):  # a [x, y, z] default (a tuple: immutable) as the array a read value is
+            value = getattr(self, f.name)
+            if f.metadata["param"].kind is VEC3 and value is not None:
+                object.__setattr__(self, f.name, np.asarray(value, dtype=float))
+
+    def check(self, where):
+        """The table's rules between its keys (InputError naming `where`); none by default."""
+
+
+# ---------------------------------------------------------------- the tables
+
+
+@dataclass(frozen=True, eq=False)
+class Halfspace(_Table):
+    """A half-space: the points p with (p - point_mm).normal >= 0."""
+    point_mm: np.ndarray = key(VEC3, REQUIRED, "a point on its plane", unit="mm")
+    normal: np.ndarray = key(VEC3, REQUIRED, "its plane's normal, towards the side kept (any length but zero)")
+
+    def check(self, where):
+        if np.linalg.norm(self.normal) == 0:
+            raise InputError(f"plan: {where} needs point_mm and a non-zero normal")
+
+    @property
+    def unit_normal(self):
+        return self.normal / np.linalg.norm(self.normal)
+
+
+@dataclass(frozen=True, eq=False)
+class Region(_Table):
+    """A region of the model's space: what a box, half-spaces and a label of the
+    model's label map all contain (those given, at least one). A [[teeth]] region:
+    the bone attachments in it slide on the teeth (besides the model's
+    enamel-detected teeth)."""
+    box_min_mm: np.ndarray | None = key(VEC3, None, "the box's lower corner, in the model's coordinates "
+                                        "(x y z: LPS, or CT-index-mm for .npz/.h5 CTs)", unit="mm")
+    box_max_mm: np.ndarray | None = key(VEC3, None, "the box's upper corner", unit="mm")
+    halfspaces: tuple[Halfspace, ...] = key(tables_of(Halfspace), (), "half-spaces it lies in, each "
+                                            "{point_mm = [...], normal = [...]}")
+    label: int | None = key(INTEGER, None, "the bone the --labels map labels so (preprocess --labels)",
+                            within="1..65535", noun="a label value")
+
+    @property
+    def what(self):
+        return "a [[teeth]] region"
+
+    def check(self, where):
+        if self.box_min_mm is None and self.box_max_mm is None and not self.halfspaces and self.label is None:
+            raise InputError(f"plan: {where} has no region (label, box_min_mm/box_max_mm or halfspaces)")
 
     def contains(self, points, labels=None):
-        """Which points lie in the segment; `labels` (one per point, from the model's label map) is
-        needed when the segment names a label."""
+        """Which points lie in the region; `labels` (one per point, from the model's label map) is
+        needed when the region names a label."""
         p = np.asarray(points, dtype=float)
         inside = np.ones(len(p), dtype=bool)
         if self.label is not None:
@@ -114,13 +329,48 @@ class Segment:
                 raise InputError(f"plan: {self.what} names label {self.label}, but the model has no "
                                  f"label map (preprocess --labels)")
             inside &= np.asarray(labels) == self.label
-        if self.box_min is not None:
-            inside &= np.all(p >= self.box_min, axis=1)
-        if self.box_max is not None:
-            inside &= np.all(p <= self.box_max, axis=1)
-        for point, normal in self.halfspaces:
-            inside &= (p - point) @ normal >= 0.0
+        if self.box_min_mm is not None:
+            inside &= np.all(p >= self.box_min_mm, axis=1)
+        if self.box_max_mm is not None:
+            inside &= np.all(p <= self.box_max_mm, axis=1)
+        for h in self.halfspaces:
+            inside &= (p - h.point_mm) @ h.unit_normal >= 0.0
         return inside
+
+
+@dataclass(frozen=True, eq=False)
+class Segment(Region):
+    """A bone segment: a region (a box, half-spaces and/or a label, as a [[teeth]]
+    region's; a bone point belongs to the first segment containing it) and the rigid
+    move of its bone: the rotation about rotation_axis through rotation_center_mm,
+    then the translation."""
+    name: str | None = key(TEXT, None, "its name in messages and outputs", default_text="segment<N>, N its place")
+    translation_mm: np.ndarray = key(VEC3, (0.0, 0.0, 0.0), "the translation", unit="mm")
+    rotation_deg: float = key(NUMBER, 0.0, "the rotation's angle, right-handed about rotation_axis", unit="degree")
+    rotation_axis: np.ndarray = key(VEC3, (1.0, 0.0, 0.0), "the rotation's axis (any length but zero)")
+    rotation_center_mm: np.ndarray | None = key(VEC3, None, "a point of the rotation's axis (needed with a rotation)",
+                                                unit="mm")
+
+    @property
+    def what(self):
+        return f"segment {self.name!r}"
+
+    @property
+    def angle(self):
+        """The rotation in radians."""
+        return math.radians(self.rotation_deg)
+
+    @property
+    def axis(self):
+        """The rotation's unit axis."""
+        return self.rotation_axis / np.linalg.norm(self.rotation_axis)
+
+    def check(self, where):
+        super().check(where)
+        if np.linalg.norm(self.rotation_axis) == 0:
+            raise InputError(f"plan: {where}.rotation_axis must not be zero")
+        if self.rotation_deg != 0.0 and self.rotation_center_mm is None:
+            raise InputError(f"plan: {where} rotates but has no rotation_center_mm")
 
     def transform(self, points, fraction=1.0):
         """Points moved by `fraction` of the rotation (about axis through center) then translation."""
@@ -130,11 +380,11 @@ class Segment:
             k = self.axis
             kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
             rot = np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * (kx @ kx)
-            p = (p - self.center) @ rot.T + self.center
-        return p + fraction * self.translation
+            p = (p - self.rotation_center_mm) @ rot.T + self.rotation_center_mm
+        return p + fraction * self.translation_mm
 
     def moves(self):
-        return bool(np.any(self.translation != 0.0) or self.angle != 0.0)
+        return bool(np.any(self.translation_mm != 0.0) or self.angle != 0.0)
 
     def matrix(self, fraction=1.0):
         """4x4 rigid transform of `fraction` of the move: transform(p) = (M @ [p, 1])[:3]."""
@@ -145,26 +395,104 @@ class Segment:
         return m
 
 
-class Region:
-    """A region of the model's space (box, half-spaces and/or a label of the model's
-    label map), e.g. where the plan names teeth."""
+@dataclass(frozen=True)
+class Boundary(_Table):
+    """Which skin is free (solvers/free_skin.py); the rest is rigid."""
+    mode: str = key(TEXT, "auto", "auto: the skin whose springs reach moving bone, grown by margin_mm; "
+                    "map: the painted map", choices=("auto", "map"))
+    margin_mm: float = key(NUMBER, 20.0, "auto: how far the free skin reaches beyond (3-D distance); the "
+                           "volume model's margin too (--margin-mm)", unit="mm", within=">= 0")
+    map: str | None = key(TEXT, None, "map: a PNG over (u, v), red free, blue rigid (docs/outputs.md), "
+                          "relative to the plan's folder")
 
-    def __init__(self, box_min, box_max, halfspaces, label=None):
-        self.name, self.label, self.what = "teeth", label, "a [[teeth]] region"
-        self.box_min, self.box_max, self.halfspaces = box_min, box_max, halfspaces
-
-    contains = Segment.contains
+    def check(self, where):
+        if self.mode == "map" and self.map is None:
+            raise InputError("plan: boundary.mode = 'map' needs boundary.map (a PNG)")
 
 
+@dataclass(frozen=True)
+class MaterialMap(_Table):
+    """A coefficient varied over the surface: times 1 + variation (2 g - 1) per triangle,
+    g in [0, 1] the map's grey at its centroid (solvers/maps.py)."""
+    file: str = key(TEXT, REQUIRED, "a PNG over (u, v), relative to the plan's folder")
+    variation: float = key(NUMBER, 0.1, "the factor's half range (mid grey: 1)")
+
+
+def coefficient_triple(arr, bending):
+    """Scalar a -> (a, 0, a) for alpha, (b, 2b, b) for beta; triples as given."""
+    if len(arr) == 3:
+        return arr
+    a = float(arr[0])
+    return np.array([a, 2 * a if bending else 0.0, a])
+
+
+@dataclass(frozen=True, eq=False)
+class Material(_Table):
+    """The surface's stiffness, per triangle (before its stiffening with strain)."""
+    alpha: np.ndarray = key(COEFFICIENT, 0.01, "the stretching stiffness [a11, a12, a22]; a number a: [a, 0, a]")
+    beta: np.ndarray = key(COEFFICIENT, 0.02, "the bending stiffness [b11, b12, b22]; a number b: [b, 2b, b] "
+                           "(the thin-plate form)")
+    alpha_map: MaterialMap | None = key(table_of(MaterialMap), None, "alpha varied by a painted map")
+    beta_map: MaterialMap | None = key(table_of(MaterialMap), None, "beta varied by a painted map")
+
+    def __post_init__(self):
+        super().__post_init__()
+        for name, bending in (("alpha", False), ("beta", True)):
+            value = np.atleast_1d(np.asarray(getattr(self, name), dtype=float))
+            object.__setattr__(self, name, coefficient_triple(value, bending))
+
+
+@dataclass(frozen=True)
+class Loading(_Table):
+    """How the moves are applied: steps, springs, element, initial surface."""
+    steps: int = key(INTEGER, 1, "loading steps, each 1/steps more of the moves", within=f"1..{MAX_STEPS}",
+                     why="(each step is a solve and a stored state)")
+    spring_model: str = key(TEXT, "tissue", "tissue: axial + transverse springs through the soft tissue, "
+                            "sliding on teeth; coupled: isotropic; paper: the seed's one-way forces "
+                            "(docs/surgery.md)", choices=SPRING_MODELS)
+    initialisation: str = key(TEXT, "lsq", "the initial C1 DOFs: a least-squares fit of the skin vertices, the "
+                              "seed's estimate or the range map's (both need the model's range maps)",
+                              choices=("lsq", "seed", "range"))
+    element: str = key(TEXT, "paper", "the C1 element: the seed's, or Hsieh-Clough-Tocher",
+                       choices=("paper", "hct"))
+    force_scale: float = key(NUMBER, None, "k_c, the springs' stiffness scale (docs/surgery.md: how each "
+                             "default was measured)", within=">= 0", default_text="per spring_model: " + ", ".join(
+                                 f"{model} {value:g}" for model, value in DEFAULT_FORCE_SCALE.items()))
+    stiffening: float = key(NUMBER, 1.0, "gamma: between steps each triangle's alpha and beta times "
+                            "1 + gamma (A/A0 - 1)^2, A its 3-D area", within=">= 0")
+    transverse_ratio: float = key(NUMBER, DEFAULT_TRANSVERSE_RATIO, "tissue: a spring's transverse / axial "
+                                  "stiffness", within="[0, 1]")
+    sliding_teeth: bool = key(BOOLEAN, True, "tissue: springs ending on teeth act only along the tooth's normal")
+    ray_share: float = key(NUMBER, DEFAULT_RAY_SHARE, "tissue: the share of a free vertex's stiffness on rays "
+                           "to all the bone it sees (0: main springs and struts alone)", within="[0, 1]")
+    ray_half_angle_deg: float = key(NUMBER, DEFAULT_RAY_HALF_ANGLE_DEG, "tissue: the rays' cone about the inward "
+                                    "skin normal", unit="degree", within="(0, 90]")
+    ray_reach_mm: float = key(NUMBER, DEFAULT_RAY_REACH_MM, "tissue: a ray meeting no bone within this is no "
+                              "spring", unit="mm", within=f"(0, {MAX_RAY_REACH_MM:g}]")
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.force_scale is None:
+            object.__setattr__(self, "force_scale", DEFAULT_FORCE_SCALE[self.spring_model])
+
+
+# the plan's tables: (TOML name, class, an array of tables [[name]] or one [name])
+TABLES = (("segment", Segment, True), ("teeth", Region, True), ("boundary", Boundary, False),
+          ("material", Material, False), ("loading", Loading, False))
+ARRAY_MESSAGES = {"segment": "segments are given as [[segment]] tables",
+                  "teeth": "teeth regions are given as [[teeth]] tables"}
+
+
+@dataclass(frozen=True, eq=False)
 class Plan:
-    def __init__(self, segments, boundary, material, loading, text, folder, teeth=()):
-        self.segments = segments
-        self.teeth = list(teeth)
-        self.boundary = boundary
-        self.material = material
-        self.loading = loading
-        self.text = text
-        self.folder = folder
+    """A plan read: its tables, and the text and folder it came from."""
+    segments: tuple[Segment, ...]
+    boundary: Boundary
+    material: Material
+    loading: Loading
+    text: str = ""
+    folder: str = "."
+    teeth: tuple[Region, ...] = ()
 
     def resolve(self, path):
         """A path from the plan, relative to the plan's folder."""
@@ -200,7 +528,7 @@ class Plan:
             raise InputError(f"plan: segment(s) {names} move nothing (translation_mm zero, no rotation_deg): "
                              "there is nothing to predict; give the segment a translation or a rotation")
         for seg in self.segments:
-            shift = float(np.linalg.norm(seg.translation))
+            shift = float(np.linalg.norm(seg.translation_mm))
             if shift > CLINICAL_TRANSLATION_MM:
                 log.warning("plan: segment %r translates %.1f mm, beyond the clinical range of %g mm "
                             "(check the number and the frame: docs/surgery.md)", seg.name, shift,
@@ -222,192 +550,28 @@ class Plan:
         return out
 
 
-def _check_keys(table, allowed, where):
-    if not isinstance(table, dict):
-        raise InputError(f"plan: [{where}] must be a table")
-    unknown = sorted(set(table) - set(allowed))
-    if unknown:
-        raise InputError(f"plan: unknown key(s) {unknown} in [{where}]; allowed: {sorted(allowed)}")
-
-
-def _is_number(x):
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
-
-
-def _is_vec3(v):
-    return isinstance(v, list) and len(v) == 3 and all(_is_number(x) for x in v)
-
-
-def _value(table, key, kind, where, default=None):
-    if key not in table:
-        return default
-    v = table[key]
-    name = f"{where}.{key}"
-    if kind == "vec3":
-        if not _is_vec3(v):
-            raise InputError(f"plan: {name} must be a list of 3 numbers, got {v!r}")
-        arr = np.asarray(v, dtype=float)
-        if not np.all(np.isfinite(arr)):
-            raise InputError(f"plan: {name} contains NaN/Inf")
-        return arr
-    if kind == "coef":
-        if isinstance(v, (int, float)) and not isinstance(v, bool):
-            arr = np.asarray([v], dtype=float)
-        elif _is_vec3(v):
-            arr = np.asarray(v, dtype=float)
-        else:
-            raise InputError(f"plan: {name} must be a number or a list of 3 numbers, got {v!r}")
-        if not np.all(np.isfinite(arr)) or np.any(arr < 0):
-            raise InputError(f"plan: {name} must be finite and non-negative, got {v!r}")
-        return arr
-    if kind is float:
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-            raise InputError(f"plan: {name} must be a finite number, got {v!r}")
-        return float(v)
-    if kind is int:
-        if not isinstance(v, int) or isinstance(v, bool):
-            raise InputError(f"plan: {name} must be an integer, got {v!r}")
-        return v
-    if not isinstance(v, kind):
-        raise InputError(f"plan: {name} must be a {kind.__name__}, got {v!r}")
-    return v
-
-
-def coefficient_triple(arr, bending):
-    """Scalar a -> (a, 0, a) for alpha, (b, 2b, b) for beta; triples as given."""
-    if len(arr) == 3:
-        return arr
-    a = float(arr[0])
-    return np.array([a, 2 * a if bending else 0.0, a])
-
-
-def _label(table, where):
-    """A table's `label` (a value of the model's label map, 1..65535), or None."""
-    label = _value(table, "label", int, where)
-    if label is not None and not 0 < label <= 65535:
-        raise InputError(f"plan: {where}.label must be a label value 1..65535, got {label}")
-    return label
-
-
-def _region(table, where):
-    """(box_min, box_max, halfspaces) of a [[segment]] or [[teeth]] table; None, None, [] when it has none."""
-    halfspaces = []
-    for h, hs in enumerate(_value(table, "halfspaces", list, where, [])):
-        hwhere = f"{where}.halfspaces[{h}]"
-        _check_keys(hs, {"point_mm", "normal"}, hwhere)
-        point = _value(hs, "point_mm", "vec3", hwhere)
-        normal = _value(hs, "normal", "vec3", hwhere)
-        if point is None or normal is None or np.linalg.norm(normal) == 0:
-            raise InputError(f"plan: {hwhere} needs point_mm and a non-zero normal")
-        halfspaces.append((point, normal / np.linalg.norm(normal)))
-    return _value(table, "box_min_mm", "vec3", where), _value(table, "box_max_mm", "vec3", where), halfspaces
+def _array_of_tables(data, name):
+    tables = data.get(name, [])
+    if not isinstance(tables, list):
+        raise InputError(f"plan: {ARRAY_MESSAGES[name]}")
+    return tables
 
 
 def parse_plan(text, folder="."):
+    """A plan's TOML text read into a Plan (every table by read_table); `folder` resolves its paths."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"plan: not valid TOML: {exc}") from None
     except RecursionError:
         raise InputError("plan: tables or arrays nested too deeply to be a plan") from None
-    _check_keys(data, TOP_KEYS, "plan")
-    raw_segments = data.get("segment", [])
-    if not isinstance(raw_segments, list):
-        raise InputError("plan: segments are given as [[segment]] tables")
-    segments = []
-    for n, seg in enumerate(raw_segments):
-        where = f"segment {n + 1}"
-        _check_keys(seg, SEGMENT_KEYS, where)
-        box_min, box_max, halfspaces = _region(seg, where)
-        label = _label(seg, where)
-        if box_min is None and box_max is None and not halfspaces and label is None:
-            raise InputError(f"plan: {where} has no region (label, box_min_mm/box_max_mm or halfspaces)")
-        axis = _value(seg, "rotation_axis", "vec3", where, np.array([1.0, 0.0, 0.0]))
-        if np.linalg.norm(axis) == 0:
-            raise InputError(f"plan: {where}.rotation_axis must not be zero")
-        angle = _value(seg, "rotation_deg", float, where, 0.0)
-        center = _value(seg, "rotation_center_mm", "vec3", where)
-        if angle != 0.0 and center is None:
-            raise InputError(f"plan: {where} rotates but has no rotation_center_mm")
-        segments.append(Segment(_value(seg, "name", str, where, f"segment{n + 1}"), box_min, box_max, halfspaces,
-                                _value(seg, "translation_mm", "vec3", where, np.zeros(3)), angle, axis,
-                                np.zeros(3) if center is None else center, label))
-    raw_teeth = data.get("teeth", [])
-    if not isinstance(raw_teeth, list):
-        raise InputError("plan: teeth regions are given as [[teeth]] tables")
-    teeth = []
-    for n, table in enumerate(raw_teeth):
-        where = f"teeth {n + 1}"
-        _check_keys(table, REGION_KEYS, where)
-        region = _region(table, where)
-        label = _label(table, where)
-        if region[0] is None and region[1] is None and not region[2] and label is None:
-            raise InputError(f"plan: {where} has no region (label, box_min_mm/box_max_mm or halfspaces)")
-        teeth.append(Region(*region, label))
-    boundary = data.get("boundary", {})
-    _check_keys(boundary, BOUNDARY_KEYS, "boundary")
-    mode = _value(boundary, "mode", str, "boundary", "auto")
-    if mode not in ("auto", "map"):
-        raise InputError(f"plan: boundary.mode must be 'auto' or 'map', got {mode!r}")
-    margin = _value(boundary, "margin_mm", float, "boundary", 20.0)
-    if margin < 0:
-        raise InputError("plan: boundary.margin_mm must be >= 0")
-    bmap = _value(boundary, "map", str, "boundary")
-    if mode == "map" and bmap is None:
-        raise InputError("plan: boundary.mode = 'map' needs boundary.map (a PNG)")
-    material = data.get("material", {})
-    _check_keys(material, MATERIAL_KEYS, "material")
-    alpha = coefficient_triple(_value(material, "alpha", "coef", "material", np.array([0.01])), bending=False)
-    beta = coefficient_triple(_value(material, "beta", "coef", "material", np.array([0.02])), bending=True)
-    maps = {}
-    for key in ("alpha_map", "beta_map"):
-        m = _value(material, key, dict, "material")
-        if m is not None:
-            _check_keys(m, {"file", "variation"}, f"material.{key}")
-            f = _value(m, "file", str, f"material.{key}")
-            if f is None:
-                raise InputError(f"plan: material.{key} needs file")
-            maps[key] = (f, _value(m, "variation", float, f"material.{key}", 0.1))
-    loading = data.get("loading", {})
-    _check_keys(loading, LOADING_KEYS, "loading")
-    steps = _value(loading, "steps", int, "loading", 1)
-    if not 1 <= steps <= MAX_STEPS:
-        raise InputError(f"plan: loading.steps must be in 1..{MAX_STEPS}, got {steps} (each step is a solve "
-                         "and a stored state)")
-    model = _value(loading, "spring_model", str, "loading", "tissue")
-    if model not in SPRING_MODELS:
-        raise InputError(f"plan: loading.spring_model must be one of {list(SPRING_MODELS)}, got {model!r}")
-    init = _value(loading, "initialisation", str, "loading", "lsq")
-    if init not in ("lsq", "seed", "range"):
-        raise InputError(f"plan: loading.initialisation must be 'lsq', 'seed' or 'range', got {init!r}")
-    element = _value(loading, "element", str, "loading", "paper")
-    if element not in ("paper", "hct"):
-        raise InputError(f"plan: loading.element must be 'paper' or 'hct', got {element!r}")
-    force_scale = _value(loading, "force_scale", float, "loading", DEFAULT_FORCE_SCALE[model])
-    if force_scale < 0:
-        raise InputError("plan: loading.force_scale must be >= 0")
-    stiffening = _value(loading, "stiffening", float, "loading", 1.0)
-    if stiffening < 0:
-        raise InputError("plan: loading.stiffening must be >= 0")
-    transverse = _value(loading, "transverse_ratio", float, "loading", DEFAULT_TRANSVERSE_RATIO)
-    if not 0.0 <= transverse <= 1.0:
-        raise InputError(f"plan: loading.transverse_ratio must be in [0, 1], got {transverse!r}")
-    sliding = _value(loading, "sliding_teeth", bool, "loading", True)
-    ray_share = _value(loading, "ray_share", float, "loading", DEFAULT_RAY_SHARE)
-    if not 0.0 <= ray_share <= 1.0:
-        raise InputError(f"plan: loading.ray_share must be in [0, 1], got {ray_share!r}")
-    half_angle = _value(loading, "ray_half_angle_deg", float, "loading", DEFAULT_RAY_HALF_ANGLE_DEG)
-    if not 0.0 < half_angle <= 90.0:
-        raise InputError(f"plan: loading.ray_half_angle_deg must be in (0, 90], got {half_angle!r}")
-    reach = _value(loading, "ray_reach_mm", float, "loading", DEFAULT_RAY_REACH_MM)
-    if not 0.0 < reach <= MAX_RAY_REACH_MM:
-        raise InputError(f"plan: loading.ray_reach_mm must be in (0, {MAX_RAY_REACH_MM:g}], got {reach!r}")
-    loading = {"steps": steps, "spring_model": model, "initialisation": init, "element": element,
-               "force_scale": force_scale, "stiffening": stiffening, "transverse_ratio": transverse,
-               "sliding_teeth": sliding, "ray_share": ray_share, "ray_half_angle_deg": half_angle,
-               "ray_reach_mm": reach}
-    return Plan(segments, {"mode": mode, "margin_mm": margin, "map": bmap},
-                {"alpha": alpha, "beta": beta, "maps": maps}, loading, text, folder, teeth)
+    _check_keys(data, [name for name, _, _ in TABLES], "plan")
+    segments = tuple(read_table(Segment, table, f"segment {n + 1}", name=f"segment{n + 1}")
+                     for n, table in enumerate(_array_of_tables(data, "segment")))
+    teeth = tuple(read_table(Region, table, f"teeth {n + 1}")
+                  for n, table in enumerate(_array_of_tables(data, "teeth")))
+    boundary, material, loading = (read_table(cls, data.get(name, {}), name) for name, cls, _ in TABLES[2:])
+    return Plan(segments, boundary, material, loading, text, folder, teeth)
 
 
 def load_plan(path):
@@ -421,3 +585,74 @@ def load_plan(path):
     plan = parse_plan(text, os.path.dirname(os.path.abspath(path)))
     plan.check_moves()
     return plan
+
+
+# ---------------------------------------------------------------- the reference, from the declarations
+
+
+def _toml(value):
+    """A default as the plan file would write it."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, tuple):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return str(value)
+
+
+def _default(f):
+    p = f.metadata["param"]
+    if p.default_text:
+        return p.default_text
+    if f.default is REQUIRED:
+        return "required"
+    return "none" if f.default is None else _toml(f.default)
+
+
+def _doc(cls):
+    return " ".join(textwrap.dedent(cls.__doc__).split())
+
+
+def plan_reference() -> str:
+    """docs/plan.md: every table and key of a plan, generated from the tables' declarations."""
+    lines = ["# The plan (TOML)", "",
+             "Generated from the declarations in `solvers/plan.py` (`python -m facepetsc.solvers.plan > "
+             "docs/plan.md`; `tests/test_plan.py` checks the two agree). Examples: `run/plans/`; the method: "
+             "`docs/surgery.md`. Every value is checked before any work: a wrong type, NaN, a value out of "
+             "its range or an unknown key is refused in one line naming the key.", ""]
+    documented = set()
+
+    def section(title, cls):
+        documented.add(cls)
+        lines.extend([f"## {title}", "", _doc(cls), "", "| key | value | default | unit | allowed | meaning |",
+                      "|---|---|---|---|---|---|"])
+        inner = {}  # the tables some of its keys hold, documented next: class -> those keys
+        for f in fields(cls):
+            p = f.metadata["param"]
+            lines.append(f"| `{f.name}` | {p.kind.name} | {_default(f)} | {p.unit} | {p.allowed()} | {p.meaning} |")
+            if p.kind.table is not None and p.kind.table not in documented:
+                inner.setdefault(p.kind.table, []).append(f"`{f.name}`")
+        lines.append("")
+        for sub, names in inner.items():
+            section(f"{' and '.join(names)} of {title}: {sub.__name__}", sub)
+
+    for name, cls, many in TABLES:
+        section(f"[[{name}]]" if many else f"[{name}]", cls)
+    return "\n".join(lines)
+
+
+def plan_epilog() -> str:
+    """The plan's tables and keys for `facepetsc simulate --help`."""
+    lines = ["plan (TOML; every key with its default and range: docs/plan.md):"]
+    for name, cls, many in TABLES:
+        table = f"[[{name}]]" if many else f"[{name}]"
+        lines += textwrap.wrap(f"{table} " + ", ".join(f.name for f in fields(cls)), 100,
+                               initial_indent="  ", subsequent_indent="      ")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(plan_reference(), end="")

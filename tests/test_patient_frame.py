@@ -278,7 +278,7 @@ def _run(model, text):
     scene = Scene(model, parse_plan(text))
     nv = len(scene.uv)
     d, skull, factor = np.zeros((scene.dofmap.ndof, 3)), scene.skull0.copy(), None
-    for k in range(1, scene.plan.loading["steps"] + 1):
+    for k in range(1, scene.plan.loading.steps + 1):
         d, skull, factor, _ = scene.run_step(k, d, skull, factor)
     return scene, d[0:3 * nv:3]
 

@@ -279,7 +279,7 @@ def solve(model, text, comm=None):
     scene = Scene(model, plan, comm=comm)
     d = np.zeros((scene.dofmap.ndof, 3))
     skull, factor, infos = scene.skull0.copy(), None, []
-    for k in range(1, plan.loading["steps"] + 1):
+    for k in range(1, plan.loading.steps + 1):
         d, skull, factor, info = scene.run_step(k, d, skull, factor)
         infos.append(info)
     scene.close()
@@ -370,13 +370,13 @@ def test_spring_sums_equal_the_springs_one_by_one(model):
     kw = np.random.default_rng(5).uniform(0.5, 2.0, nv)
     sliding = r["teeth"] if r["teeth"].any() else None
     ray_blocks = spring_blocks(-r["direction"], kw[r["vertex"]] * scene.ray_stiffness_per_area(),
-                               ld["transverse_ratio"], sliding, r["normal"] if sliding is not None else None)
+                               ld.transverse_ratio, sliding, r["normal"] if sliding is not None else None)
     si, sj = scene.si, scene.sj
     direction = scene.skin0[si] - scene.skull0[sj]
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     teeth = scene.skull_teeth[sj]
     assert teeth.any() and not teeth.all() and sliding is not None and (scene.member[sj] == 0).any()
-    main_blocks = spring_blocks(direction, kw[si] * scene.main_stiffness_per_area(), ld["transverse_ratio"],
+    main_blocks = spring_blocks(direction, kw[si] * scene.main_stiffness_per_area(), ld.transverse_ratio,
                                 teeth, scene.skull_normal[sj])
     seg = scene.plan.segments[0]
     for fraction in (0.25, 1.0):

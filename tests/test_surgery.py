@@ -55,7 +55,7 @@ def solve_plan(model, text, comm=None):
     skull = scene.skull0.copy()
     factor = None
     steps = []
-    for k in range(1, plan.loading["steps"] + 1):
+    for k in range(1, plan.loading.steps + 1):
         d, skull, factor, info = scene.run_step(k, d, skull, factor)
         steps.append(d[0:3 * nv:3].copy())
     return scene, steps
@@ -260,7 +260,7 @@ def test_hard_cases_end_finite_and_bounded(model, case):
     d, _, _, info = scene.run_step(1, np.zeros((scene.dofmap.ndof, 3)), scene.skull0.copy(), None)
     disp = d[0:3 * scene.dofmap.nv:3]
     assert np.all(np.isfinite(d))
-    bone = np.abs(plan.segments[0].translation).max()
+    bone = np.abs(plan.segments[0].translation_mm).max()
     # the coupled springs pull toward the bone move: no vertex overshoots it by more than 10 %
     assert np.linalg.norm(disp, axis=1).max() <= 1.1 * bone
     assert np.linalg.norm(disp, axis=1).max() >= 0.5 * bone

@@ -122,7 +122,7 @@ class Scene:
         self.free_vertex = free_vertices(plan, self.uv, self.skin0, (self.si, self.sj, self.sc), self.moving_skull)
         with log_stage("facepetsc: rays"):
             self.rays = self.tissue_rays(mpi_comm(comm)[1])  # set-up, not part of a step's time
-        self.spring_sums = self._spring_sums() if plan.loading["spring_model"] == "tissue" else None
+        self.spring_sums = self._spring_sums() if plan.loading.spring_model == "tissue" else None
         rigid = ~self.free_vertex
         ev = self.dofmap.edge_vertices
         fixed_edges = np.flatnonzero(rigid[ev[:, 0]] & rigid[ev[:, 1]])
@@ -138,10 +138,10 @@ class Scene:
         if self.surface is not None:
             estimates["seed"] = lambda: init_seed(self.dofmap, self.skin0, normals, self.surface)
             estimates["range"] = lambda: init_range(self.dofmap, self.skin0, self.surface)
-        method = plan.loading["initialisation"]
+        method = plan.loading.initialisation
         if method not in estimates:
             raise InputError(f"plan: initialisation {method!r} needs the model's range maps")
-        geo = fem.Geometry(self.dofmap, plan.loading["element"])
+        geo = fem.Geometry(self.dofmap, plan.loading.element)
         for name, make in estimates.items():
             a = make()
             if name == method:
@@ -152,9 +152,9 @@ class Scene:
         self.system = None  # nothing free (a plan that moves nothing): no unknowns at all
         self.free_triangles = self.free_dofs = 0
         if self.free_vertex.any():
-            self.system = FEMSystem(self.uv, self.tris, self.fixed, element=plan.loading["element"],
+            self.system = FEMSystem(self.uv, self.tris, self.fixed, element=plan.loading.element,
                                     comm=comm, dofmap=self.dofmap,
-                                    options_prefix=scalar_prefix(plan.loading["spring_model"]))
+                                    options_prefix=scalar_prefix(plan.loading.spring_model))
             self.free_triangles = int(len(self.system.active))
             self.free_dofs = int(self.system.nfree)
 
@@ -191,12 +191,12 @@ class Scene:
     def _materials(self):
         nt = len(self.tris)
         m = self.plan.material
-        alpha = np.tile(m["alpha"], (nt, 1))
-        beta = np.tile(m["beta"], (nt, 1))
-        for key, arr in (("alpha_map", alpha), ("beta_map", beta)):
-            if key in m["maps"]:
-                arr *= variation_factor(self.plan.resolve(m["maps"][key][0]), self.uv, self.tris,
-                                        m["maps"][key][1])[:, None]
+        alpha = np.tile(m.alpha, (nt, 1))
+        beta = np.tile(m.beta, (nt, 1))
+        for painted, arr in ((m.alpha_map, alpha), (m.beta_map, beta)):
+            if painted is not None:
+                arr *= variation_factor(self.plan.resolve(painted.file), self.uv, self.tris,
+                                        painted.variation)[:, None]
         return alpha, beta
 
     # ------------------------------------------------------------ loading
@@ -211,20 +211,20 @@ class Scene:
         return out
 
     def stiffening(self, skin):
-        gamma = self.plan.loading["stiffening"]
+        gamma = self.plan.loading.stiffening
         ratio = meshlib.surface_areas(skin, self.tris) / self.area0
         return 1.0 + gamma * (ratio - 1.0) ** 2
 
     def spring_terms(self, skin, skull_prev, skull_new, fraction=1.0):
         """Nodal stiffness (ndof,) and nodal load (ndof, 3) or f_vertex (nv, 3)."""
-        kc = self.plan.loading["force_scale"]
+        kc = self.plan.loading.force_scale
         nv = len(self.uv)
         kw = meshlib.vertex_area_weights(skin, self.tris)
         weight = kc * kw[self.si] * self.sc
         self.vertex_blocks = None
-        if self.plan.loading["spring_model"] == "tissue":
+        if self.plan.loading.spring_model == "tissue":
             return self.tissue_terms(kw, fraction)
-        if self.plan.loading["spring_model"] == "paper":
+        if self.plan.loading.spring_model == "paper":
             # eq. 20 weights by k_i and eq. 22 integrates over the area again;
             # k_i relative to its mean keeps the seed's area weighting without
             # making k_c scale with the mesh resolution (as area^2)
@@ -259,11 +259,11 @@ class Scene:
         ld = self.plan.loading
         active = self.sc > 0
         count = np.bincount(self.si[active], minlength=len(self.uv))
-        w = np.where(active, ld["force_scale"] * self.sc / np.maximum(count[self.si], 1)
+        w = np.where(active, ld.force_scale * self.sc / np.maximum(count[self.si], 1)
                      / np.maximum(self.slen, MIN_SPRING_LENGTH_MM), 0.0)
         if self.rays is not None:
             n_rays = np.bincount(self.rays["vertex"], minlength=len(self.uv))
-            w = np.where(n_rays[self.si] > 0, (1.0 - ld["ray_share"]) * w, w)
+            w = np.where(n_rays[self.si] > 0, (1.0 - ld.ray_share) * w, w)
         return w
 
     def ray_stiffness_per_area(self):
@@ -271,7 +271,7 @@ class Scene:
         k_c s c / (N_i l), N_i the vertex's number of rays."""
         ld, r = self.plan.loading, self.rays
         n_rays = np.bincount(r["vertex"], minlength=len(self.uv))
-        return ld["force_scale"] * ld["ray_share"] / n_rays[r["vertex"]] * r["stiffness"] / np.maximum(
+        return ld.force_scale * ld.ray_share / n_rays[r["vertex"]] * r["stiffness"] / np.maximum(
             r["length"], MIN_SPRING_LENGTH_MM)
 
     def tissue_rays(self, mpicomm):
@@ -281,7 +281,7 @@ class Scene:
         rank order they are the one-rank list, identical on every rank."""
         ld = self.plan.loading
         m = self._ray_model
-        if ld["spring_model"] != "tissue" or ld["ray_share"] == 0.0 or m is None or not self.free_vertex.any():
+        if ld.spring_model != "tissue" or ld.ray_share == 0.0 or m is None or not self.free_vertex.any():
             return None
         free = np.flatnonzero(self.free_vertex)
         normals = np.asarray(m["skin/normals"], float)[free]
@@ -290,7 +290,7 @@ class Scene:
         share = np.array_split(np.arange(len(free)), mpicomm.size)[mpicomm.rank]
         mine = collective(mpicomm, cast_rays, labels, CTFrame.from_attrs(m["attrs"]),
                           class_tables(m["tissue/names"], m["tissue/stiffness"]), self.skin0[free[share]],
-                          -normals[share], ld["ray_half_angle_deg"], ld["ray_reach_mm"])
+                          -normals[share], ld.ray_half_angle_deg, ld.ray_reach_mm)
         mine["vertex"] = free[share][mine["vertex"]]
         mine.update(collective(mpicomm, self._ray_ends, m, mine))  # each rank its own rays' ends
         parts = mpicomm.allgather(mine)
@@ -330,7 +330,7 @@ class Scene:
             rays = {"vertex": r["vertex"], "per_area": self.ray_stiffness_per_area(), "direction": -r["direction"],
                     "sliding": r["teeth"], "normal": r["normal"], "point": r["point"], "segment": r["segment"]}
             springs = {key: np.concatenate([springs[key], rays[key]]) for key in springs}
-        if not ld["sliding_teeth"]:
+        if not ld.sliding_teeth:
             springs["sliding"] = np.zeros(len(springs["vertex"]), bool)
         return springs
 
@@ -342,7 +342,7 @@ class Scene:
         visiting the springs."""
         ld, r, nv = self.plan.loading, self.tissue_springs(), len(self.uv)
         sliding = r["sliding"] if r["sliding"].any() else None
-        wb = spring_blocks(r["direction"], r["per_area"], ld["transverse_ratio"], sliding,
+        wb = spring_blocks(r["direction"], r["per_area"], ld.transverse_ratio, sliding,
                            r["normal"] if sliding is not None else None)
 
         def per_vertex(sel, values):  # sums over the springs `sel` of each vertex, one sparse product
@@ -384,7 +384,7 @@ class Scene:
         whose stiffening changed since factor_prev, all when None) and the right-hand
         sides. Returns (skull, stiffening, rhs (nlocal, 3), element matrices recomputed,
         changed triangles or None, seconds of the structure check)."""
-        n = self.plan.loading["steps"]
+        n = self.plan.loading.steps
         skin = self.skin0 + d_prev[0:3 * self.dofmap.nv:3]
         skull_new = self.skull_at(k / n)
         factor = self.stiffening(skin)
@@ -413,7 +413,7 @@ class Scene:
         solver keeps step 1's scalar factor (-facepetsc_spring_reuse_factor): factor
         the scalar matrix of step 1 (the initial skin's stiffening and springs) here, so
         the later steps are preconditioned, and solved, as in the uninterrupted run."""
-        if steps_done < 1 or self.system is None or self.plan.loading["spring_model"] != "tissue":
+        if steps_done < 1 or self.system is None or self.plan.loading.spring_model != "tissue":
             return
         zero = np.zeros((self.dofmap.ndof, 3))
         self._assemble_step(1, zero, self.skull0.copy(), None)
@@ -434,7 +434,7 @@ class Scene:
             (d, skull, factor, info): the displacement, attachment points and stiffening
             after step k, and the step's figures (the result's step attributes).
         """
-        n = self.plan.loading["steps"]
+        n = self.plan.loading.steps
         t0 = time.perf_counter()
         if self.system is None:
             return d_prev, self.skull_at(k / n), factor_prev, {
@@ -457,7 +457,7 @@ class Scene:
         with log_stage("facepetsc: solve"):
             delta = self.system.full_vector(x)
         t2 = time.perf_counter()
-        d = d_prev + delta if self.plan.loading["spring_model"] == "paper" else delta
+        d = d_prev + delta if self.plan.loading.spring_model == "paper" else delta
         patches = len(self.system.active) if changed is None else int(np.isin(changed, self.system.active).sum())
         recomputed_all = int(self.system.mpicomm.allreduce(recomputed))
         info = {"fraction": k / n, "assemble_s": t1 - t0, "solve_s": t2 - t1,

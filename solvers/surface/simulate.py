@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -60,7 +61,7 @@ def run_simulation(model_path: str, plan_path: str, out: str, resume: bool = Fal
         collective(mpicomm, validate_model, model, model_path)
         plan = collective(mpicomm, load_plan, plan_path)
     with log_stage("facepetsc: start-up"):
-        collective(mpicomm, check_scene_solver_options, plan.loading["spring_model"], mpicomm.size)
+        collective(mpicomm, check_scene_solver_options, plan.loading.spring_model, mpicomm.size)
         job = ResultJob(mpicomm, out, model_path, plan_path, resume=resume, overwrite=overwrite)
     try:
         scene = Scene(model, plan, comm=pcomm)
@@ -89,9 +90,9 @@ def _open(job, scene, model, plan):
                "initial/skull": scene.skull0, "initial/dofs": scene.a_init,
                "free/vertex": scene.free_vertex.astype(np.uint8), **(scene.bone or {})}
     job.create(model, plan, initial, {
-        "element": plan.loading["element"], "spring_model": plan.loading["spring_model"],
+        "element": plan.loading.element, "spring_model": plan.loading.spring_model,
         "free_triangles": scene.free_triangles, "free_dofs": scene.free_dofs,
-        "init_distance_mm": json.dumps(scene.init_report)}, {"plan": job.plan_path, "loading": plan.loading})
+        "init_distance_mm": json.dumps(scene.init_report)}, {"plan": job.plan_path, "loading": asdict(plan.loading)})
     return 0, np.zeros((scene.dofmap.ndof, 3)), scene.skull0.copy()
 
 
@@ -103,10 +104,10 @@ def _steps(scene, model, plan, job, quiet, max_steps, t_start):
             log.info(message)
 
     nv = len(scene.uv)
-    steps = plan.loading["steps"]
+    steps = plan.loading.steps
     say(f"simulate: {len(scene.tris)} triangles, {scene.free_triangles} free triangles, "
-        f"{scene.free_dofs} free DOFs per coordinate ({plan.boundary['mode']} region), "
-        f"{job.mpicomm.size} rank(s), spring model {plan.loading['spring_model']}")
+        f"{scene.free_dofs} free DOFs per coordinate ({plan.boundary.mode} region), "
+        f"{job.mpicomm.size} rank(s), spring model {plan.loading.spring_model}")
     for name, (rms, mx) in scene.init_report.items():
         say(f"  initial FEM surface ({name}): {rms:.3f} mm RMS, {mx:.3f} mm max from the extracted surface")
     done, d, skull = _open(job, scene, model, plan)

@@ -131,7 +131,7 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
         # CG + GAMG unless the options say otherwise (solvers/volume/elasticity.py)
         collective(mpicomm, check_solver_options, mpicomm.size, "", default_pc="gamg", default_package=None)
         options = {"voxel_mm": voxel_mm, "poisson": poisson,
-                   "margin_mm": plan.boundary["margin_mm"] if margin_mm is None else float(margin_mm),
+                   "margin_mm": plan.boundary.margin_mm if margin_mm is None else float(margin_mm),
                    "teeth": teeth, "moduli": moduli, "cut": cut}
         table = collective(mpicomm, young_moduli, model, moduli)
         if cut not in ("fixed", "free"):
@@ -187,7 +187,7 @@ def _steps(scene, model, plan, free, bone, options, table, job, say, t_start):
         **options, "region_origin_mm": scene.lo, "region_voxels": np.array(scene.young.shape[::-1]),
         "elements": scene.solver.nelements, "free_dofs": 3 * scene.nfree_nodes, "dropped_elements": scene.dropped,
         "scene_s": scene_s}, {"plan": job.plan_path, **options, "young_moduli": table})
-    steps = plan.loading["steps"]
+    steps = plan.loading.steps
     for k in range(1, steps + 1):
         scene.solver.announce = lambda line, k=k: say(f"  step {k}/{steps}: {line}")   # say: nothing when quiet
         u, skin = scene.solve(k / steps)
