@@ -130,7 +130,7 @@ def test_teeth_named_by_a_label(case):
     hit = m["skull/hit"].astype(bool)
     want = plain.skull_teeth | (hit & (m["skull/label"] == 2))
     assert np.array_equal(named.skull_teeth, want) and want.sum() > plain.skull_teeth.sum() + 20
-    assert named.rays["teeth"].sum() > plain.rays["teeth"].sum() + 20
+    assert named.springs.rays["teeth"].sum() > plain.springs.rays["teeth"].sum() + 20
     disp = []
     for scene in (plain, named):
         d = np.zeros((scene.dofmap.ndof, 3))

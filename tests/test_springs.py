@@ -343,8 +343,9 @@ def test_rays_carry_the_move_through_the_tissue(model):
     (both as the volumetric reference does, docs/surgery.md)."""
     scene, rays, _ = solve(model, plan_text())
     _, none, _ = solve(model, plan_text(loading="ray_share = 0.0"))
-    assert scene.rays is not None and len(np.unique(scene.rays["vertex"])) > 0.9 * scene.free_vertex.sum()
-    assert set(np.unique(scene.rays["segment"])) == {-1, 0}       # rays end on moving and on fixed bone
+    assert scene.springs.rays is not None
+    assert len(np.unique(scene.springs.rays["vertex"])) > 0.9 * scene.free_vertex.sum()
+    assert set(np.unique(scene.springs.rays["segment"])) == {-1, 0}       # rays end on moving and on fixed bone
     still = scene.free_vertex & ~scene.moving_skull
     moved = lambda d: np.linalg.norm(d[still], axis=1).mean()  # noqa: E731
     assert moved(rays) > moved(none) + 0.5, (moved(rays), moved(none))
@@ -352,7 +353,7 @@ def test_rays_carry_the_move_through_the_tissue(model):
     # no label volume in the model: no rays, the main springs and struts carry everything
     bare = {k: v for k, v in model.items() if k != "tissue/labels"}
     scene_bare, d_bare, _ = solve(bare, plan_text())
-    assert scene_bare.rays is None
+    assert scene_bare.springs.rays is None
     np.testing.assert_allclose(d_bare, none, rtol=0, atol=1e-6)
 
 
@@ -366,17 +367,17 @@ def test_spring_sums_equal_the_springs_one_by_one(model):
     extra = ("rotation_deg = 7.0\nrotation_axis = [1.0, 0.3, 0.0]\nrotation_center_mm = [48.0, 20.0, 80.0]\n"
              "[[teeth]]\nbox_min_mm = [0.0, 0.0, 80.0]\nbox_max_mm = [96.0, 47.5, 96.0]\n")
     scene = Scene(model, parse_plan(plan_text(t=(1.0, -5.0, 2.0), extra=extra)))
-    r, ld, nv = scene.rays, scene.plan.loading, len(scene.uv)
+    r, ld, nv = scene.springs.rays, scene.plan.loading, len(scene.uv)
     kw = np.random.default_rng(5).uniform(0.5, 2.0, nv)
     sliding = r["teeth"] if r["teeth"].any() else None
-    ray_blocks = spring_blocks(-r["direction"], kw[r["vertex"]] * scene.ray_stiffness_per_area(),
+    ray_blocks = spring_blocks(-r["direction"], kw[r["vertex"]] * scene.springs.ray_stiffness_per_area(),
                                ld.transverse_ratio, sliding, r["normal"] if sliding is not None else None)
     si, sj = scene.si, scene.sj
     direction = scene.skin0[si] - scene.skull0[sj]
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     teeth = scene.skull_teeth[sj]
     assert teeth.any() and not teeth.all() and sliding is not None and (scene.member[sj] == 0).any()
-    main_blocks = spring_blocks(direction, kw[si] * scene.main_stiffness_per_area(), ld.transverse_ratio,
+    main_blocks = spring_blocks(direction, kw[si] * scene.springs.main_stiffness_per_area(), ld.transverse_ratio,
                                 teeth, scene.skull_normal[sj])
     seg = scene.plan.segments[0]
     for fraction in (0.25, 1.0):
@@ -385,7 +386,7 @@ def test_spring_sums_equal_the_springs_one_by_one(model):
         moved = scene.skull_at(fraction)[sj] - scene.skull0[sj]
         main_S, main_f = vertex_sums(si, main_blocks, np.einsum("nij,nj->ni", main_blocks, moved), nv)
         want_S, want_f = want_S + main_S, want_f + main_f
-        got_S, got_f = scene.summed_terms(kw, fraction)
+        got_S, got_f = scene.springs.summed_terms(kw, fraction)
         np.testing.assert_allclose(got_S, want_S, rtol=0, atol=1e-12 * np.abs(want_S).max())
         np.testing.assert_allclose(got_f, want_f, rtol=0, atol=1e-10 * np.abs(want_f).max())
         assert np.abs(main_f).max() > 0 and np.abs(want_f - main_f).max() > 0

@@ -130,9 +130,7 @@ def _steps(scene, model, plan, job, quiet, max_steps, t_start):
             f"{info['patches_recomputed']} patches recomputed, "
             f"assemble {info['assemble_s']:.3f} s, solve {info['solve_s']:.3f} s, "
             f"KSP {','.join(info['ksp_reason'])}")
-        ksps = (scene.block_solver.ksp if scene.block_solver is not None else None,
-                scene.system.ksp if scene.system is not None else None)
-        job.write_step(k, {"displacement": skin - scene.skin0, "skull": skull, "dofs": a}, info, ksps)
+        job.write_step(k, {"displacement": skin - scene.skin0, "skull": skull, "dofs": a}, info, scene.ksps())
     job.finish(complete=last == steps, total_s=time.perf_counter() - t_start)
     if last == steps:
         say(f"simulate: wrote {job.out} (and {os.path.splitext(job.out)[0]}.xdmf)")
