@@ -91,15 +91,11 @@ def surface(model, plan_text, kc, tau, sliding, ray_share):
     """One in-process surface run: (skin displacement (nv, 3), FEM seconds, CG iterations)."""
     text = plan_text + (f"\nforce_scale = {kc}\ntransverse_ratio = {tau}\nsliding_teeth = {str(sliding).lower()}\n"
                         f"ray_share = {ray_share}\n")
-    plan = parse_plan(text)
-    scene = Scene(model, plan)
-    d = np.zeros((scene.dofmap.ndof, 3))
-    skull, factor, fem_s = scene.skull0.copy(), None, 0.0
-    for k in range(1, plan.loading.steps + 1):
-        d, skull, factor, info = scene.run_step(k, d, skull, factor)
-        fem_s += info["assemble_s"] + info["solve_s"]
+    scene = Scene(model, parse_plan(text))
+    steps = list(scene.steps())
     scene.close()
-    return d[0:3 * scene.dofmap.nv:3], fem_s, int(np.sum(info["ksp_iterations"]))
+    fem_s = sum(step.info["assemble_s"] + step.info["solve_s"] for step in steps)
+    return steps[-1].skin_displacement, fem_s, int(np.sum(steps[-1].info["ksp_iterations"]))
 
 
 def tissue_plan(tag):

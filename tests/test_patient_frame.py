@@ -133,8 +133,7 @@ def test_teeth_named_by_a_label(case):
     assert named.springs.rays["teeth"].sum() > plain.springs.rays["teeth"].sum() + 20
     disp = []
     for scene in (plain, named):
-        d = np.zeros((scene.dofmap.ndof, 3))
-        disp.append(scene.run_step(1, d, scene.skull0.copy(), None)[0][0:3 * scene.dofmap.nv:3])
+        disp.append(next(scene.steps()).skin_displacement)
         scene.close()
     assert np.abs(disp[1] - disp[0]).max() > 0.1
     bare = dict(m)
@@ -276,11 +275,8 @@ def npz_model(case):
 
 def _run(model, text):
     scene = Scene(model, parse_plan(text))
-    nv = len(scene.uv)
-    d, skull, factor = np.zeros((scene.dofmap.ndof, 3)), scene.skull0.copy(), None
-    for k in range(1, scene.plan.loading.steps + 1):
-        d, skull, factor, _ = scene.run_step(k, d, skull, factor)
-    return scene, d[0:3 * nv:3]
+    *_, last = scene.steps()
+    return scene, last.skin_displacement
 
 
 @pytest.mark.parametrize("init, springs", [("lsq", "coupled"), ("seed", "paper"), ("range", "coupled")])

@@ -275,15 +275,10 @@ def model(model_path):
 
 def solve(model, text, comm=None):
     """All steps in memory: (scene, skin displacement (nv, 3) after the last step, infos)."""
-    plan = parse_plan(text)
-    scene = Scene(model, plan, comm=comm)
-    d = np.zeros((scene.dofmap.ndof, 3))
-    skull, factor, infos = scene.skull0.copy(), None, []
-    for k in range(1, plan.loading.steps + 1):
-        d, skull, factor, info = scene.run_step(k, d, skull, factor)
-        infos.append(info)
+    scene = Scene(model, parse_plan(text), comm=comm)
+    steps = list(scene.steps())
     scene.close()
-    return scene, d[0:3 * scene.dofmap.nv:3], infos
+    return scene, steps[-1].skin_displacement, [step.info for step in steps]
 
 
 def lag(scene, disp):

@@ -48,17 +48,8 @@ def model(model_path):
 
 def solve_plan(model, text, comm=None):
     """Run all steps in memory; returns (scene, skin displacement per step)."""
-    plan = parse_plan(text)
-    scene = Scene(model, plan, comm=comm)
-    nv = len(scene.uv)
-    d = np.zeros((scene.dofmap.ndof, 3))
-    skull = scene.skull0.copy()
-    factor = None
-    steps = []
-    for k in range(1, plan.loading.steps + 1):
-        d, skull, factor, info = scene.run_step(k, d, skull, factor)
-        steps.append(d[0:3 * nv:3].copy())
-    return scene, steps
+    scene = Scene(model, parse_plan(text), comm=comm)
+    return scene, [step.skin_displacement.copy() for step in scene.steps()]
 
 
 def chin_vertex(scene):
@@ -257,8 +248,9 @@ def test_hard_cases_end_finite_and_bounded(model, case):
         odd = np.arange(len(scene.tris)) % 2 == 1
         scene.alpha0[odd] *= 1e4
         scene.beta0[odd] *= 1e4
-    d, _, _, info = scene.run_step(1, np.zeros((scene.dofmap.ndof, 3)), scene.skull0.copy(), None)
-    disp = d[0:3 * scene.dofmap.nv:3]
+    step = next(scene.steps())
+    d, info = step.d, step.info
+    disp = step.skin_displacement
     assert np.all(np.isfinite(d))
     bone = np.abs(plan.segments[0].translation_mm).max()
     # the coupled springs pull toward the bone move: no vertex overshoots it by more than 10 %

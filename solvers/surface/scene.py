@@ -39,6 +39,7 @@ triangle's alpha and beta are scaled by 1 + gamma (A/A0 - 1)^2, A its current
 3-D area; only triangles whose factor changed are re-assembled, in place.
 """
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -56,7 +57,7 @@ from .initialisation import init_lsq, init_range, init_seed, surface_distance
 from .springs import SPRING_MODEL
 from .structure import check_structure
 
-__all__ = ["Scene", "check_scene_solver_options"]
+__all__ = ["Scene", "Step", "check_scene_solver_options"]
 
 
 def check_scene_solver_options(spring_model, size):
@@ -64,6 +65,25 @@ def check_scene_solver_options(spring_model, size):
     (the spring model's check_solver_options: the tissue model's matrix-free CG and its
     scalar solve, or the coupled / paper model's direct solve)."""
     SPRING_MODEL[spring_model].check_solver_options(size)
+
+
+@dataclass(frozen=True, eq=False)
+class Step:
+    """A finished loading step (Scene.steps).
+
+    k: the step, 1..steps; d: (ndof, 3) the displacement from a_init after it, as the
+    result file holds it (dofs - a_init); dofs: (ndof, 3) a_init + d; skull: (nv, 3)
+    the attachment points; info: the step's figures (the result's step attributes)."""
+    k: int
+    d: np.ndarray
+    dofs: np.ndarray
+    skull: np.ndarray
+    info: dict
+
+    @property
+    def skin_displacement(self):
+        """(nv, 3) the value DOFs of d: the skin vertices' displacement from a_init."""
+        return self.d[0:3 * len(self.skull):3]
 
 
 class Scene:
@@ -74,7 +94,7 @@ class Scene:
     (solvers/free_skin.py), the plan's spring model (solvers/surface/springs.py:
     `springs`, with the tissue model's rays), the materials, the initial C1 DOFs
     a_init, and the distributed FEMSystem of the free DOFs (None when nothing is
-    free). run_step(k, ...) then solves loading step k.
+    free). steps() then runs the loading steps, run_step(k, ...) one of them.
 
     Args:
         model: the model (schema.read_model's dict; solvers/inputs.py checks it).
@@ -238,8 +258,36 @@ class Scene:
         self._assemble_step(1, zero, self.skull0.copy(), None)
         self.springs.keep_step_one(self.system)
 
+    def steps(self, done=0, state=None, last=None):
+        """The loading steps done + 1 .. last, one Step each as it finishes (collective:
+        iterate on every rank). The generator owns the state a step hands the next: the
+        displacement, the attachment points, the stiffening.
+
+        Args:
+            done: the steps finished already (a resumed run; restart() rebuilds what they
+                leave to the later steps).
+            state: (d (ndof, 3), skull (nv, 3)) after step `done` (the result file's), or
+                None: the initial state (d = 0, the attachment points as they are).
+            last: the last step to run (default: the plan's steps).
+
+        Each step starts from the state the result file holds after the one before
+        (d = (a_init + d) - a_init), as a resumed run does, so a run resumed at any
+        step equals the uninterrupted one bit for bit. The first step of the generator
+        assembles every triangle (a resumed run's too; partial re-assembly equals full
+        to rounding)."""
+        last = self.plan.loading.steps if last is None else last
+        d, skull = state if state is not None else (np.zeros((self.dofmap.ndof, 3)), self.skull0.copy())
+        if done < last:
+            self.restart(done)  # what the uninterrupted run carries over from its first step
+        factor = None
+        for k in range(done + 1, last + 1):
+            d, skull, factor, info = self.run_step(k, d, skull, factor)
+            dofs = self.a_init + d
+            d = dofs - self.a_init
+            yield Step(k, d, dofs, skull, info)
+
     def run_step(self, k, d_prev, skull_prev, factor_prev):
-        """Loading step k (collective).
+        """Loading step k (collective); steps() runs them in turn.
 
         Args:
             k: the step, 1..steps (it applies k / steps of the plan's moves).

@@ -97,7 +97,7 @@ def _open(job, scene, model, plan):
 
 
 def _steps(scene, model, plan, job, quiet, max_steps, t_start):
-    """The step loop of run_simulation, rank 0 writing each finished step."""
+    """The step loop of run_simulation (Scene.steps), rank 0 writing each finished step."""
 
     def say(message):
         if not quiet:
@@ -113,24 +113,16 @@ def _steps(scene, model, plan, job, quiet, max_steps, t_start):
     done, d, skull = _open(job, scene, model, plan)
     if job.resume and done >= steps:
         say(f"simulate: all {done} steps were already done")
-    # None: the first step of this process assembles every triangle (a resumed
-    # run too; partial re-assembly equals full to rounding)
-    factor = None
     last = steps if max_steps is None else min(steps, done + max_steps)
-    if done < last:
-        scene.restart(done)  # what the uninterrupted run carries over from its first step
-    for k in progress(range(done + 1, last + 1), total=last - done, desc="steps", quiet=quiet):
-        d, skull, factor, info = scene.run_step(k, d, skull, factor)
-        a = scene.a_init + d
-        # the next step starts from the state the file holds, as a resumed run does
-        d = a - scene.a_init
-        skin = a[0:3 * nv:3]
-        say(f"  step {k}/{steps}: max displacement "
-            f"{np.linalg.norm(d[0:3 * nv:3], axis=1).max():.3f} mm, "
+    for step in progress(scene.steps(done, (d, skull), last), total=last - done, desc="steps", quiet=quiet):
+        d, info = step.d, step.info
+        say(f"  step {step.k}/{steps}: max displacement "
+            f"{np.linalg.norm(step.skin_displacement, axis=1).max():.3f} mm, "
             f"{info['patches_recomputed']} patches recomputed, "
             f"assemble {info['assemble_s']:.3f} s, solve {info['solve_s']:.3f} s, "
             f"KSP {','.join(info['ksp_reason'])}")
-        job.write_step(k, {"displacement": skin - scene.skin0, "skull": skull, "dofs": a}, info, scene.ksps())
+        job.write_step(step.k, {"displacement": step.dofs[0:3 * nv:3] - scene.skin0, "skull": step.skull,
+                                "dofs": step.dofs}, info, scene.ksps())
     job.finish(complete=last == steps, total_s=time.perf_counter() - t_start)
     if last == steps:
         say(f"simulate: wrote {job.out} (and {os.path.splitext(job.out)[0]}.xdmf)")
