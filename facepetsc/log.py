@@ -98,6 +98,15 @@ def get_logger(name=None):
     return logging.getLogger(f"{_ROOT}.{name}")
 
 
+def status_lines(logger, quiet=False):
+    """A job's status lines: say(message) logs the message at info level on `logger`,
+    or nothing when quiet."""
+    def say(message):
+        if not quiet:
+            logger.info(message)
+    return say
+
+
 def set_verbosity(quiet=False, verbose=False):
     """quiet: warnings and errors only, no progress; verbose: debug lines too."""
     _state["quiet"] = bool(quiet)

@@ -372,6 +372,11 @@ CASES = {
     "volume-out-exists": lambda w: (vol(w, out=copy_of(w, w.result, "r.h5")), r"exists; --overwrite replaces it"),
     "volume-partial-exists": lambda w: (vol(w, out=w.partial_with(lambda h5: None)),
                                         r"unfinished run: start again with --overwrite"),
+    # the volume job checks its model as the surface job does (solvers/inputs.py): no NaN result, no traceback
+    "volume-model-skin-nan": lambda w: (vol(w, model=w.model_with(set_at("skin/vertices", (0, 0), np.nan))),
+                                        r"/skin/vertices holds NaN/Inf"),
+    "volume-model-spring-index": lambda w: (vol(w, model=w.model_with(set_at("springs/skull_vertex", 0, 10 ** 6))),
+                                            r"/springs/skull_vertex row 0 is 1000000, outside 0\.\.\d+"),
 }
 NO_FOLDER = r"cannot write in \S*/none\S*: no such folder"
 IS_INPUT = r"is an input of this command"

@@ -15,7 +15,7 @@ import numpy as np
 from petsc4py import PETSc  # initialised by facepetsc.cli with the command line's PETSc options
 
 from facepetsc.errors import InputError
-from facepetsc.log import get_logger, progress
+from facepetsc.log import get_logger, progress, status_lines
 from facepetsc.schema import read_model
 
 from ..inputs import validate_model
@@ -98,11 +98,7 @@ def _open(job, scene, model, plan):
 
 def _steps(scene, model, plan, job, quiet, max_steps, t_start):
     """The step loop of run_simulation (Scene.steps), rank 0 writing each finished step."""
-
-    def say(message):
-        if not quiet:
-            log.info(message)
-
+    say = status_lines(log, quiet)
     nv = len(scene.uv)
     steps = plan.loading.steps
     say(f"simulate: {len(scene.tris)} triangles, {scene.free_triangles} free triangles, "

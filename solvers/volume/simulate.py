@@ -21,11 +21,12 @@ from petsc4py import PETSc
 
 from facepetsc.ct_frame import CTFrame
 from facepetsc.errors import InputError
-from facepetsc.log import get_logger
+from facepetsc.log import get_logger, status_lines
 from facepetsc.schema import open_h5, read_model
 
 from ..checks import check_solver_options
 from ..free_skin import surface_free_vertices
+from ..inputs import validate_model
 from ..job import ResultJob
 from ..log_stages import log_stage
 from ..mpi import collective
@@ -98,10 +99,12 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
                           teeth="bonded", moduli="table", cut="fixed", quiet=True, comm=None, overwrite=False):
     """The batch job (collective: call it on every rank).
 
-    The output follows the surface job's path (solvers/job.py, claimed on rank 0
-    before the voxel model is built): a second live run on `out` is refused (lock),
-    an existing result or unfinished `.partial` is kept unless overwrite; a failed
-    run removes only the files it wrote itself (a volume run cannot be resumed).
+    The model is checked first, as the surface job checks it (solvers/inputs.py: one
+    line naming the dataset, not NaN in the result or a traceback). The output
+    follows the surface job's path (solvers/job.py, claimed on rank 0 before the
+    voxel model is built): a second live run on `out` is refused (lock), an existing
+    result or unfinished `.partial` is kept unless overwrite; a failed run removes
+    only the files it wrote itself (a volume run cannot be resumed).
 
     Args:
         model_path, plan_path: model.h5 (with its label volume) and plan.toml.
@@ -115,16 +118,13 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
     Returns:
         (skin displacement (nv, 3) after the last step, the VolumeScene), on every rank.
     """
-
-    def say(message):
-        if not quiet:
-            log.info(message)
-
+    say = status_lines(log, quiet)
     pcomm = comm or PETSc.COMM_WORLD
     mpicomm = pcomm.tompi4py()
     t_start = time.perf_counter()
     with log_stage("facepetsc: input"):
         model = collective(mpicomm, read_model, model_path)
+        collective(mpicomm, validate_model, model, model_path)
         labels, names = collective(mpicomm, read_labels, model_path)
         plan = collective(mpicomm, load_plan, plan_path)
     with log_stage("facepetsc: start-up"):
