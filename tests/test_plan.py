@@ -29,3 +29,10 @@ def test_the_defaults_are_the_declared_ones():
     plan = parse_plan("[[segment]]\nlabel = 1\n[loading]\nspring_model = \"coupled\"\n")
     assert plan.loading.force_scale == 1.0 and plan.loading.steps == 1 and plan.boundary.mode == "auto"
     assert plan.segments[0].name == "segment1" and list(plan.material.beta) == [0.02, 0.04, 0.02]
+
+
+def test_every_spring_model_the_plan_takes_has_its_class():
+    from facepetsc.solvers.plan import SPRING_MODELS
+    from facepetsc.solvers.surface.springs import SPRING_MODEL
+    assert sorted(SPRING_MODEL) == sorted(SPRING_MODELS)
+    assert all(SPRING_MODEL[name].name == name for name in SPRING_MODELS)
