@@ -8,13 +8,14 @@ from __future__ import annotations
 import json
 import os
 import time
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
 from petsc4py import PETSc  # initialised by facepetsc.cli with the command line's PETSc options
 
 from facepetsc.errors import InputError
-from facepetsc.log import get_logger, progress
+from facepetsc.log import get_logger, progress, status_lines
 from facepetsc.schema import read_model
 
 from ..inputs import validate_model
@@ -60,7 +61,7 @@ def run_simulation(model_path: str, plan_path: str, out: str, resume: bool = Fal
         collective(mpicomm, validate_model, model, model_path)
         plan = collective(mpicomm, load_plan, plan_path)
     with log_stage("facepetsc: start-up"):
-        collective(mpicomm, check_scene_solver_options, plan.loading["spring_model"], mpicomm.size)
+        collective(mpicomm, check_scene_solver_options, plan.loading.spring_model, mpicomm.size)
         job = ResultJob(mpicomm, out, model_path, plan_path, resume=resume, overwrite=overwrite)
     try:
         scene = Scene(model, plan, comm=pcomm)
@@ -89,49 +90,35 @@ def _open(job, scene, model, plan):
                "initial/skull": scene.skull0, "initial/dofs": scene.a_init,
                "free/vertex": scene.free_vertex.astype(np.uint8), **(scene.bone or {})}
     job.create(model, plan, initial, {
-        "element": plan.loading["element"], "spring_model": plan.loading["spring_model"],
+        "element": plan.loading.element, "spring_model": plan.loading.spring_model,
         "free_triangles": scene.free_triangles, "free_dofs": scene.free_dofs,
-        "init_distance_mm": json.dumps(scene.init_report)}, {"plan": job.plan_path, "loading": plan.loading})
+        "init_distance_mm": json.dumps(scene.init_report)}, {"plan": job.plan_path, "loading": asdict(plan.loading)})
     return 0, np.zeros((scene.dofmap.ndof, 3)), scene.skull0.copy()
 
 
 def _steps(scene, model, plan, job, quiet, max_steps, t_start):
-    """The step loop of run_simulation, rank 0 writing each finished step."""
-
-    def say(message):
-        if not quiet:
-            log.info(message)
-
+    """The step loop of run_simulation (Scene.steps), rank 0 writing each finished step."""
+    say = status_lines(log, quiet)
     nv = len(scene.uv)
-    steps = plan.loading["steps"]
+    steps = plan.loading.steps
     say(f"simulate: {len(scene.tris)} triangles, {scene.free_triangles} free triangles, "
-        f"{scene.free_dofs} free DOFs per coordinate ({plan.boundary['mode']} region), "
-        f"{job.mpicomm.size} rank(s), spring model {plan.loading['spring_model']}")
+        f"{scene.free_dofs} free DOFs per coordinate ({plan.boundary.mode} region), "
+        f"{job.mpicomm.size} rank(s), spring model {plan.loading.spring_model}")
     for name, (rms, mx) in scene.init_report.items():
         say(f"  initial FEM surface ({name}): {rms:.3f} mm RMS, {mx:.3f} mm max from the extracted surface")
     done, d, skull = _open(job, scene, model, plan)
     if job.resume and done >= steps:
         say(f"simulate: all {done} steps were already done")
-    # None: the first step of this process assembles every triangle (a resumed
-    # run too; partial re-assembly equals full to rounding)
-    factor = None
     last = steps if max_steps is None else min(steps, done + max_steps)
-    if done < last:
-        scene.restart(done)  # what the uninterrupted run carries over from its first step
-    for k in progress(range(done + 1, last + 1), total=last - done, desc="steps", quiet=quiet):
-        d, skull, factor, info = scene.run_step(k, d, skull, factor)
-        a = scene.a_init + d
-        # the next step starts from the state the file holds, as a resumed run does
-        d = a - scene.a_init
-        skin = a[0:3 * nv:3]
-        say(f"  step {k}/{steps}: max displacement "
-            f"{np.linalg.norm(d[0:3 * nv:3], axis=1).max():.3f} mm, "
+    for step in progress(scene.steps(done, (d, skull), last), total=last - done, desc="steps", quiet=quiet):
+        d, info = step.d, step.info
+        say(f"  step {step.k}/{steps}: max displacement "
+            f"{np.linalg.norm(step.skin_displacement, axis=1).max():.3f} mm, "
             f"{info['patches_recomputed']} patches recomputed, "
             f"assemble {info['assemble_s']:.3f} s, solve {info['solve_s']:.3f} s, "
             f"KSP {','.join(info['ksp_reason'])}")
-        ksps = (scene.block_solver.ksp if scene.block_solver is not None else None,
-                scene.system.ksp if scene.system is not None else None)
-        job.write_step(k, {"displacement": skin - scene.skin0, "skull": skull, "dofs": a}, info, ksps)
+        job.write_step(step.k, {"displacement": step.dofs[0:3 * nv:3] - scene.skin0, "skull": step.skull,
+                                "dofs": step.dofs}, info, scene.ksps())
     job.finish(complete=last == steps, total_s=time.perf_counter() - t_start)
     if last == steps:
         say(f"simulate: wrote {job.out} (and {os.path.splitext(job.out)[0]}.xdmf)")
