@@ -20,13 +20,25 @@ import numpy as np
 
 from facepetsc.paths import claim_result
 from facepetsc.results import FRAME_ATTRS, ResultWriter, xdmf_paths
-from facepetsc.schema import sha256_file
+from facepetsc.schema import read_model, sha256_file
 
 from .checks import options_in_effect
+from .inputs import validate_model
 from .log_stages import log_stage
-from .mpi import on_root
+from .mpi import collective, on_root
+from .plan import load_plan
 
-__all__ = ["ResultJob"]
+__all__ = ["ResultJob", "read_inputs"]
+
+
+def read_inputs(mpicomm: Any, model_path: str, plan_path: str) -> tuple[dict, Any]:
+    """(model, plan) of a job, read on every rank in the `input` stage: the model checked
+    (solvers/inputs.py) and the plan checked to move something (plan.load_plan)."""
+    with log_stage("facepetsc: input"):
+        model = collective(mpicomm, read_model, model_path)
+        collective(mpicomm, validate_model, model, model_path)
+        plan = collective(mpicomm, load_plan, plan_path)
+    return model, plan
 
 
 class ResultJob:

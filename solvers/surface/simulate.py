@@ -16,13 +16,10 @@ from petsc4py import PETSc  # initialised by facepetsc.cli with the command line
 
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger, progress, status_lines
-from facepetsc.schema import read_model
 
-from ..inputs import validate_model
-from ..job import ResultJob
+from ..job import ResultJob, read_inputs
 from ..log_stages import log_stage
 from ..mpi import collective
-from ..plan import load_plan
 from .scene import Scene, check_scene_solver_options
 
 __all__ = ["run_simulation"]
@@ -56,10 +53,7 @@ def run_simulation(model_path: str, plan_path: str, out: str, resume: bool = Fal
     pcomm = comm or PETSc.COMM_WORLD
     mpicomm = pcomm.tompi4py()
     t_start = time.perf_counter()
-    with log_stage("facepetsc: input"):
-        model = collective(mpicomm, read_model, model_path)
-        collective(mpicomm, validate_model, model, model_path)
-        plan = collective(mpicomm, load_plan, plan_path)
+    model, plan = read_inputs(mpicomm, model_path, plan_path)
     with log_stage("facepetsc: start-up"):
         collective(mpicomm, check_scene_solver_options, plan.loading.spring_model, mpicomm.size)
         job = ResultJob(mpicomm, out, model_path, plan_path, resume=resume, overwrite=overwrite)

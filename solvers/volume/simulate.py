@@ -22,15 +22,13 @@ from petsc4py import PETSc
 from facepetsc.ct_frame import CTFrame
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger, status_lines
-from facepetsc.schema import open_h5, read_model
+from facepetsc.schema import open_h5
 
 from ..checks import check_solver_options
 from ..free_skin import surface_free_vertices
-from ..inputs import validate_model
-from ..job import ResultJob
+from ..job import ResultJob, read_inputs
 from ..log_stages import log_stage
 from ..mpi import collective
-from ..plan import load_plan
 from .scene import LABEL_NAMES, SOFT_CLASSES, VolumeScene
 
 __all__ = ["run_volume_simulation", "read_labels", "young_moduli", "slip_teeth_points", "MODULI_CHOICES"]
@@ -122,11 +120,9 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
     pcomm = comm or PETSc.COMM_WORLD
     mpicomm = pcomm.tompi4py()
     t_start = time.perf_counter()
+    model, plan = read_inputs(mpicomm, model_path, plan_path)
     with log_stage("facepetsc: input"):
-        model = collective(mpicomm, read_model, model_path)
-        collective(mpicomm, validate_model, model, model_path)
         labels, names = collective(mpicomm, read_labels, model_path)
-        plan = collective(mpicomm, load_plan, plan_path)
     with log_stage("facepetsc: start-up"):
         # CG + GAMG unless the options say otherwise (solvers/volume/elasticity.py)
         collective(mpicomm, check_solver_options, mpicomm.size, "", default_pc="gamg", default_package=None)
