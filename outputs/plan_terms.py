@@ -18,13 +18,9 @@ left. An axis along one of the three is described exactly; an oblique one
 by its components (said so).
 """
 import re
+import tomllib
 
 import numpy as np
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python < 3.11 (setup.py installs tomli there)
-    import tomli as tomllib
 
 MIN_MM = 0.05        # components below these are not said
 MIN_DEG = 0.05
@@ -57,11 +53,11 @@ def plan_title(text):
 
 
 def _num(x, digits=3):
-    x = float(x) + 0.0          # no "-0"
-    return f"{round(x, digits) + 0.0:g}"
+    return f"{round(float(x), digits):zg}"          # z: no "-0"
 
 
-def _vec(v):
+def vector_text(v):
+    """A 3-vector as the report says it: (x, y, z) to 3 decimals, no "-0"."""
     return "(" + ", ".join(_num(x) for x in v) + ")"
 
 
@@ -99,10 +95,10 @@ def raw_move(seg):
     """The move as the plan file gives it (the file's coordinates)."""
     parts = []
     if np.any(seg.translation_mm != 0.0):
-        parts.append(f"translate {_vec(seg.translation_mm)} mm")
+        parts.append(f"translate {vector_text(seg.translation_mm)} mm")
     if seg.angle != 0.0:
-        parts.append(f"rotate {_num(np.degrees(seg.angle))}° about axis {_vec(seg.axis)} "
-                     f"through {_vec(seg.rotation_center_mm)} mm")
+        parts.append(f"rotate {_num(np.degrees(seg.angle))}° about axis {vector_text(seg.axis)} "
+                     f"through {vector_text(seg.rotation_center_mm)} mm")
     return "; ".join(parts) or "no move"
 
 

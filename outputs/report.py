@@ -31,7 +31,7 @@ from facepetsc.schema import atomic_write_text
 
 from . import compare
 from . import landmarks as lm
-from .plan_terms import describe_plan, plan_title
+from .plan_terms import describe_plan, plan_title, vector_text
 from .step import read_result
 
 log = get_logger(__name__)
@@ -226,16 +226,14 @@ def _plan_html(plan_text, frame):
         f'<span class="small">(as written in the plan: {html.escape(raw)})</span></li>' for name, terms, raw in moves)
         + ("" if moves else "<li>no segment moves (or the plan text is not readable)</li>") + "</ul>")
     out.append('<p class="small">Directions in the patient\'s frame stored with the result: anterior '
-               f'{_vec(ant)}, superior {_vec(sup)}, the patient\'s right = anterior × superior {_vec(lat)} '
+               f'{vector_text(ant)}, superior {vector_text(sup)}, the patient\'s right = anterior × superior '
+               f'{vector_text(lat)} '
                '(file coordinates). Rotations in profile are as the profile pictures show the face: seen from '
                'the patient\'s right, the face to the right (counter-clockwise: what lies in front of the '
                'centre moves up, what lies below it forward).</p>')
     out.append(f"<details><summary>plan file</summary><pre>{html.escape(str(plan_text))}</pre></details>")
     return out
 
-
-def _vec(v):
-    return "(" + ", ".join(f"{float(x) + 0.0:.3g}" for x in v) + ")"
 
 
 BONE_COLUMNS = ("bone landmark", "of", "segment", "before x, y, z mm", "after x, y, z mm", "forward mm", "|d| mm",
