@@ -185,6 +185,7 @@ def claim_outputs(args: argparse.Namespace) -> list[OutputClaim]:
 
 
 def _error_text(exc: BaseException) -> str:
+    """An error's text without the command: `FILE: reason` for an OSError."""
     if isinstance(exc, OSError) and exc.strerror:
         return f"{exc.filename}: {exc.strerror}" if exc.filename else exc.strerror
     return str(exc)
@@ -302,8 +303,7 @@ def _error_line(command: str, exc: BaseException) -> str:
     if isinstance(exc, MemoryError):
         return f"facepetsc {command}: error: not enough memory ({exc})"
     if isinstance(exc, OSError) and exc.strerror:
-        where = f"{exc.filename}: " if exc.filename else ""
-        return f"facepetsc {command}: error: {where}{exc.strerror}"
+        return f"facepetsc {command}: error: {_error_text(exc)}"
     return f"facepetsc {command}: internal error: {type(exc).__name__}: {exc}"
 
 

@@ -135,8 +135,6 @@ class OutputClaim:
             self.lock.close()
             self.lock = None
 
-    release = close
-
     def __enter__(self) -> OutputClaim:
         return self
 
