@@ -15,6 +15,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .chart import CapsuleChart
 from .errors import InputError
 
 
@@ -47,6 +48,8 @@ class CylinderSurface:
         self.radius = float(ra["reference_radius"])
         self.seam = float(ra["theta_seam"])
         self.axis_xy = np.asarray(ra["axis_xy"], dtype=float)
+        # the capsule chart's rows below fan_start_mm turn under the chin (facepetsc/chart.py)
+        self.chart = CapsuleChart.from_attrs(ra, self.axis_xy)
         frame = ra.get("to_model_frame")
         self.to_frame = np.eye(4) if frame is None else np.asarray(frame, dtype=float).reshape(4, 4)
         # the cylinder axis (the direction v grows in) in the model's frame
@@ -80,9 +83,13 @@ class CylinderSurface:
         r = self._interp(self.r, th, z)
         rt = self._interp(self.r_theta, th, z)
         rz = self._interp(self.r_z, th, z)
-        c, s = np.cos(th), np.sin(th)
-        p = cylinder_points(self.axis_xy, r, th, z)
-        du = np.stack([rt * c - r * s, rt * s + r * c, np.zeros_like(r)], axis=1) / self.radius
-        dv = np.stack([rz * c, rz * s, np.ones_like(r)], axis=1)
+        if self.chart is not None:
+            p, dt, dv = self.chart.derivatives(r, rt, rz, th, z)
+            du = dt / self.radius
+        else:
+            c, s = np.cos(th), np.sin(th)
+            p = cylinder_points(self.axis_xy, r, th, z)
+            du = np.stack([rt * c - r * s, rt * s + r * c, np.zeros_like(r)], axis=1) / self.radius
+            dv = np.stack([rz * c, rz * s, np.ones_like(r)], axis=1)
         lin = self.to_frame[:3, :3]
         return p @ lin.T + self.to_frame[:3, 3], du @ lin.T, dv @ lin.T

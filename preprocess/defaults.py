@@ -84,6 +84,16 @@ PARAMETERS: dict[str, Parameter] = {
                                       "bone (the petrous bone is dense too)"),
     "stiffness_step_mm": Parameter(None, "stiffness sampling (default quarter voxel)"),
     "canny": Parameter((40, 120), "Canny low,high thresholds on the 8-bit soft-tissue window", text=True),
+    "chart": Parameter("cylinder", "the skin's (u, v) chart: 'cylinder' (rays about the axis, chin to forehead) or "
+                                   "'capsule' (the cylinder's rays down to the chin, then rays fanning down under "
+                                   "the chin and the front of the neck: docs/preprocess.md)", type=str,
+                       choices=("capsule", "cylinder")),
+    "neck_rise_mm": Parameter(25.0, "capsule chart: the rays start to turn this far above the chin's end"),
+    "neck_pivot_back_mm": Parameter(20.0, "capsule chart: the fan's pivot lies this far behind the axis (away from "
+                                          "the face), so the rays in front reach down the neck"),
+    "neck_ramp_mm": Parameter(10.0, "capsule chart: length in v of the rays' C1 turn from horizontal to the fan"),
+    "neck_max_tilt_deg": Parameter(60.0, "capsule chart: the fan's largest tilt below the horizontal (it also ends "
+                                         "at the last row whose every ray meets skin inside the scan)"),
 }
 
 # command-line spelling where it is not the parameter name with dashes

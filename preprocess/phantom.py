@@ -13,6 +13,14 @@ shipped CT, small y is the face and z grows towards the neck):
   between them, no bone in the back of the lower part: springs there miss),
   brain (soft tissue) inside.
 
+`Phantom(neck=True)` (tests/test_neck.py) is a variant with a chin that turns
+under: the head ellipsoid shorter in z (centre at 0.36, radius 0.42 of the
+z field of view), its bottom outside the volume's end, and a neck, an
+elliptic cylinder behind the chin from the head's centre down to the
+volume's end, joined to the head by a smooth minimum (a fillet of
+`NECK_FILLET_MM`: the cervical angle). The skin is the zero set of
+`d_skin`; without `neck` nothing changes.
+
 Partial volume is modelled: each boundary is a linear ramp `w` mm wide
 (first-order signed distance), as a real scanner's blur gives, so thresholds
 locate surfaces to a fraction of a voxel. Along a ray through the centre
@@ -33,10 +41,17 @@ from .orientation import internal_affine
 HU = {"air": -1000.0, "dark_fat": -120.0, "bright_fat": -60.0, "muscle": 40.0,
       "skin": 90.0, "bone": 1200.0}
 LAYERS_MM = {"skin": 3.0, "dark_fat": 3.0, "bright_fat": 3.0, "muscle": 4.0, "bone": 5.0}
+NECK_FILLET_MM = 8.0
+
+
+def smooth_min(a, b, k):
+    """Polynomial smooth minimum of a and b, blending over |a - b| < k (C1)."""
+    h = np.maximum(k - np.abs(a - b), 0.0) / k
+    return np.minimum(a, b) - h * h * k / 4.0
 
 
 class Phantom:
-    def __init__(self, shape=(48, 96, 96), spacing=(2.0, 1.0, 1.0), layers=None, ramp_mm=None):
+    def __init__(self, shape=(48, 96, 96), spacing=(2.0, 1.0, 1.0), layers=None, ramp_mm=None, neck=False):
         self.shape = tuple(int(s) for s in shape)
         self.spacing = np.asarray(spacing, dtype=float)
         if len(self.shape) != 3 or min(self.shape) < 8 or np.any(self.spacing <= 0):
@@ -46,6 +61,11 @@ class Phantom:
         self.layers = dict(LAYERS_MM if layers is None else layers)
         self.centre = np.array([(nx - 1) / 2 * sx, (ny - 1) / 2 * sy, (nz - 1) / 2 * sz])  # x, y, z
         self.radii = np.array([0.36 * nx * sx, 0.42 * ny * sy, 0.75 * nz * sz])
+        self.neck = bool(neck)
+        if self.neck:   # a shorter head and, behind the chin, the neck down to the volume's end
+            self.centre[2], self.radii[2] = 0.36 * nz * sz, 0.42 * nz * sz
+            self.neck_axis = self.centre[:2] + np.array([0.0, 0.20 * ny * sy])
+            self.neck_radii = np.array([0.24 * nx * sx, 0.22 * ny * sy])
         self.ramp = float(ramp_mm) if ramp_mm else 1.5 * float(self.spacing[1:].max())
         fz = nz * sz
         self.nose_centre = self.centre + np.array([0.0, -self.radii[1] + 0.04 * ny * sy, -0.08 * fz])
@@ -75,8 +95,24 @@ class Phantom:
     def d_nose(self, p, depth=0.0):
         return self._ell_dist(p, self.nose_centre, self.nose_radii, depth)
 
+    def d_neck(self, p):
+        """Approximate signed distance to the neck: the elliptic cylinder below the head's centre."""
+        q = (p[..., :2] - self.neck_axis) / self.neck_radii
+        n = np.sqrt(np.sum(q * q, axis=-1))
+        g = np.sqrt(np.sum(((p[..., :2] - self.neck_axis) / self.neck_radii ** 2) ** 2, axis=-1))
+        d = (n - 1.0) / np.maximum(g / np.maximum(n, 1e-12), 1e-12)
+        return np.maximum(d, self.centre[2] - p[..., 2])
+
     def d_skin(self, p):
-        return np.minimum(self.d_head(p), self.d_nose(p))
+        d = np.minimum(self.d_head(p), self.d_nose(p))
+        return smooth_min(d, self.d_neck(p), NECK_FILLET_MM) if self.neck else d
+
+    def skin_distance(self, p, h=1e-3):
+        """Distance (mm, signed, < 0 inside) of points (..., 3) to the skin: d_skin / |grad d_skin|
+        (central differences), to second order in the distance."""
+        p = np.asarray(p, float)
+        g = np.stack([(self.d_skin(p + h * e) - self.d_skin(p - h * e)) / (2 * h) for e in np.eye(3)], axis=-1)
+        return self.d_skin(p) / np.maximum(np.linalg.norm(g, axis=-1), 1e-12)
 
     def bone_present(self, p):
         """Cranium above z_jaw; mandible in the front half below z_jaw + gap."""

@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 import h5py
 import numpy as np
 
+from facepetsc.chart import CapsuleChart
 from facepetsc.cylinder import cylinder_points, u_of_theta
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger
@@ -28,7 +29,7 @@ from facepetsc.schema import (
     write_root_attrs,
 )
 
-from . import bone, meshing, springs, surface, tissue
+from . import bone, meshing, neck, springs, surface, tissue
 from .ct_io import Volume, read_labels, read_volume
 from .defaults import FACE_DIRECTIONS
 from .labels import label_points
@@ -139,7 +140,11 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
     lap("range_maps")
     face = despiked_face(hu, sp, vol.geometry, ranges, face_theta, p)
     lap("despike")
-    mesh = skin_mesh(face.skin_r, ranges.z_all[face.rows], ranges, p)
+    z_rows, chart, neck_report = ranges.z_all[face.rows], None, None
+    if p["chart"] != "cylinder":   # the capsule chart: the rows under the chin (preprocess/neck.py)
+        face, z_rows, chart, neck_report = neck.capsule_rows(hu, sp, mask, ranges, face, p)
+        lap("neck")
+    mesh = skin_mesh(face.skin_r, z_rows, ranges, p, chart)
     lap("mesh")
     skull = skull_attachments(hu, sp, mesh.vertices, mesh.triangles, ranges.axis_xy, face_theta, bone_thr, p)
     lap("skull")
@@ -154,13 +159,16 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
                  **{k: v for k, v in gmm.items()}})
     if face.face_range is not None:
         used["face_range"] = face.face_range
+    if neck_report is not None:
+        used["neck"] = neck_report
     info = {"volume": vol, "geometry": vol.geometry, "times": times, "mesh": mesh.info, "axis_xy": ranges.axis_xy,
             "R": mesh.radius, "theta_seam": ranges.theta_seam,
             "params": used, "spikes_replaced": int(face.spikes.sum()), "holes_kept": int(face.holes.sum()),
             "streak_replaced": face.streaks,
             "metal_rows": face.metal_rows, "skin_raw": face.skin_raw, "rows": face.rows,
             "mask": mask, "misses": int((~att["hit"]).sum()), "skull_range": face.skull_r,
-            "labels": tissue.label_volume(hu, thresholds), "attachment": skull.smoothness}
+            "labels": tissue.label_volume(hu, thresholds), "attachment": skull.smoothness,
+            "chart": chart.attrs() if chart is not None else None}
     return model, info
 
 
@@ -275,9 +283,10 @@ def despiked_face(hu: np.ndarray, sp: np.ndarray, geo: InternalGeometry, ranges:
     return FaceMaps(rows, skin_r, skin_raw, skull_r, spikes, holes, streaks, mrows, face_range)
 
 
-def skin_mesh(skin_r: np.ndarray, z: np.ndarray, ranges: RangeMaps, p: dict[str, Any]) -> SkinMesh:
-    """The `mesh` stage: the adaptive (u, v) mesh of the skin radius skin_r (slices at internal z, mm)
-    on the rays of `ranges` (to --max-deviation, or to --triangles)."""
+def skin_mesh(skin_r: np.ndarray, z: np.ndarray, ranges: RangeMaps, p: dict[str, Any],
+              chart: CapsuleChart | None = None) -> SkinMesh:
+    """The `mesh` stage: the adaptive (u, v) mesh of the skin radius skin_r (slices at internal z, mm;
+    with the capsule chart, rows at its v) on the rays of `ranges` (to --max-deviation, or to --triangles)."""
     bad = ~np.isfinite(skin_r)
     if bad.any():
         k = np.flatnonzero(bad.any(axis=1))
@@ -285,7 +294,10 @@ def skin_mesh(skin_r: np.ndarray, z: np.ndarray, ranges: RangeMaps, p: dict[str,
                          f"give a --z-range inside the body")
     R = float(np.median(skin_r))
     U = u_of_theta(ranges.theta, R, ranges.theta_seam)
-    P = cylinder_points(ranges.axis_xy, skin_r, ranges.theta[None, :], z[:, None])
+    if chart is None:
+        P = cylinder_points(ranges.axis_xy, skin_r, ranges.theta[None, :], z[:, None])
+    else:
+        P = chart.points(skin_r, ranges.theta[None, :], z[:, None])
     uv, tris, sel, minfo = meshing.adaptive_mesh(U, z, P, max_dev=None if p["triangles"] else p["max_deviation_mm"],
                                                  budget=p["triangles"], coarse=p["coarse"])
     return SkinMesh(uv, tris, P.reshape(-1, 3)[sel], minfo, R, z)
@@ -369,6 +381,8 @@ def write_model(path: str | os.PathLike, model: dict[str, Any], info: dict[str, 
             # the cylinder's (internal) millimetres -> the file's frame: S(u, v) is evaluated through it
             g.attrs["to_model_frame"] = geo.mm_to_frame
             g.attrs["spikes_replaced"] = info["spikes_replaced"]
+            for key, value in (info.get("chart") or {}).items():   # the capsule chart (facepetsc/chart.py)
+                g.attrs[key] = value
             m = h5["mesh"]
             for key in ("deviation_rms_mm", "deviation_max_mm", "min_angle_deg", "target"):
                 m.attrs[key] = info["mesh"][key]

@@ -373,3 +373,45 @@ def face_z_range(skin, z, theta, face_theta, sector_deg=25.0, up_mm=None, down_m
     lo = max(0, nose - int(round(up_mm / dz)))
     hi = min(len(z) - 1, nose + int(round(down_mm / dz)))
     return lo, hi, nose
+
+
+def fan_range_map(hu, mask, spacing, chart, theta, v, air_threshold=-400.0, step_mm=0.25, rmax=None):
+    """Skin range (len(v), len(theta)) mm along the capsule chart's fanned rays (facepetsc/chart.py).
+
+    The rays below the chin are not in one slice: each is sampled in 3-D from
+    outside in (trilinear HU, the body mask at the nearest voxel); the skin is
+    the first sample inside the (1-voxel dilated) body mask above the air
+    threshold, refined linearly between it and the sample before. NaN where a
+    ray meets no skin, or where the sample before the hit is outside the scan
+    (the hit would be the scan's cut, not skin).
+    """
+    sz, sy, sx = (float(s) for s in spacing)
+    nz, ny, nx = hu.shape
+    if rmax is None:
+        rmax = float(np.hypot(nx * sx, ny * sy))
+    ts = np.arange(rmax, 0.0, -step_mm)                        # outside in
+    T, V = np.meshgrid(np.asarray(theta, float), np.asarray(v, float))
+    o, d = chart.rays(T, V)
+    grow = ndi.binary_dilation(mask, iterations=1)
+    out = np.full(T.shape, np.nan)
+    flat_o, flat_d = o.reshape(-1, 3), d.reshape(-1, 3)
+    res = out.reshape(-1)
+    for lo in range(0, len(flat_o), 1024):
+        oo, dd = flat_o[lo:lo + 1024], flat_d[lo:lo + 1024]
+        P = oo[:, None, :] + ts[None, :, None] * dd[:, None, :]
+        idx = [P[..., 2] / sz, P[..., 1] / sy, P[..., 0] / sx]
+        inside = ((idx[0] >= 0) & (idx[0] <= nz - 1) & (idx[1] >= 0) & (idx[1] <= ny - 1)
+                  & (idx[2] >= 0) & (idx[2] <= nx - 1))
+        val = ndi.map_coordinates(hu, idx, order=1, mode="constant", cval=-1000.0)
+        m = ndi.map_coordinates(grow.view(np.uint8), idx, order=0, mode="constant", cval=0).astype(bool)
+        hit = (val > air_threshold) & m & inside
+        j = np.argmax(hit, axis=1)
+        rows = np.arange(len(j))
+        ok = hit[rows, j] & (j > 0)
+        jp = np.maximum(j - 1, 0)
+        ok &= inside[rows, jp]
+        v0, v1 = val[rows, jp], val[rows, j]
+        frac = np.clip((air_threshold - v0) / np.where(v1 != v0, v1 - v0, 1.0), 0.0, 1.0)
+        r = ts[jp] + frac * (ts[j] - ts[jp])
+        res[lo:lo + 1024] = np.where(ok, r, np.nan)
+    return out
