@@ -10,7 +10,9 @@ Everything is measured in the anatomical frame of the file (root attributes
   a(h) (for each height h the most anterior cut point), sampled every 0.1 mm;
 - below the subnasale the profile is measured against the chord from the
   subnasale to the end of the profile (so a receding face still shows its
-  prominences); its local maxima and minima with a prominence of at least
+  prominences), or to where it first lies UNDER_CHIN_MM behind its most
+  anterior point below the subnasale (a mesh that goes on under the chin and
+  down the neck); its local maxima and minima with a prominence of at least
   0.5 mm (profile smoothed over 0.5 mm) name the landmarks in order.
 
 - pronasale: the profile point at the nose tip's height;
@@ -27,7 +29,19 @@ Everything is measured in the anatomical frame of the file (root attributes
   continues outside the mesh);
 - soft-tissue menton: where the chin turns under, the first point below the
   pogonion where the profile runs back faster than 45 degrees; undefined
-  when the mesh stops before that.
+  when the mesh stops before that (the cylinder chart; `preprocess --chart
+  capsule` meshes the skin under the chin and down the neck);
+- cervical point (C): the innermost point of the angle between the
+  submental skin and the neck, the profile point below the menton farthest
+  behind the chord from the menton to the profile's end; undefined without a
+  menton, when the profile ends less than NECK_BELOW_MM below that point, or
+  when it lies less than MIN_PROMINENCE_MM behind the chord (no angle).
+
+Measures at the cervical point (the cervical_point row, before and after):
+the cervicomental angle, in the mid-sagittal plane at C between the
+submental line C -> Me' and the neck line C -> the profile's end; the
+submental length |Me' - C|. After a mandibular advancement the literature
+reports a more acute cervicomental angle and a longer submental line.
 
 Bone landmarks (when the result holds the bone surface, `hard_landmarks`)
 come from the bone's profile in the same plane, split into the upper and the
@@ -53,17 +67,18 @@ import numpy as np
 from facepetsc.errors import InputError
 
 SOFT_LANDMARKS = ("pronasale", "subnasale", "labrale_superius", "stomion", "labrale_inferius",
-                  "soft_b_point", "soft_pogonion", "soft_menton")
+                  "soft_b_point", "soft_pogonion", "soft_menton", "cervical_point")
 LABELS = {"pronasale": "pronasale (Prn)", "subnasale": "subnasale (Sn)",
           "labrale_superius": "labrale superius (Ls)", "stomion": "stomion (Sto)",
           "labrale_inferius": "labrale inferius (Li)", "soft_b_point": "soft-tissue B point (B')",
           "soft_pogonion": "soft-tissue pogonion (Pog')", "soft_menton": "soft-tissue menton (Me')",
+          "cervical_point": "cervical point (C)",
           "a_point": "A point", "upper_incisor": "upper incisor", "lower_incisor": "lower incisor",
           "b_point": "B point", "pogonion": "pogonion", "menton": "menton"}
 # the bone landmark each soft-tissue landmark is compared with (None: no ratio)
 HARD_COUNTERPART = {"pronasale": None, "subnasale": "a_point", "labrale_superius": "upper_incisor",
                     "stomion": None, "labrale_inferius": "lower_incisor", "soft_b_point": "b_point",
-                    "soft_pogonion": "pogonion", "soft_menton": "menton"}
+                    "soft_pogonion": "pogonion", "soft_menton": "menton", "cervical_point": None}
 DEFAULT_ANTERIOR = (0.0, -1.0, 0.0)
 DEFAULT_SUPERIOR = (0.0, 0.0, -1.0)
 SAMPLE_MM = 0.1
@@ -72,6 +87,10 @@ SMOOTH_MM = 0.5
 MIN_BONE_MOVE_MM = 0.1
 CUT_NEARBY_MM = 2.0      # a bone landmark this close to bone of another segment gets a note
 UNDEFINED = "undefined"
+UNDER_CHIN_MM = 15.0     # the face's profile ends where it lies this far behind its front below Sn
+NECK_BELOW_MM = 3.0      # the profile must go on this far below the cervical point (the neck line)
+NECK_MEASURES = (("cervicomental_angle", "deg", "cervicomental angle (at C, Me'-C-neck)"),
+                 ("submental_length", "mm", "submental length (Me'-C)"))
 
 
 # ---------------------------------------------------------------- frame
@@ -276,11 +295,15 @@ def soft_landmarks(profile, prominence=MIN_PROMINENCE_MM, smooth=SMOOTH_MM):
         return undefined("subnasale", "the profile ends (edge of the mesh) below the nose")
     sn = tip + int(after[0])
     out["subnasale"] = (sn, None)
-    # below Sn: the profile relative to the chord from Sn to the end of the profile
-    x = -h[sn:]
-    trend = a[sn] + (a[-1] - a[sn]) * (x - x[0]) / max(x[-1] - x[0], 1e-9)
-    d_raw = a[sn:] - trend
-    d = a_s[sn:] - trend
+    # below Sn: the profile relative to the chord from Sn to the end of the face's profile: the
+    # profile's end, or where it first lies UNDER_CHIN_MM behind its most anterior point below Sn
+    # (the chin has turned under: a mesh that goes on down the neck)
+    behind = np.flatnonzero(a_s[sn:] < np.maximum.accumulate(a_s[sn:]) - UNDER_CHIN_MM)
+    end = sn + int(behind[0]) if behind.size else n - 1
+    x = -h[sn:end + 1]
+    trend = a[sn] + (a[end] - a[sn]) * (x - x[0]) / max(x[-1] - x[0], 1e-9)
+    d_raw = a[sn:end + 1] - trend
+    d = a_s[sn:end + 1] - trend
     maxima, minima = _extrema(d, prominence)
     window = int(round(2.0 / SAMPLE_MM))
 
@@ -326,7 +349,44 @@ def soft_landmarks(profile, prominence=MIN_PROMINENCE_MM, smooth=SMOOTH_MM):
         step = np.diff(a[lo:hi + 1]) / np.maximum(np.diff(-h[lo:hi + 1]), 1e-12)
         steep_step = np.flatnonzero(step <= -1.0)
         out["soft_menton"] = ((lo + int(steep_step[0])) if steep_step.size else k0, None)
+    out["cervical_point"] = _cervical_point(h, a, out["soft_menton"][0], prominence)
     return out
+
+
+def _cervical_point(h, a, me, prominence):
+    """(index, None) or (None, reason): the profile point below Me' farthest behind the chord from
+    Me' to the profile's end (the submental-neck angle's innermost point)."""
+    if me is None:
+        return None, "no soft-tissue menton"
+    if me >= len(h) - 2:
+        return None, "the mesh stops at the soft-tissue menton"
+    x, y = -h[me:], a[me:]                   # depth below, anterior
+    chord = np.array([x[-1] - x[0], y[-1] - y[0]])
+    chord /= max(np.linalg.norm(chord), 1e-12)
+    behind = (x - x[0]) * chord[1] - (y - y[0]) * chord[0]      # > 0: behind-above the chord (concave side)
+    k = int(np.argmax(behind))
+    if behind[k] < prominence:
+        return None, "no angle between the submental skin and the neck (the mesh stops under the chin)"
+    if x[-1] - x[k] < NECK_BELOW_MM:
+        return None, f"the mesh stops less than {NECK_BELOW_MM:g} mm below the cervical point"
+    return me + k, None
+
+
+def neck_measures(prof, found, skin):
+    """{cervicomental_angle (deg), submental_length (mm)} on the skin `skin` (any deformed copy of
+    the profile's mesh), or None without a menton and a cervical point."""
+    me, c = found["soft_menton"][0], found.get("cervical_point", (None, None))[0]
+    if me is None or c is None:
+        return None
+    ant, sup, _ = prof.frame
+    pm, pc, pe = (prof.points(skin, i) for i in (me, c, len(prof) - 1))
+
+    def plane(v):
+        return np.array([v @ ant, v @ sup])
+    s, n = plane(pm - pc), plane(pe - pc)
+    cos = s @ n / max(np.linalg.norm(s) * np.linalg.norm(n), 1e-12)
+    return {"cervicomental_angle": float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))),
+            "submental_length": float(np.linalg.norm(pm - pc))}
 
 
 # ---------------------------------------------------------------- bone landmarks
@@ -531,6 +591,11 @@ def movement_rows(skin_before, skin_after, triangles, frame, bone=None, attach=N
             elif counterpart is not None and attach is not None:
                 h0, h1 = prof.points(attach[0], idx), prof.points(attach[1], idx)
                 row["bone_source"] = "attachment"
+            if name == "cervical_point":
+                m0, m1 = neck_measures(prof, found, skin_before), neck_measures(prof, found, skin_after)
+                for key, _, _ in NECK_MEASURES:
+                    row[f"{key}_before"], row[f"{key}_after"] = m0[key], m1[key]
+                    row[f"{key}_change"] = m1[key] - m0[key]
             if h0 is not None:
                 row.update(_move_fields("bone_", h0, h1, frame))
                 hard_move = float((h1 - h0) @ ant)
@@ -625,7 +690,8 @@ CSV_COLUMNS = (["landmark", "status"]
                + [f"before_{a}" for a in "xyz"] + [f"after_{a}" for a in "xyz"]
                + [f"d_{a}" for a in "xyz"] + ["d_anterior", "d_superior", "d_lateral", "d_norm"]
                + ["bone_source", "bone_d_anterior", "bone_d_superior", "bone_d_norm", "ratio"]
-               + ["bone_segment"] + [f"bone_before_{a}" for a in "xyz"] + [f"bone_after_{a}" for a in "xyz"])
+               + ["bone_segment"] + [f"bone_before_{a}" for a in "xyz"] + [f"bone_after_{a}" for a in "xyz"]
+               + [f"{key}_{when}" for key, _, _ in NECK_MEASURES for when in ("before", "after", "change")])
 TEXT_COLUMNS = ("landmark", "status", "bone_source", "bone_segment")
 
 
@@ -684,8 +750,31 @@ def text_table(rows, info=None):
             note = "no bone counterpart"
         lines.append(f"  {row['label']:<28}{row['d_anterior']:z8.2f}{row['d_superior']:z8.2f}"
                      f"{row['d_lateral']:z8.2f}{row['d_norm']:z8.2f}{bone:>10}{ratio:>10}  {note}")
+    lines.extend(measure_lines(rows))
     lines.extend(bone_table(rows))
     return "\n".join(lines)
+
+
+def measure_rows(rows):
+    """(label, unit, before, after, change) of each neck measure (NECK_MEASURES); values None
+    (undefined) when the cervical point is not found, with its reason as the last item."""
+    row = next((r for r in rows if r["landmark"] == "cervical_point"), None)
+    out = []
+    for key, unit, label in NECK_MEASURES:
+        if row is not None and f"{key}_before" in row:
+            out.append((label, unit, row[f"{key}_before"], row[f"{key}_after"], row[f"{key}_change"], ""))
+        else:
+            out.append((label, unit, None, None, None, row["status"] if row is not None else "not measured"))
+    return out
+
+
+def measure_lines(rows):
+    """The neck measures' lines of the text table."""
+    lines = ["  neck measures (mid-sagittal profile):"]
+    for label, unit, b, a, c, reason in measure_rows(rows):
+        lines.append(f"  {label:<40} before {fmt(b):>9} {unit}, after {fmt(a):>9} {unit}, change {fmt(c):>8} {unit}"
+                     + (f"  ({reason})" if reason else ""))
+    return lines
 
 
 def bone_rows(rows):

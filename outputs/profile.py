@@ -16,7 +16,8 @@ from facepetsc.schema import open_h5
 from .step import as_result
 
 SHORT = {"pronasale": "Prn", "subnasale": "Sn", "labrale_superius": "Ls", "stomion": "Sto",
-         "labrale_inferius": "Li", "soft_b_point": "B'", "soft_pogonion": "Pog'", "soft_menton": "Me'"}
+         "labrale_inferius": "Li", "soft_b_point": "B'", "soft_pogonion": "Pog'", "soft_menton": "Me'",
+         "cervical_point": "C"}
 
 
 def ct_outline(model_path, frame, lateral_origin, a_range, h_range, step_mm=1.0):

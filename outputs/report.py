@@ -336,6 +336,11 @@ def _landmarks_html(rows, lm_info):
         parts.append('<p class="small">Bone landmarks (on the bone surface before surgery, the file\'s '
                      'coordinates in mm): each moves with the plan segment that carries it.</p>')
         parts.append(_table("bone_landmarks", BONE_COLUMNS, bone, text_cols=(0, 1, 2, 7), wrap_cols=(7,)))
+    parts.append('<p class="small">The chin-throat contour on the mid-sagittal profile (the cervical point C: '
+                 'the innermost point between the submental skin and the neck; docs/outputs.md).</p>')
+    parts.append(_table("neck_measures", MEASURE_COLUMNS, [(label, lm.fmt(b), lm.fmt(a), lm.fmt(c), unit, note)
+                                                           for label, unit, b, a, c, note in lm.measure_rows(rows)],
+                        text_cols=(0, 4, 5)))
     text_cols = tuple(lm.CSV_COLUMNS.index(c) for c in lm.TEXT_COLUMNS)
     parts.append('<details><summary>all columns (the CSV: positions before and after, every component)'
                  '</summary><div style="overflow-x:auto">'
@@ -369,6 +374,7 @@ def _summary_html(info, petsc, steps, warnings):
             if warnings else "<p>none</p>"]
 
 
+MEASURE_COLUMNS = ("measure", "before", "after", "change", "unit", "note")
 SUMMARY_COLUMNS = ("landmark", "forward mm", "up mm", "|d| mm", "bone forward mm", "soft/bone", "note")
 
 

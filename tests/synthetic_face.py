@@ -23,11 +23,11 @@ PROFILE = [
     (-36.0, 0.0),                      # soft-tissue B point
     (-48.0, 4.0),                      # soft-tissue pogonion
     (-54.0, 0.5),                      # soft-tissue menton (in front of B', then the underside)
-    (-56.0, -30.0),                    # throat
+    (-56.0, -30.0),                    # throat: the cervical point
     (-100.0, -35.0),                   # neck
 ]
 KNOWN = {"pronasale": 2, "subnasale": 3, "labrale_superius": 4, "stomion": 5, "labrale_inferius": 6,
-         "soft_b_point": 7, "soft_pogonion": 8, "soft_menton": 9}
+         "soft_b_point": 7, "soft_pogonion": 8, "soft_menton": 9, "cervical_point": 10}
 # the bone's profile: the upper jaw (fixed) and the lower jaw (segment 0)
 UPPER_BONE = [(20.0, -20.0), (-4.0, -5.0), (-10.0, -8.0), (-19.0, -3.0), (-20.0, -10.0)]
 LOWER_BONE = [(-21.0, -4.0), (-34.0, -10.0), (-46.0, -6.0), (-54.0, -12.0), (-55.0, -40.0), (-70.0, -45.0)]

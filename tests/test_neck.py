@@ -117,3 +117,39 @@ def test_capsule_chart_bad_option_is_one_line(neck, tmp_path, capsys):
                      "--out", str(tmp_path / "m.h5"), "-q"]) == 2
     assert not (tmp_path / "m.h5").exists()
     assert "--neck-ramp-mm" in capsys.readouterr().err
+
+
+def test_neck_measures_on_the_analytic_face():
+    """Cervical point, cervicomental angle and submental length against the synthetic face's corners."""
+    import synthetic_face as sf
+
+    from facepetsc.outputs import landmarks as lm
+    fr = sf.frame()
+    verts, tri, hl = sf.face_mesh(fr)
+    prof = lm.mid_sagittal_profile(verts, tri, fr)
+    found = lm.soft_landmarks(prof)
+    (hm, am), (hc, ac), (he, ae) = (sf.PROFILE[i] for i in (9, 10, 11))
+    s, n = np.array([am - ac, hm - hc]), np.array([ae - ac, he - hc])
+    angle = np.degrees(np.arccos(s @ n / np.linalg.norm(s) / np.linalg.norm(n)))
+    got = lm.neck_measures(prof, found, verts)
+    assert abs(got["cervicomental_angle"] - angle) < 1.0, (got, angle)
+    assert abs(got["submental_length"] - np.linalg.norm(s)) < 0.5
+    # sensitivity: the chin 5 mm forward (C and the neck stay): a longer, flatter submental line
+    h = np.asarray(hl)[:, 0]
+    moved = verts + 5.0 * fr[0] * ((h > -55.0) & (h < -40.0))[:, None]
+    after = lm.neck_measures(prof, found, moved)
+    s5 = s + np.array([5.0, 0.0])
+    angle5 = np.degrees(np.arccos(s5 @ n / np.linalg.norm(s5) / np.linalg.norm(n)))
+    assert abs(after["submental_length"] - np.linalg.norm(s5)) < 0.5
+    assert after["cervicomental_angle"] < got["cervicomental_angle"] - 0.3
+    assert abs((after["cervicomental_angle"] - got["cervicomental_angle"]) - (angle5 - angle)) < 0.2
+
+
+def test_mesh_that_stops_under_the_chin_has_no_cervical_point():
+    import synthetic_face as sf
+
+    from facepetsc.outputs import landmarks as lm
+    verts, tri, _ = sf.face_mesh(drop=-58.0)
+    found = lm.soft_landmarks(lm.mid_sagittal_profile(verts, tri, sf.frame()))
+    assert found["soft_menton"][0] is not None
+    assert found["cervical_point"][0] is None and found["cervical_point"][1]

@@ -14,14 +14,38 @@ from facepetsc.preprocess.defaults import default_params
 
 CTHEAD = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "cthead.npz")
 pytestmark = pytest.mark.skipif(not os.path.exists(CTHEAD), reason="shipped CT not found")
+PLAN = os.path.join(os.path.dirname(__file__), "..", "run", "plans", "cthead_mandible_8mm.toml")
 CYLINDER_LOWEST_ROW_MM = 200.0   # the cylinder chart's lowest skin row on this CT (its automatic face range)
+TRIANGLES = 6000                 # a budget (the demo's 0.5 mm deviation gives ~13000): the tests stay cheap
 
 
 @pytest.fixture(scope="module")
 def capsule():
     vol = read_volume(CTHEAD)
-    model, info = pipeline.run_pipeline(vol, default_params(chart="capsule"))
+    model, info = pipeline.run_pipeline(vol, default_params(chart="capsule", triangles=TRIANGLES))
     return vol, model, info
+
+
+@pytest.fixture(scope="module")
+def advanced(capsule, tmp_path_factory):
+    """The shipped 8 mm lower-jaw plan on the capsule model (surface model, all ranks):
+    (model as read back, skin before, skin after, frame)."""
+    from facepetsc.outputs.landmarks import anatomical_frame
+    from facepetsc.schema import read_model
+    from facepetsc.solvers.plan import load_plan
+    from facepetsc.solvers.surface.scene import Scene
+    vol, model, info = capsule
+    path = tmp_path_factory.mktemp("capsule") / "model.h5"
+    pipeline.write_model(path, model, info)
+    m = read_model(path)
+    scene = Scene(m, load_plan(PLAN))
+    try:
+        d = [step.skin_displacement.copy() for step in scene.steps()][-1]
+    finally:
+        scene.close()
+    geo = vol.geometry
+    frame = anatomical_frame({"anterior": geo.anterior, "superior": geo.superior})
+    return m, scene.skin0, scene.skin0 + d, frame, scene.free_vertex.copy()
 
 
 def iso_distance(hu, spacing, points, thr=-400.0, z_from=140.0):
@@ -80,3 +104,47 @@ def test_capsule_new_region_on_the_ct_skin(capsule):
           f"{np.sqrt(np.mean(dc ** 2)):.3f} mm, max {dc.max():.3f} mm; lowest z {verts[:, 2].max():.1f} mm")
     assert np.sqrt(np.mean(dv ** 2)) < 0.5 and np.sqrt(np.mean(dc ** 2)) < 0.75
     assert dc.max() < 3.0
+
+
+def test_capsule_neck_landmarks_on_the_ct(capsule):
+    """Soft-tissue menton, cervical point and the neck measures are found on the shipped CT."""
+    from facepetsc.outputs import landmarks as lm
+    vol, model, _ = capsule
+    geo = vol.geometry
+    frame = lm.anatomical_frame({"anterior": geo.anterior, "superior": geo.superior})
+    P = model["skin/vertices"]
+    rows, prof, found = lm.movement_rows(P, P, model["mesh/triangles"], frame)
+    me, c = found["soft_menton"][0], found["cervical_point"][0]
+    assert me is not None and c is not None, (found["soft_menton"], found["cervical_point"])
+    pm, pc = prof.points(P, me), prof.points(P, c)
+    assert 195.0 < pm[2] < 206.0 and pc[2] > pm[2] + 3.0 and pc @ frame[0] < pm @ frame[0] - 20.0
+    m = lm.neck_measures(prof, found, P)
+    print(f"\nMe' {pm.round(1)}, C {pc.round(1)}: cervicomental angle {m['cervicomental_angle']:.1f} deg, "
+          f"submental length {m['submental_length']:.1f} mm")
+    assert 90.0 < m["cervicomental_angle"] < 150.0 and 20.0 < m["submental_length"] < 60.0
+    row = next(r for r in rows if r["landmark"] == "cervical_point")
+    assert row["status"] == "ok" and row["cervicomental_angle_change"] == 0.0
+
+
+def test_capsule_submental_skin_follows_the_chin(advanced):
+    """The 8 mm advancement: the free region reaches under the chin, the submental skin moves
+    forward with the chin, less towards the throat, and the submental line gets longer."""
+    from facepetsc.outputs import landmarks as lm
+    m, before, after, frame, free = advanced
+    rows, prof, found = lm.movement_rows(before, after, m["mesh/triangles"], frame)
+    me, c = found["soft_menton"][0], found["cervical_point"][0]
+    assert me is not None and c is not None
+    assert free[prof.verts[me:c + 1]].all()                   # the automatic free region holds the submental skin
+    fwd = (prof.points(after) - prof.points(before)) @ frame[0]
+    assert abs(fwd[me] - 8.0) < 1.0                             # Me' with the chin
+    mid = (me + c) // 2
+    assert 2.0 < fwd[mid] < fwd[me] + 0.5 and 0.0 < fwd[c] < fwd[mid]   # the submental skin, decaying to C
+    assert abs(fwd[-1]) < 0.5                                   # the neck at the scan's end hardly moves
+    row = next(r for r in rows if r["landmark"] == "cervical_point")
+    print(f"\nsurface model, 8 mm advancement: Me' {fwd[me]:.2f}, submental midpoint {fwd[mid]:.2f}, C {fwd[c]:.2f} "
+          f"mm forward; cervicomental angle {row['cervicomental_angle_before']:.2f} -> "
+          f"{row['cervicomental_angle_after']:.2f} deg, submental length {row['submental_length_before']:.2f} -> "
+          f"{row['submental_length_after']:.2f} mm")
+    assert row["submental_length_change"] > 2.0
+    # the cervicomental angle moves (measured, not its sign: see docs/outputs.md, "Neck measures")
+    assert abs(row["cervicomental_angle_change"]) > 1.0
