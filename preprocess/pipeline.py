@@ -2,7 +2,8 @@
 
 The pipeline (docs/preprocess.md): read -> body mask -> tissue thresholds ->
 range maps (Canny + outside-in rays) -> spike filter -> face z-range ->
-adaptive (u, v) mesh -> normals -> bone surface (flying edges), teeth ->
+(--chart capsule: the rows under the chin, preprocess/neck.py) -> adaptive (u, v) mesh ->
+normals -> bone surface (flying edges), teeth ->
 attachments at the nearest bone -> springs with series stiffness through the
 soft tissue -> model.h5 (facepetsc.schema, atomic write).
 """

@@ -7,6 +7,14 @@ facepetsc.texture), with mode "auto" the skin whose springs reach moving
 bone, grown by the plan's `margin_mm`. The surface model solves for that
 skin's DOFs; the volumetric model stores the same `/free/vertex`, so the two
 are compared on the same vertices.
+
+Under the chin (a `--chart capsule` model) the rule is the same: the
+submental skin's springs reach the mandible, so the free region follows the
+moving bone under the chin, and the neck stays fixed from `margin_mm` (3-D)
+beyond the last skin whose springs reach it (tests/test_neck.py). On the
+shipped CT that skin ends at z = 209 mm in front and the scan at 224 mm,
+inside the plan's 20 mm margin: the whole neck the mesh holds is free there,
+held by its own springs to the fixed hyoid and spine.
 """
 import numpy as np
 from scipy.spatial import cKDTree

@@ -153,3 +153,51 @@ def test_mesh_that_stops_under_the_chin_has_no_cervical_point():
     found = lm.soft_landmarks(lm.mid_sagittal_profile(verts, tri, sf.frame()))
     assert found["soft_menton"][0] is not None
     assert found["cervical_point"][0] is None and found["cervical_point"][1]
+
+
+NECK_MANDIBLE = """
+[[segment]]
+name = "mandible"
+box_min_mm = [0.0, 0.0, {z}]
+box_max_mm = [96.0, {y}, 128.0]
+translation_mm = [0.0, -8.0, 0.0]
+[boundary]
+mode = "auto"
+margin_mm = {margin}
+[material]
+alpha = 0.01
+beta = 0.02
+"""
+
+
+@pytest.mark.parametrize("margin", [5.0, 10.0])
+def test_free_region_follows_the_bone_under_the_chin(neck, tmp_path, margin):
+    """The automatic free region holds the chin's underside (its springs reach the moving mandible)
+    and stops down the neck `margin_mm` from the skin they reach: the neck below stays fixed."""
+    from scipy.spatial import cKDTree
+
+    from facepetsc.solvers.free_skin import surface_free_vertices
+    from facepetsc.solvers.plan import parse_plan
+    ph, ct, _, _ = neck
+    out = tmp_path / "model.h5"
+    # springs of at most 15 mm: the phantom's neck has no bone of its own, so its skin holds none
+    assert cli.main(["preprocess", str(ct), "--chart", "capsule", "--triangles", "1500", "--out", str(out),
+                     "--max-spring-length-mm", "15", "-q"]) == 0
+    model = read_model(out)
+    plan = parse_plan(NECK_MANDIBLE.format(z=ph.z_jaw + ph.jaw_gap, y=ph.centre[1], margin=margin))
+    free = surface_free_vertices(model, plan)
+    P = model["skin/vertices"]
+    under = chin_underside(ph)
+    near = cKDTree(P).query(under)[1]
+    assert free[near].all()                                 # the chin's underside moves with the bone
+    # the skin whose springs reach the moving bone, and the neck beyond the margin from it
+    si, sj = model["springs/skin_vertex"], model["springs/skull_vertex"]
+    skull = model["skull/vertices"]
+    moving = (skull[:, 2] >= ph.z_jaw + ph.jaw_gap) & (skull[:, 1] <= ph.centre[1]) & model["skull/hit"].astype(bool)
+    reach = np.zeros(len(P), bool)
+    reach[si[moving[sj] & (model["springs/stiffness"] > 0)]] = True
+    dist = cKDTree(P[reach]).query(P)[0]
+    neck_front = (P[:, 1] < ph.neck_axis[1]) & (P[:, 2] > ph.centre[2] + ph.radii[2])
+    assert np.any(neck_front & (dist > margin + 1.0))
+    assert not free[neck_front & (dist > margin + 1e-6)].any()
+    assert free[dist <= margin - 1e-6].all()
