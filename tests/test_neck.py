@@ -98,9 +98,14 @@ def test_capsule_new_region_on_the_known_skin(neck):
     assert np.abs(dc).max() < 1.5
 
 
-def test_capsule_model_file_evaluates_its_chart(neck, tmp_path):
-    """The written model names its chart; the solvers' S(u, v) reproduces the mesh's vertices."""
-    _, ct, _, _ = neck
+@pytest.mark.parametrize("suffix", [".npz", ".nii.gz"])
+def test_capsule_model_file_evaluates_its_chart(neck, tmp_path, suffix):
+    """The written model names its chart; the solvers' S(u, v) reproduces the mesh's vertices, in the
+    file's frame too (NIfTI: LPS, the chart's internal millimetres through /range to_model_frame)."""
+    ph, ct, _, _ = neck
+    if suffix != ".npz":
+        ct = tmp_path / f"ct{suffix}"
+        write_phantom(ct, ph)
     out = tmp_path / "model.h5"
     assert cli.main(["preprocess", str(ct), "--chart", "capsule", "--triangles", "1500", "--out", str(out),
                      "-q"]) == 0
