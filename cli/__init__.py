@@ -130,6 +130,7 @@ OUTPUT_RULES: dict[str, tuple[Output, ...]] = {
     "bench surgery": (_bench("out", "bench_surgery", folder_ok=True),),
     "bench calibrate-springs": (_bench("out", "calibrate_springs", folder_ok=True),),
     "bench volume": (_bench("out", "bench_volume", folder_ok=True),),
+    "bench speed": (_bench("out", "bench_speed", folder_ok=True),),
 }
 
 

@@ -53,6 +53,11 @@ def cmd_volume(args: argparse.Namespace) -> int:
     return _petsc_bench("volume", "run_volume", args)
 
 
+def cmd_speed(args: argparse.Namespace) -> int:
+    from facepetsc.bench.speed import run_speed
+    return run_speed(args)
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("bench", help="benchmarks: speed against error")
     sub = p.add_subparsers(dest="bench", metavar="BENCH", required=True)
@@ -117,3 +122,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     volume.add_argument("--reuse", action="store_true",
                         help="read the results already in --out instead of running them again (tables, pictures)")
     volume.set_defaults(func=cmd_volume)
+
+    speed = sub.add_parser("speed", help="issue 24's speed table: tissue vs coupled step, the job, preprocess, "
+                                         "file sizes, beside a baseline checkout (--base) in the same run")
+    speed.add_argument("--base", default=None, help="a baseline checkout with its own .venv (today's column)")
+    speed.add_argument("--repeat", type=int, default=3, help="interleaved rounds (medians, min-max)")
+    speed.add_argument("--parts", nargs="+", default=["steps", "system", "job", "preprocess", "files"],
+                       choices=["steps", "system", "job", "preprocess", "files"])
+    speed.add_argument("--out", default=None, help="work folder (default out/bench_speed)")
+    speed.set_defaults(func=cmd_speed)
