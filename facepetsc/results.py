@@ -49,8 +49,9 @@ RESULT_DATASETS = {
     "initial/skull": ("mm", "skull attachment points before surgery"),
     "initial/dofs": ("mm", "initial DOF vector a_init, columns x, y, z (surface model)"),
     "free/vertex": ("1", "1 where the vertex has free DOFs (non-rigid)"),
-    "bone/vertices": ("mm", "bone surface vertices before surgery (copied from model.h5)"),
-    "bone/triangles": ("1", "bone surface triangles (indices into bone/vertices)"),
+    "bone/vertices": ("mm", "bone surface vertices before surgery (model.h5's: an external link to its "
+                            "/bone/vertices when the run could reference it, else a copy)"),
+    "bone/triangles": ("1", "bone surface triangles (indices into bone/vertices; linked like bone/vertices)"),
     "bone/teeth": ("1", "1 where the bone vertex is tooth"),
     "bone/segment": ("1", "index of the plan segment that carries the bone vertex, -1 = fixed bone"),
 }
@@ -77,6 +78,10 @@ VOLUME_DATASETS = {
 VOLUME_ATTRS = ("origin_mm", "voxel_mm", "rotation", "translation_mm", "label_names")
 VOLUME_DESCRIPTION = ("voxel grid of the volumetric model, in the CT's index-aligned frame "
                       "q = R^T (p - t): node (k, j, i) at origin + (i, j, k) * voxel_mm")
+# the bone surface's datasets a result references in its model (external links) rather than copies
+BONE_LINKED = ("bone/vertices", "bone/triangles")
+# the per-vertex bone datasets a result stores itself (small once compressed: runs of one value)
+BONE_STORAGE = {"chunks": True, "compression": "gzip", "compression_opts": 1, "shuffle": True}
 VOLUME_STORAGE = {"chunks": True, "compression": "gzip", "compression_opts": 4, "shuffle": True}
 
 
@@ -158,6 +163,47 @@ def _attr_value(value: Any) -> Any:
     return json.dumps(value) if isinstance(value, (dict, list, tuple)) else value
 
 
+def model_bone_source(root_attrs: Mapping[str, Any], initial: Mapping[str, np.ndarray]) -> str | None:
+    """The model file whose /bone/vertices and /bone/triangles the result can reference
+    instead of copying (its absolute path), or None: the root attributes name the model
+    (model_path, model_sha256) and its datasets have the shapes of the ones to write and
+    agree with them on a first, middle and last row."""
+    path, sha = root_attrs.get("model_path"), root_attrs.get("model_sha256")
+    if not path or not sha or not os.path.isabs(str(path)) or any(n not in initial for n in BONE_LINKED):
+        return None
+    try:
+        with h5py.File(path, "r") as model:
+            for name in BONE_LINKED:
+                data = np.asarray(initial[name])
+                if name not in model or model[name].shape != data.shape or not len(data):
+                    return None
+                rows = sorted({0, len(data) // 2, len(data) - 1})
+                if not np.array_equal(model[name][rows], data[rows]):
+                    return None
+    except OSError:
+        return None
+    return str(path)
+
+
+def check_bone_reference(h5: h5py.File, path: str) -> None:
+    """A result whose bone surface is its model's (external links, BONE_LINKED): that model
+    must be where the run read it and unchanged (its sha256), else an InputError."""
+    link = h5.get("bone/vertices", getlink=True)
+    if not isinstance(link, h5py.ExternalLink):
+        return
+    from .schema import sha256_file
+    source = h5["bone"].attrs.get("model_path", link.filename)
+    source = source.decode() if isinstance(source, bytes) else str(source)
+    if not os.path.exists(source):
+        raise InputError(f"{path}: its bone surface is its model's, {source}, which is gone (a result reads the "
+                         "bone from the model it was run on: keep the model where it was)")
+    sha = h5["bone"].attrs.get("model_sha256")
+    sha = sha.decode() if isinstance(sha, bytes) else sha
+    if sha is not None and sha256_file(source) != str(sha):
+        raise InputError(f"{path}: its bone surface is its model's, {source}, which has changed since the run "
+                         "(sha256 differs): run simulate again")
+
+
 class ResultWriter:
     """Rank-0 writer of a result file; use create() or resume()."""
 
@@ -178,10 +224,20 @@ class ResultWriter:
         if "free/vertex" not in initial:
             raise InputError("a result file needs free/vertex")
         tmp = partial_path(path)
+        source = model_bone_source(root_attrs, initial)
         h5 = h5py.File(tmp, "w")
         write_root_attrs(h5, RESULT_FORMAT, parameters, steps_done=0, model=model, **root_attrs)
         for name, data in initial.items():
-            write_dataset(h5, name, data, table=RESULT_DATASETS)
+            if source is not None and name in BONE_LINKED:
+                h5.require_group("bone")
+                h5[name] = h5py.ExternalLink(source, "/" + name)
+                continue
+            write_dataset(h5, name, data, table=RESULT_DATASETS,
+                          data_options=BONE_STORAGE if name.startswith("bone/") and np.size(data) > 1 else None)
+        if source is not None:
+            h5["bone"].attrs.update({"model_path": source, "model_sha256": root_attrs["model_sha256"],
+                                     "description": "vertices and triangles are the model's (external links), "
+                                                    "segment and teeth this run's"})
         h5.create_group("steps")
         h5.flush()
         return cls(path, h5)
@@ -409,6 +465,7 @@ class ResultFile:
             self.element = element.decode() if isinstance(element, bytes) else str(element)
             if self.model_kind == "surface" and self.element not in ELEMENTS:
                 raise InputError(f"{self.path}: element {self.element!r} is not one of {sorted(ELEMENTS)}")
+            check_bone_reference(self.h5, self.path)
             self.initial_skin = self.h5["initial/skin"][()].astype(float)
             self.triangles = self.h5["mesh/triangles"][()].astype(np.int64)
             nv = len(self.initial_skin)

@@ -41,7 +41,7 @@ def surfaces(result):
     skin_fields = {"displacement_mm": disp, "signed_distance_mm": sd,
                    "free": (free if free is not None else np.ones(len(before), bool)).astype(np.uint8)}
     out = {"skin_before": (before, tri, skin_fields), "skin_after": (after, tri, skin_fields)}
-    bone = result.bone
+    bone = result.shown_bone   # the display mesh unless the result was loaded with full_bone
     if bone is not None:
         fields = {"displacement_mm": bone.moved - bone.vertices,
                   "segment": bone.segment if bone.segment is not None else np.full(len(bone.vertices), -1, np.int64)}

@@ -21,6 +21,10 @@ from facepetsc.schema import coordinate_frame
 
 from . import landmarks as lm
 
+# the bone surface the pictures and exports show by default: at most this many triangles
+# (Bone.display); `export --full-bone` writes the whole surface
+DISPLAY_TRIANGLES = 50_000
+
 
 def _text(value: Any) -> str:
     return value.decode(errors="replace") if isinstance(value, bytes) else str(value or "")
@@ -34,6 +38,58 @@ class Bone:
     segment: np.ndarray | None      # (nb,) int64 plan segment carrying each vertex (-1 fixed); None: not stored
     transforms: Any                 # the step's segment_transforms (array or JSON text), None: not stored
     moved: np.ndarray               # (nb, 3) mm after the step
+
+    @cached_property
+    def display(self) -> Bone:
+        """This surface with at most DISPLAY_TRIANGLES triangles, for pictures and exports: VTK's
+        quadric clustering keeping input vertices (each kept vertex has its own segment and
+        movement, exactly); itself when it is that small already."""
+        keep, triangles = decimated(self.vertices, self.triangles, DISPLAY_TRIANGLES)
+        if keep is None:
+            return self
+        return Bone(self.vertices[keep], triangles, None if self.segment is None else self.segment[keep],
+                    self.transforms, self.moved[keep])
+
+
+def decimated(vertices: np.ndarray, triangles: np.ndarray, max_triangles: int):
+    """(kept vertex indices, triangles into them) of a surface cut to at most max_triangles
+    by vtkQuadricClustering on input points (cells sized from the surface's area, shrunk
+    until the count fits); (None, triangles) when the surface is that small already."""
+    if len(triangles) <= max_triangles:
+        return None, triangles
+    from scipy.spatial import cKDTree
+    from vtkmodules.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray, vtk_to_numpy
+    from vtkmodules.vtkCommonCore import vtkPoints
+    from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
+    from vtkmodules.vtkFiltersCore import vtkQuadricClustering
+    poly = vtkPolyData()
+    pts = vtkPoints()
+    pts.SetData(numpy_to_vtk(np.ascontiguousarray(vertices, float), deep=True))
+    poly.SetPoints(pts)
+    cells = vtkCellArray()
+    cells.SetData(numpy_to_vtkIdTypeArray(np.arange(0, 3 * len(triangles) + 1, 3, dtype=np.int64), deep=True),
+                  numpy_to_vtkIdTypeArray(np.ascontiguousarray(triangles, np.int64).ravel(), deep=True))
+    poly.SetPolys(cells)
+    e = vertices[triangles]
+    area = 0.5 * np.linalg.norm(np.cross(e[:, 1] - e[:, 0], e[:, 2] - e[:, 0]), axis=1).sum()
+    extent = np.maximum(np.ptp(vertices, axis=0), 1e-9)
+    h = np.sqrt(2.0 * area / max_triangles)   # a cell of side h cut by the surface: about 2 triangles
+    for _ in range(8):
+        q = vtkQuadricClustering()
+        q.SetInputData(poly)
+        q.AutoAdjustNumberOfDivisionsOff()
+        q.SetNumberOfDivisions(*[max(2, int(np.ceil(x / h))) for x in extent])
+        q.UseInputPointsOn()
+        q.Update()
+        out = q.GetOutput()
+        n = out.GetNumberOfCells()
+        if 0 < n <= max_triangles:
+            break
+        h *= 1.05 * np.sqrt(max(n, 1) / max_triangles)
+    points = vtk_to_numpy(out.GetPoints().GetData()).astype(float)
+    conn = vtk_to_numpy(out.GetPolys().GetConnectivityArray()).reshape(-1, 3).astype(np.int64)
+    _, keep = cKDTree(vertices).query(points)   # input points: each is one of the surface's own
+    return keep.astype(np.int64), conn
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,6 +117,15 @@ class Result:
     model_path: str                 # the model file the result was made from ("" when not stored)
     bone: Bone | None               # the bone surface, None when the result holds none
     attach: tuple[np.ndarray, np.ndarray] | None    # the spring attachment points before, after the step
+    full_bone: bool = False         # pictures and exports show the whole bone surface, not its display mesh
+
+    @property
+    def shown_bone(self) -> Bone | None:
+        """The bone surface the pictures and exports show: its display mesh (Bone.display,
+        <= DISPLAY_TRIANGLES triangles), the whole one with full_bone; None without one."""
+        if self.bone is None or self.full_bone:
+            return self.bone
+        return self.bone.display
 
     @cached_property
     def landmarks(self) -> tuple[list[dict], dict]:
@@ -72,7 +137,7 @@ class Result:
         and exports show it: the bone surface ("bone"), or without one the spring attachment points
         on the skin's triangles ("skull"); an InputError when the result holds neither."""
         if self.bone is not None:
-            b = self.bone
+            b = self.shown_bone
             return "bone", b.vertices, b.moved, b.triangles, b.segment
         if self.attach is None:
             raise InputError(f"{self.path}: --skull: the result holds neither a bone surface nor the "
@@ -80,8 +145,11 @@ class Result:
         return "skull", self.attach[0], self.attach[1], self.triangles, None
 
 
-def read_result(res: ResultFile, step: int | None = None, skull: bool | None = False) -> Result:
+def read_result(res: ResultFile, step: int | None = None, skull: bool | None = False,
+                full_bone: bool = False) -> Result:
     """The Result of one step of an open result file (default the last finished step).
+
+    full_bone: pictures and exports show the whole bone surface (else its display mesh).
 
     skull: True: the skull is wanted (render/export --skull): without a bone
     surface the attachment points are read checked, an InputError when absent;
@@ -111,13 +179,14 @@ def read_result(res: ResultFile, step: int | None = None, skull: bool | None = F
                   skin_before=res.initial_skin, displacement=st["displacement"], skin_after=st["skin"],
                   free=res.free, frame=lm.anatomical_frame(res.attrs), coordinate_frame=coordinate_frame(res.attrs),
                   plan=_text(res.attrs.get("plan", "")), model_path=_text(res.attrs.get("model_path", "")),
-                  bone=bone, attach=attach)
+                  bone=bone, attach=attach, full_bone=full_bone)
 
 
-def load_result(path: str | os.PathLike, step: int | None = None, skull: bool | None = False) -> Result:
+def load_result(path: str | os.PathLike, step: int | None = None, skull: bool | None = False,
+                full_bone: bool = False) -> Result:
     """read_result of the result file at `path` (opened and closed here)."""
     with ResultFile(path) as res:
-        return read_result(res, step, skull)
+        return read_result(res, step, skull, full_bone)
 
 
 def as_result(source: str | os.PathLike | Result, step: int | None = None, skull: bool | None = False) -> Result:
