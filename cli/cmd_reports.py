@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 
-from facepetsc.outputs import compare, landmarks, report
-from facepetsc.outputs.render import parse_size
-from facepetsc.schema import atomic_write_text
+# the outputs (VTK, OpenCV) are imported by the handlers: other commands start without them
 
 
 def cmd_landmarks(args: argparse.Namespace) -> int:
+    from facepetsc.outputs import landmarks
+    from facepetsc.schema import atomic_write_text
     rows, info = landmarks.result_landmarks(args.file, step=args.step)
     if not args.csv:
         print(landmarks.text_table(rows, info))
@@ -21,6 +21,7 @@ def cmd_landmarks(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
+    from facepetsc.outputs import compare
     result = compare.compare_results(args.a, args.b, args.step_a, args.step_b)
     print(compare.json_text(result) if args.json else compare.text_table(result))
     if args.png:
@@ -29,6 +30,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from facepetsc.outputs import report
+    from facepetsc.outputs.render import parse_size
     report.build_report(args.file, args.out, reference=args.reference, step=args.step, size=parse_size(args.size),
                         case_label=args.case_label)
     return 0

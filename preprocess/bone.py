@@ -111,16 +111,29 @@ def tooth_vertices(hu, spacing, vertices, front=None, enamel_hu=1900.0, radius_m
     ok = sizes >= min_voxels
     if front is not None:
         anterior, depth = np.asarray(front[0], float), float(front[1])
-        centres = np.asarray(ndi.center_of_mass(enamel, lab, np.arange(1, n + 1))).reshape(-1, 3)
+        # each piece's centre (index space), one pass over the enamel voxels
+        where = np.nonzero(lab)
+        which = lab[where]
+        count = np.maximum(sizes[1:], 1)[:, None]
+        centres = np.stack([np.bincount(which, weights=w, minlength=n + 1)[1:] for w in where], axis=1) / count
         ahead = ((centres + lo)[:, ::-1] * spacing[::-1]) @ anterior
         ok[1:] &= ahead >= (vertices @ anterior).max() - depth
     ok[0] = False
     enamel = ok[lab]
     if not enamel.any():
         return np.zeros(len(vertices), bool)
-    dist = ndi.distance_transform_edt(~enamel, sampling=spacing)
-    idx = vertices[:, ::-1] / spacing - lo
-    return ndi.map_coordinates(dist, idx.T, order=1, mode="nearest") <= radius_mm
+    # the distance to enamel only where it can be <= radius_mm: the enamel's box grown by the
+    # radius and 3 voxels (a vertex outside it, or interpolating across its border, is farther)
+    pad = np.ceil(radius_mm / spacing).astype(int) + 3
+    inside = np.nonzero(enamel)
+    elo = np.maximum(np.array([a.min() for a in inside]) - pad, 0)
+    ehi = np.minimum(np.array([a.max() for a in inside]) + pad + 1, enamel.shape)
+    dist = ndi.distance_transform_edt(~enamel[elo[0]:ehi[0], elo[1]:ehi[1], elo[2]:ehi[2]], sampling=spacing)
+    idx = vertices[:, ::-1] / spacing - lo - elo
+    near = np.all((idx >= 1) & (idx <= ehi - elo - 2), axis=1)
+    out = np.zeros(len(vertices), bool)
+    out[near] = ndi.map_coordinates(dist, idx[near].T, order=1, mode="nearest") <= radius_mm
+    return out
 
 
 def closest_points(vertices, triangles, points):

@@ -8,7 +8,6 @@ EM to the histogram of the soft-tissue voxels, with the thresholds where the
 weighted densities of neighbouring components cross.
 """
 import numpy as np
-from scipy import ndimage
 
 from facepetsc.errors import InputError
 
@@ -120,6 +119,7 @@ def label_volume(hu, thresholds):
     air = cls == 0
     labels = (cls + 1).astype(np.uint8)
     labels[air] = LABEL_NAMES.index("outside_air")
+    from scipy import ndimage  # here: `facepetsc simulate` imports this module (via the CLI's options) for nothing
     labels[air & ndimage.binary_fill_holes(~air)] = LABEL_NAMES.index("inner_air")
     return labels
 

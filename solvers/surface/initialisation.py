@@ -2,6 +2,8 @@
 normal-based estimate, a least-squares fit over two-rings, and the exact
 derivatives of the range-map surface S(u, v); and their distance from S.
 """
+import weakref
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -83,12 +85,30 @@ def init_range(dofmap, skin, surface):
     return _dofs_from_derivatives(dofmap, skin, du, dv, du_m, dv_m)
 
 
+SAMPLE_LAM = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
+# (dofmap, surface) -> S(u, v) at their sample points: a scene measures its three estimates
+# on one mesh and one surface (weak references: the cache never keeps them alive)
+_SAMPLES = {}
+
+
+def _surface_samples(dofmap, surface):
+    """S(u, v) at 4 points per triangle (SAMPLE_LAM), (nt * 4, 3), evaluated once per mesh and surface."""
+    key = (id(dofmap), id(surface))
+    hit = _SAMPLES.get(key)
+    if hit is not None and hit[0]() is dofmap and hit[1]() is surface:
+        return hit[2]
+    uv = np.einsum("qk,ekd->eqd", SAMPLE_LAM, dofmap.points[dofmap.triangles]).reshape(-1, 2)
+    p, _, _ = surface.evaluate(uv)
+    for k in [k for k, v in _SAMPLES.items() if v[0]() is None or v[1]() is None]:
+        del _SAMPLES[k]
+    _SAMPLES[key] = (weakref.ref(dofmap), weakref.ref(surface), p)
+    return p
+
+
 def surface_distance(dofmap, a, surface, geometry=None):
     """RMS and max distance (mm) of the FEM surface from S(u, v) at 4 points per triangle."""
     geo = geometry or fem.Geometry(dofmap, "paper")
-    lam = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
-    val, _, _ = geo.evaluate(a[dofmap.cell_dofs], lam, derivatives=False)  # (nt, 4, 3)
-    uv = np.einsum("qk,ekd->eqd", lam, dofmap.points[dofmap.triangles]).reshape(-1, 2)
-    p, _, _ = surface.evaluate(uv)
+    val, _, _ = geo.evaluate(a[dofmap.cell_dofs], SAMPLE_LAM, derivatives=False)  # (nt, 4, 3)
+    p = _surface_samples(dofmap, surface)
     dist = np.linalg.norm(val.reshape(-1, 3) - p, axis=1)
     return float(np.sqrt(np.mean(dist ** 2))), float(dist.max())

@@ -356,15 +356,25 @@ class LocalLevel:
         if sum(counts) == 0:
             return None
         J = np.concatenate(comm.allgather(system.rstart + local_rows))   # rank order: increasing
-        ai, aj, av = system.mat.getValuesCSR()
-        P_local = sp.csr_matrix((av, aj, ai), shape=(system.nlocal, system.nfree))
-        columns = P_local[:, J].tocsr()
+        columns = cls._columns(system, J)
         P_JJ = sp.vstack(comm.allgather(columns[local_rows])).tocsr()
         E_J = np.concatenate(comm.allgather(excess[pick]))
         m = len(J)
         block_diag = sp.bsr_matrix((E_J, np.arange(m), np.arange(m + 1)), shape=(3 * m, 3 * m))
         coarse = splu(sp.csc_matrix(sp.kron(P_JJ, sp.identity(3)) + block_diag))
         return cls(comm, local_rows, excess[pick], columns, coarse, int(sum(counts[:comm.rank])))
+
+    @staticmethod
+    def _columns(system, J):
+        """P[owned, J] (nlocal, m) CSR from the scalar matrix's local rows: one pass over
+        their entries (a column slice of scipy's CSR goes through a transpose)."""
+        ai, aj, av = system.mat.getValuesCSR()
+        where = np.full(system.nfree, -1, np.int64)
+        where[J] = np.arange(len(J))
+        col = where[aj]
+        hit = col >= 0
+        rows = np.repeat(np.arange(system.nlocal), np.diff(ai))[hit]
+        return sp.csr_matrix((av[hit], (rows, col[hit])), shape=(system.nlocal, len(J)))
 
     def _own(self):
         return slice(self.offset, self.offset + len(self.local_rows))

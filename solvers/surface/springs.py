@@ -243,7 +243,7 @@ class TissueSprings(SpringModel):
         if bone is not None and len(bone["bone/vertices"]):
             bv, bt = bone["bone/vertices"], bone["bone/triangles"]
             _, near = cKDTree(bv).query(point)
-            normal = meshlib.vertex_normals(bv, bt)[near]
+            normal = _normals_at(bv, bt, near)
             if "bone/teeth" in bone:
                 teeth = bone["bone/teeth"][near].astype(bool)
             if "bone/label" in model:
@@ -351,6 +351,15 @@ class TissueSprings(SpringModel):
     def close(self):
         if self.block_solver is not None:
             self.block_solver.destroy()
+
+
+def _normals_at(vertices, triangles, which):
+    """meshlib.vertex_normals(vertices, triangles)[which], from the triangles around
+    `which` alone (kept in their order: the same sums, bit for bit)."""
+    wanted = np.zeros(len(vertices), bool)
+    wanted[which] = True
+    around = wanted[triangles].any(axis=1)
+    return meshlib.vertex_normals(vertices, triangles[around])[which]
 
 
 # the plan's spring_model -> its class (solvers/plan.py SPRING_MODELS names them)
