@@ -43,6 +43,8 @@ setup(
         # the PETSc stack from PyPI, for machines without a system PETSc (not what we test)
         "petsc": ["petsc4py", "mpi4py", "h5py", "numpy", "scipy"],
         "test": ["pytest", "scikit-fem==12.*", "ruff"],
+        # bench/speed.py's optional peer (libigl's biharmonic solve)
+        "bench": ["libigl==2.6.*"],
     },
     entry_points={"console_scripts": ["facepetsc = facepetsc.cli:main"]},
 )
