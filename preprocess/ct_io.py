@@ -19,7 +19,6 @@ import numpy as np
 from facepetsc.errors import InputError
 from facepetsc.schema import sha256_file
 
-from .dicom import read_dicom
 from .formats import EXTENSIONS as ITK_EXTENSIONS
 from .formats import is_itk_volume, read_itk_volume
 from .labels import check_labels, place_on_grid
@@ -161,6 +160,7 @@ def read_dicom_series(folder, intensity_offset=None, slice_tol=0.01, series=None
     `slice_tol` is the tolerated relative deviation of a slice step from the
     median step. HU = slope * stored + intercept (+ intensity_offset if given).
     """
+    from .dicom import read_dicom  # late: pydicom and its codecs take a while to import, and only DICOM needs them
     dv = read_dicom(folder, slice_tol=slice_tol, series=series, modalities=modalities)
     data, geo, _ = to_internal(dv.data, dv.affine, str(folder))
     offset = 0.0 if intensity_offset is None else float(intensity_offset)
