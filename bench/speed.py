@@ -6,8 +6,9 @@ Every figure comes from the command line a user runs (`facepetsc simulate`,
 the baseline's (`--base`, a second checkout with its own `.venv`, e.g. `git
 worktree add --detach ../wt-base ed43780` and `FACEPETSC_VENV=../wt-base/.venv
 ../wt-base/run/setup`), round by round (each round runs every job of both
-checkouts once, part by part, alternating which goes first), so a drift of the shared machine's speed touches them alike:
-medians of --repeat rounds with min and max. The yardsticks run in the same
+checkouts once, part by part, alternating which goes first), so a drift of
+the shared machine's speed touches them alike: medians of --repeat rounds
+with min and max (--parts volume adds the volumetric reference's job). The yardsticks run in the same
 rounds: the coupled spring model (a scalar direct solve) and libigl's
 biharmonic solve `igl.harmonic(V, F, b, bc, k=2)` on a 38.4k-triangle grid
 (optional: skipped without the `igl` module, PyPI `libigl`).
@@ -40,6 +41,8 @@ HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PLAN = os.path.join("run", "plans", "cthead_mandible_8mm.toml")
 CTHEAD = os.environ.get("FACEPETSC_CT", os.path.join(HERE, "..", "shared", "data", "cthead.npz"))
 PARTS = ("steps", "system", "job", "preprocess", "files")
+# parts run only when asked (--parts volume): the volumetric reference (not changed by issue 24, measured)
+OPTIONAL_PARTS = ("volume",)
 # (key, what, unit, target text, target test on the new value(s))
 ROWS = (
     ("seed_tissue_s", "tissue step, seed scene (1 rank)", "s"),
@@ -60,6 +63,8 @@ ROWS = (
     ("preprocess_s", "preprocess of the shipped CT (wall)", "s"),
     ("preprocess_stages_s", "its stages summed", "s"),
     ("preprocess_rss_mb", "its max RSS", "MB"),
+    ("volume_mandible_s", "volumetric reference 2 mm, lower-jaw plan, whole job (2 ranks, wall)", "s"),
+    ("volume_mandible_rss_mb", "its max RSS (one rank)", "MB"),
     ("result_mb", "result.h5 of the demo (seed scene, lower-jaw plan)", "MB"),
     ("export_mb", "bone + skin exports (ply, glb, vtp, --skull)", "MB"),
     ("export_files", "exported files", ""),
@@ -68,7 +73,7 @@ ROWS = (
 TARGETS = {"seed_ratio": ("<= 1.3x", lambda v: v <= 1.3), "face_ratio": ("<= 1.3x", lambda v: v <= 1.3),
            "face_later_ratio": ("<= 0.5x", lambda v: v <= 0.5), "system_ratio": ("<= 2x", lambda v: v <= 2.0),
            "job_s": ("<= 0.8 s", lambda v: v <= 0.8), "preprocess_s": ("<= 4 s", lambda v: v <= 4.0),
-           "result_mb": ("<= 5 MB", lambda v: v <= 5.0),
+           "result_mb": ("<= 5 MB", lambda v: v <= 5.0), "volume_mandible_s": ("<= 6 s", lambda v: v <= 6.0),
            "export_bone_triangles": ("<= 50k (display)", lambda v: v <= 50000)}
 
 
@@ -224,6 +229,12 @@ def one_round(tree, out, paths, plans, parts, vals):
             put("preprocess_stages_s", sum(float(x.split()[-1]) for x in stages.group(1).split(",")))
         if os.path.exists(model):
             os.remove(model)
+    if "volume" in parts:
+        res = os.path.join(work, "volume.h5")
+        dt, _, rss = tree.run(["simulate", paths["seed"], "--plan", os.path.join(HERE, PLAN), "--model", "volume",
+                               "--voxel-mm", "2", "--out", res, "--overwrite"], ranks=2, timed=True)
+        put("volume_mandible_s", dt)
+        put("volume_mandible_rss_mb", rss)
     if "files" in parts:
         res = os.path.join(work, "demo_result.h5")
         simulate(paths["seed"], os.path.join(HERE, PLAN), res, ranks=2)
@@ -350,7 +361,7 @@ def run_speed(args: argparse.Namespace) -> int:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--base", default=None, help="a baseline checkout with its own .venv (today's column)")
     p.add_argument("--repeat", type=int, default=3, help="interleaved rounds (medians)")
-    p.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS)
+    p.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS + OPTIONAL_PARTS)
     p.add_argument("--out", default=os.path.join("out", "bench_speed"), help="work folder")
 
 

@@ -128,6 +128,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     speed.add_argument("--base", default=None, help="a baseline checkout with its own .venv (today's column)")
     speed.add_argument("--repeat", type=int, default=3, help="interleaved rounds (medians, min-max)")
     speed.add_argument("--parts", nargs="+", default=["steps", "system", "job", "preprocess", "files"],
-                       choices=["steps", "system", "job", "preprocess", "files"])
+                       choices=["steps", "system", "job", "preprocess", "files", "volume"],
+                       help="what to time (volume, the volumetric reference's job, only when named)")
     speed.add_argument("--out", default=None, help="work folder (default out/bench_speed)")
     speed.set_defaults(func=cmd_speed)
