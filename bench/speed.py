@@ -35,6 +35,7 @@ import shutil
 import statistics
 import subprocess
 import sys
+import textwrap
 import time
 
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -306,7 +307,7 @@ def picture(results, names, path):
         ax.bar(x, med, width, label=name, yerr=[np.subtract(med, lo), np.subtract(hi, med)], capsize=3)
     ax.axhline(1.0, color="k", lw=1, ls="--", label="target")
     ax.set_xticks(np.arange(len(keys)))
-    ax.set_xticklabels([labels[k].replace(", ", ",\n") for k in keys], fontsize=7)
+    ax.set_xticklabels([textwrap.fill(labels[k], 22) for k in keys], fontsize=7)
     ax.set_yscale("log")
     ax.set_ylabel("median / target (log; bars: min–max)")
     ax.set_title("issue 24: each figure as a multiple of its target (below the dashed line: met)")
@@ -316,9 +317,27 @@ def picture(results, names, path):
     plt.close(fig)
 
 
+def read_csv(path):
+    """(results, names) from a speed.csv this bench wrote: --replot redraws its table and picture."""
+    results, names = {}, []
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            if row["checkout"] not in names:
+                names.append(row["checkout"])
+            values = [float(v) for v in row["values"].split()]
+            results.setdefault(row["checkout"], {})[row["quantity"]] = summary(values)
+    return results, names
+
+
 def run_speed(args: argparse.Namespace) -> int:
     out = os.path.abspath(args.out)
     os.makedirs(out, exist_ok=True)
+    if args.replot:
+        results, names = read_csv(os.path.join(out, "speed.csv"))
+        print(table(results, names))
+        picture(results, names, os.path.join(out, "speed.png"))
+        print(f"\n# wrote {out}/speed.png (from {out}/speed.csv)")
+        return 0
     new = Tree("now", HERE)
     trees = ([Tree("base", args.base)] if args.base else []) + [new]
     paths = models(out, new)
@@ -363,6 +382,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeat", type=int, default=3, help="interleaved rounds (medians)")
     p.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS + OPTIONAL_PARTS)
     p.add_argument("--out", default=os.path.join("out", "bench_speed"), help="work folder")
+    p.add_argument("--replot", action="store_true", help="only redraw the table and picture from <out>/speed.csv")
 
 
 def main(argv=None) -> int:

@@ -131,4 +131,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        choices=["steps", "system", "job", "preprocess", "files", "volume"],
                        help="what to time (volume, the volumetric reference's job, only when named)")
     speed.add_argument("--out", default=None, help="work folder (default out/bench_speed)")
+    speed.add_argument("--replot", action="store_true", help="only redraw the table and picture from <out>/speed.csv")
     speed.set_defaults(func=cmd_speed)
