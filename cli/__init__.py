@@ -33,7 +33,13 @@ from typing import Callable, Sequence
 
 import petsc4py
 
-from facepetsc import __version__, log, results
+# A command started without mpirun initialises MPI as a singleton: Open MPI then starts its server
+# (orted) unless told the process is on its own, which facepetsc is (it never spawns): 0.2-0.4 s
+# less per command (measured on this machine). Under mpirun the launcher's settings stand.
+if "OMPI_COMM_WORLD_SIZE" not in os.environ and "PMIX_RANK" not in os.environ:
+    os.environ.setdefault("OMPI_MCA_ess_singleton_isolated", "1")
+
+from facepetsc import __version__, log, results  # noqa: E402
 from facepetsc.errors import FacepetscError, InputError
 from facepetsc.paths import OutputClaim, claim_output
 
