@@ -157,6 +157,17 @@ def test_result_references_the_models_bone(cthead_model, tmp_path):
             assert seg.shape == (len(m["bone/vertices"]),) and (seg == 0).any() and (seg == -1).any()
         bone_bytes = m["bone/vertices"].nbytes + m["bone/triangles"].nbytes
         assert os.path.getsize(out) < bone_bytes / 4
+        # the exports: the display mesh by default, the whole surface with --full-bone
+        from facepetsc import cli
+        from facepetsc.outputs.step import DISPLAY_TRIANGLES
+        faces = {}
+        for name, extra in (("display", []), ("full", ["--full-bone"])):
+            assert cli.main(["export", out, "--format", "ply", "--skull", *extra, "--out",
+                             os.path.join(folder, name), "-q"]) == 0
+            with open(os.path.join(folder, f"{name}_bone_after.ply"), "rb") as f:
+                head = f.read(2048).decode("latin-1")
+            faces[name] = int(head.split("element face ")[1].split()[0])
+        assert faces["full"] == len(m["bone/triangles"]) > DISPLAY_TRIANGLES >= faces["display"] > 1000
         with h5py.File(model, "a") as h5:   # the model changes: its checksum no longer matches
             h5.attrs["note"] = "edited"
         with pytest.raises(InputError, match="changed since the run"):
