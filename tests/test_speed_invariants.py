@@ -168,6 +168,15 @@ def test_result_references_the_models_bone(cthead_model, tmp_path):
                 head = f.read(2048).decode("latin-1")
             faces[name] = int(head.split("element face ")[1].split()[0])
         assert faces["full"] == len(m["bone/triangles"]) > DISPLAY_TRIANGLES >= faces["display"] > 1000
+        # the folder moved whole (model and result together): the link is relative, still read
+        moved = os.path.join(folder, "moved")
+        os.mkdir(moved)
+        for name in ("model.h5", "result.h5"):
+            os.rename(os.path.join(folder, name), os.path.join(moved, name))
+        with ResultFile(os.path.join(moved, "result.h5")) as res:
+            np.testing.assert_array_equal(res.h5["bone/vertices"][()], m["bone/vertices"])
+        for name in ("model.h5", "result.h5"):
+            os.rename(os.path.join(moved, name), os.path.join(folder, name))
         with h5py.File(model, "a") as h5:   # the model changes: its checksum no longer matches
             h5.attrs["note"] = "edited"
         with pytest.raises(InputError, match="changed since the run"):
