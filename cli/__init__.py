@@ -37,7 +37,7 @@ from facepetsc import __version__, log, results
 from facepetsc.errors import FacepetscError, InputError
 from facepetsc.paths import OutputClaim, claim_output
 
-from . import cmd_bench, cmd_outputs, cmd_preprocess, cmd_reports, cmd_simulate
+from . import cmd_bench, cmd_outputs, cmd_planning, cmd_preprocess, cmd_reports, cmd_simulate
 
 # in the order of the pipeline; each has register(subparsers)
 COMMAND_MODULES = (
@@ -46,10 +46,11 @@ COMMAND_MODULES = (
     cmd_outputs,      # render, export, inspect
     cmd_reports,      # landmarks, compare, report
     cmd_bench,        # bench plate|system|preprocess|surgery
+    cmd_planning,     # basis, simulate --basis/--band, plan fit, studio (after simulate: it extends it)
 )
 
 # the commands that run PETSc and so take PETSc options (-ksp_type ..., -log_view, -help)
-PETSC_COMMANDS = ("simulate", "bench")
+PETSC_COMMANDS = ("simulate", "bench", "basis")
 # how long ranks that failed wait for the others before aborting the job
 FAILURE_WAIT_S = 5.0
 # how long a rank that aborts the job lets mpirun forward its error line first
@@ -122,6 +123,9 @@ OUTPUT_RULES: dict[str, tuple[Output, ...]] = {
     "landmarks": (Output("out", ("file",), when="csv"),),
     "compare": (Output("png", ("a", "b"), (".png",)),),
     "report": (Output("out", ("file", "reference")),),
+    "basis": (Output("out", ("model", "plan"), (".h5",)),),
+    "plan fit": (Output("out", ("basis",), (".toml",)),),
+    "studio": (Output("out", ("basis",), (".html", ".htm")),),
     "bench plate": (_bench("csv", "bench_plate.csv"),),
     "bench system": (_bench("csv", lambda args: f"bench_system_np{_ranks()}.csv"),),
     "bench preprocess": (_bench("csv", "bench_preprocess.csv"), Output("picture", suffixes=(".png",))),
@@ -135,6 +139,8 @@ OUTPUT_RULES: dict[str, tuple[Output, ...]] = {
 
 def command_name(args: argparse.Namespace) -> str:
     """The OUTPUT_RULES key of a parsed command line ("render", "bench plate", ...)."""
+    if args.command == "plan":
+        return f"plan {args.plan_command}"
     return f"bench {args.bench}" if args.command == "bench" else args.command
 
 

@@ -364,6 +364,22 @@ CASES = {
                                      IS_INPUT),
     "report-out-is-reference": lambda w: (["report", w.result, "--out", copy_of(w, w.result, "ref.h5"),
                                            "--reference", w.path("ref.h5")], IS_INPUT),
+    # the planning commands (docs/planning.md): the result stands in for a basis (refused before it is read)
+    "basis-out-folder-missing": lambda w: (["basis", w.model, "--plan", w.plan, "--out", w.path("none/b.h5")],
+                                           NO_FOLDER),
+    "basis-out-is-model": lambda w: (["basis", copy_of(w, w.model, "b.h5"), "--plan", w.plan, "--out",
+                                      w.path("b.h5")], IS_INPUT),
+    "basis-out-is-plan": lambda w: (["basis", w.model, "--plan", copy_of(w, w.plan, "b.h5"), "--out",
+                                     w.path("b.h5")], IS_INPUT),
+    "plan fit-out-folder-missing": lambda w: (["plan", "fit", w.result, "--target", "Pog'=1,0,0", "--out",
+                                               w.path("none/p.toml")], r"cannot write in .*/none: no such folder"),
+    "plan fit-out-is-basis": lambda w: (["plan", "fit", copy_of(w, w.result, "p.toml"), "--target", "Pog'=1,0,0",
+                                         "--out", w.path("p.toml")], IS_INPUT),
+    "studio-out-folder-missing": lambda w: (["studio", w.result, "--out", w.path("none/s.html")], NO_FOLDER),
+    "studio-out-is-basis": lambda w: (["studio", copy_of(w, w.result, "s.html"), "--out", w.path("s.html")],
+                                      IS_INPUT),
+    "simulate-basis-not-a-basis": lambda w: (sim(w, None, None, None, "--basis", w.result),
+                                             r"not a facepetsc-basis file"),
     # ... and an output being written is locked: a second job is refused
     "render-out-locked": lambda w: (["render", w.result, "--out", locked(w, "p.png", every_rank=True)], LOCKED),
     "report-out-locked": lambda w: (["report", w.result, "--out", locked(w, "r.html", every_rank=True)], LOCKED),
@@ -426,7 +442,7 @@ def vol(w, model=None, plan=None, out=None, *extra):
 
 
 # bench: the cases run plate (collective)
-COLLECTIVE = {"simulate", "bench"}
+COLLECTIVE = {"simulate", "bench", "basis"}
 
 
 def tree(folder):
