@@ -62,12 +62,12 @@ def _plan_group(subparsers):
 
 def cmd_plan_fit(args: argparse.Namespace) -> int:
     from facepetsc.log import get_logger
-    from facepetsc.outputs.landmarks import skin_landmark_points
+    from facepetsc.outputs.studio import landmark_points
     from facepetsc.solvers.surface.basis import read_basis
     from facepetsc.solvers.surface.plan_fit import fit_plan, parse_targets, write_fitted_plan
     say = get_logger(__name__).info
     basis = read_basis(args.basis)
-    points = skin_landmark_points(basis.skin0, basis.tris, basis.attrs)
+    points = landmark_points(basis.skin0, basis.tris, basis.attrs)
     targets = parse_targets(args.target, points, len(basis.skin0))
     fit = fit_plan(basis, targets, segments=args.segments, max_translation_mm=args.max_translation_mm,
                    max_rotation_deg=args.max_rotation_deg)
@@ -80,11 +80,10 @@ def cmd_plan_fit(args: argparse.Namespace) -> int:
 
 def cmd_studio(args: argparse.Namespace) -> int:
     from facepetsc.log import get_logger
-    from facepetsc.outputs.landmarks import skin_landmark_points
-    from facepetsc.outputs.studio import write_studio
+    from facepetsc.outputs.studio import landmark_points, write_studio
     from facepetsc.solvers.surface.basis import read_basis
     basis = read_basis(args.basis)
-    points = skin_landmark_points(basis.skin0, basis.tris, basis.attrs)
+    points = landmark_points(basis.skin0, basis.tris, basis.attrs)
     size = write_studio(args.out, basis_arrays(basis), points, skull_faces=args.skull_faces)
     get_logger(__name__).info("studio: wrote %s (%.1f MB)", args.out, size / 1e6)
     return 0
@@ -94,7 +93,7 @@ def basis_arrays(basis):
     """What the studio shows of a basis (plain arrays: outputs/ does not import the solvers)."""
     return {"names": basis.names, "centers": basis.centers, "skin_basis": basis.skin_basis,
             "skin_init": basis.skin(None), "skin0": basis.skin0, "triangles": basis.tris, "free": basis.free,
-            "bone": basis.bone, "attrs": basis.attrs}
+            "bone": basis.bone, "segment_index": basis.arrays["basis/segment_index"], "attrs": basis.attrs}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
