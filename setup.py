@@ -38,6 +38,7 @@ setup(
         "vtk>=9.2",
         "matplotlib>=3.6",
         "trimesh>=4,<5",
+        "plotly>=5,<8",
     ],
     extras_require={
         # the PETSc stack from PyPI, for machines without a system PETSc (not what we test)

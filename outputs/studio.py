@@ -296,16 +296,30 @@ const eye = [0, 1, 2].map(i => 1.6 * ANT[i] + 1.2 * LAT[i]);
 const layout = {margin: {l: 0, r: 0, t: 0, b: 0}, uirevision: 'keep',
                 scene: {aspectmode: 'data', camera: {eye: {x: eye[0], y: eye[1], z: eye[2]},
                                                      up: {x: SUP[0], y: SUP[1], z: SUP[2]}}}};
-let drawn = 0;
+// the axes fixed around everything the controls can reach, so nothing moves out of the box
+const pad = 25, span3 = [X, Y, Z].map(a => [Math.min(...a) - pad, Math.max(...a) + pad]);
+['xaxis', 'yaxis', 'zaxis'].forEach((ax, i) => { layout.scene[ax] = {range: span3[i], autorange: false}; });
+// plotly's own update (Plotly.restyle) recomputes the whole figure (hundreds of ms); the fast path hands
+// the new arrays to the scene's mesh objects and redraws the WebGL scene once, as plotly itself does at
+// the end of a restyle. Plotly.restyle stays the fallback should the scene's objects not be there.
+function fastUpdate(index, x, y, z, intensity) {
+  const gd = view, scene = gd._fullLayout && gd._fullLayout.scene && gd._fullLayout.scene._scene;
+  const full = gd._fullData && gd._fullData[index];
+  if (!scene || !full || !scene.traces[full.uid]) return false;
+  full.x = x; full.y = y; full.z = z; gd.data[index].x = x; gd.data[index].y = y; gd.data[index].z = z;
+  if (intensity) { full.intensity = intensity; gd.data[index].intensity = intensity; }
+  scene.traces[full.uid].update(full);
+  return true;
+}
 function redraw() {
   evaluate(); moveSkull(); drawTable();
-  const upd = {x: [X], y: [Y], z: [Z], intensity: [C]};
-  let p;
-  if (skull) p = Plotly.restyle(view, {x: [X, skull.X], y: [Y, skull.Y], z: [Z, skull.Z]}, [0, 1])
-                  .then(() => Plotly.restyle(view, {intensity: [C]}, [0]));
-  else p = Plotly.restyle(view, upd, [0]);
-  drawn += 1;
-  return p;
+  const fast = fastUpdate(0, X, Y, Z, C) && (!skull || fastUpdate(1, skull.X, skull.Y, skull.Z, null));
+  if (fast) {
+    view._fullLayout.scene._scene.glplot.redraw();
+    return Promise.resolve();
+  }
+  const p = Plotly.restyle(view, {x: [X], y: [Y], z: [Z], intensity: [C]}, [0]);
+  return skull ? p.then(() => Plotly.restyle(view, {x: [skull.X], y: [skull.Y], z: [skull.Z]}, [1])) : p;
 }
 const controls = document.getElementById('controls'), outputs = {};
 function onControl(s, c, value) {
@@ -339,7 +353,12 @@ window.studio = {
     input.value = value;
     return onControl(s, control, value);  // the exact value (a slider would round it to its step)
   },
-  displayed() { const t = view.data[0]; return {x: Array.from(t.x), y: Array.from(t.y), z: Array.from(t.z)}; },
+  // the positions the WebGL mesh draws (its vertex array, in data units: divided by the scene's scale)
+  displayed() {
+    const scene = view._fullLayout.scene._scene, mesh = scene.traces[view._fullData[0].uid].mesh;
+    const s = scene.dataScale, p = mesh.positions;
+    return {x: p.map(q => q[0] / s[0]), y: p.map(q => q[1] / s[1]), z: p.map(q => q[2] / s[2])};
+  },
   landmarks: landmarkRows,
   // input-to-redraw time (ms): set a control, wait for plotly and two animation frames
   async timeRedraw(segment, control, values_, frames) {
@@ -347,7 +366,8 @@ window.studio = {
     for (const v of values_) {
       const t0 = performance.now();
       await this.set(segment, control, v);
-      for (let f = 0; f < (frames || 2); f++) await new Promise(r => requestAnimationFrame(r));
+      view._fullLayout.scene._scene.glplot.gl.finish();   // the GPU (or SwiftShader) has drawn it
+      for (let f = 0; f < (frames || 1); f++) await new Promise(r => requestAnimationFrame(r));
       times.push(performance.now() - t0);
     }
     return times;
