@@ -62,6 +62,14 @@ STEP_DATASETS = {
                                  "vertex of segment s moves to (T[s] @ (vertex, 1))[:3]"),
 }
 
+# /band (simulate --band N, solvers/surface/band.py): the prediction band, per skin vertex
+BAND_DATASETS = {
+    "band/radius_90": ("mm", "per skin vertex: the 90th percentile over the band's members of |u_member - u_default|"),
+    "band/p05": ("mm", "per skin vertex and component: the 5th percentile of the members' displacement"),
+    "band/p95": ("mm", "per skin vertex and component: the 95th percentile of the members' displacement"),
+    "band/std": ("mm", "per skin vertex and component: the standard deviation of the members' displacement"),
+    "band/default": ("mm", "the default member's displacement u_default (the plan's parameters, on one rank group)"),
+}
 
 # model.h5 root attributes a result carries over (the anatomical and coordinate frame)
 FRAME_ATTRS = ("anterior", "superior", "coordinate_frame", "ct_affine")

@@ -21,6 +21,7 @@ from .errors import InputError
 
 MODEL_FORMAT = "facepetsc-model"
 RESULT_FORMAT = "facepetsc-result"
+BASIS_FORMAT = "facepetsc-basis"   # facepetsc basis (solvers/surface/basis.py; docs/schema.md, "basis.h5")
 FORMAT_VERSION = 1
 
 # dataset name -> (units, description); the writer refuses unknown names so the
@@ -55,6 +56,27 @@ MODEL_DATASETS = {
 }
 # Datasets holding positions and directions: written in the file's coordinate frame (root attribute
 # coordinate_frame; docs/schema.md), mapped there from preprocess's internal frame on writing.
+# basis.h5 (`facepetsc basis`): the response basis of a plan's segments (docs/schema.md)
+BASIS_DATASETS = {
+    "mesh/uv": ("mm", "parameter coordinates of the skin vertices"),
+    "mesh/triangles": ("1", "skin triangles: vertex indices, counter-clockwise in (u, v)"),
+    "initial/skin": ("mm", "skin vertex positions before surgery"),
+    "initial/skull": ("mm", "skull attachment points before surgery"),
+    "initial/dofs": ("mm", "initial DOF vector a_init, columns x, y, z"),
+    "free/vertex": ("1", "1 where the vertex has free DOFs in the basis (its free region)"),
+    "bone/vertices": ("mm", "bone surface vertices before surgery (copied from model.h5)"),
+    "bone/triangles": ("1", "bone surface triangles (indices into bone/vertices)"),
+    "bone/teeth": ("1", "1 where the bone vertex is tooth"),
+    "bone/segment": ("1", "index of the plan segment that carries the bone vertex, -1 = fixed bone"),
+    "basis/segment_names": ("1", "(nseg,) the segments the basis covers (the basis plan's moving segments)"),
+    "basis/segment_index": ("1", "(nseg,) each basis segment's place in the basis plan's [[segment]] list"),
+    "basis/centers": ("mm", "(nseg, 3) each segment's centre c (mean of its attachment points): "
+                            "T(p) - p = E (p - c) + t'"),
+    "basis/member": ("1", "(nv,) the basis segment carrying each skull attachment point, -1 none"),
+    "basis/dofs": ("mm", "(nseg, 12, ndof, 3) the DOF displacement of each unit coefficient: "
+                         "E[0,0], E[0,1], ..., E[2,2], t'[0], t'[1], t'[2]"),
+}
+
 MODEL_POSITIONS = ("skin/vertices", "skull/vertices", "bone/vertices")
 MODEL_DIRECTIONS = ("skin/normals", "skull/normals", "bone/normals")
 # the root attribute coordinate_frame's values, in words a file of another tool can carry (docs/schema.md)

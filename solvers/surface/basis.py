@@ -39,7 +39,16 @@ import numpy as np
 
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger
-from facepetsc.schema import FORMAT_VERSION, check_format, open_h5, sha256_file, write_dataset, write_root_attrs
+from facepetsc.schema import (
+    BASIS_DATASETS,
+    BASIS_FORMAT,
+    FORMAT_VERSION,
+    check_format,
+    open_h5,
+    sha256_file,
+    write_dataset,
+    write_root_attrs,
+)
 
 from ..free_skin import skull_segments, surface_free_vertices
 from ..log_stages import log_stage
@@ -51,29 +60,9 @@ __all__ = ["BASIS_FORMAT", "BASIS_DATASETS", "NCOEF", "Basis", "compute_basis", 
 
 log = get_logger(__name__)
 
-BASIS_FORMAT = "facepetsc-basis"
 NCOEF = 12   # E = A - I row by row (9), then t' = t + E c (3)
 LINEAR_SPRING_MODELS = ("tissue", "coupled")
 
-BASIS_DATASETS = {
-    "mesh/uv": ("mm", "parameter coordinates of the skin vertices"),
-    "mesh/triangles": ("1", "skin triangles: vertex indices, counter-clockwise in (u, v)"),
-    "initial/skin": ("mm", "skin vertex positions before surgery"),
-    "initial/skull": ("mm", "skull attachment points before surgery"),
-    "initial/dofs": ("mm", "initial DOF vector a_init, columns x, y, z"),
-    "free/vertex": ("1", "1 where the vertex has free DOFs in the basis (its free region)"),
-    "bone/vertices": ("mm", "bone surface vertices before surgery (copied from model.h5)"),
-    "bone/triangles": ("1", "bone surface triangles (indices into bone/vertices)"),
-    "bone/teeth": ("1", "1 where the bone vertex is tooth"),
-    "bone/segment": ("1", "index of the plan segment that carries the bone vertex, -1 = fixed bone"),
-    "basis/segment_names": ("1", "(nseg,) the segments the basis covers (the basis plan's moving segments)"),
-    "basis/segment_index": ("1", "(nseg,) each basis segment's place in the basis plan's [[segment]] list"),
-    "basis/centers": ("mm", "(nseg, 3) each segment's centre c (mean of its attachment points): "
-                            "T(p) - p = E (p - c) + t'"),
-    "basis/member": ("1", "(nv,) the basis segment carrying each skull attachment point, -1 none"),
-    "basis/dofs": ("mm", "(nseg, 12, ndof, 3) the DOF displacement of each unit coefficient: "
-                         "E[0,0], E[0,1], ..., E[2,2], t'[0], t'[1], t'[2]"),
-}
 
 
 def _plain(value):

@@ -1,0 +1,113 @@
+"""The prediction band (solvers/surface/band.py): the default member is the ordinary
+prediction exactly; the band widens with a parameter's range and collapses to zero when
+every range is a point; 1 and 2 ranks give the same band; `simulate --band N` adds the
+documented /band datasets to an ordinary result."""
+import os
+
+import h5py
+import numpy as np
+import pytest
+from petsc4py import PETSc
+from test_basis import MANDIBLE, plan_text
+
+from facepetsc import cli
+from facepetsc.errors import InputError
+from facepetsc.results import ResultFile
+from facepetsc.schema import read_model
+from facepetsc.solvers.plan import parse_plan
+from facepetsc.solvers.surface import band
+from facepetsc.solvers.surface.scene import Scene
+
+COMM = PETSc.COMM_WORLD.tompi4py()
+PLAN = plan_text([(MANDIBLE, (0.0, -8.0, 0.0), 0.0, (1, 0, 0))])
+POINTS = {"force_scale": band.Range("factor", 1.0, 1.0), "alpha": band.Range("factor", 1.0, 1.0),
+          "beta": band.Range("factor", 1.0, 1.0), "transverse_ratio": band.Range("value", 0.1, 0.1),
+          "ray_share": band.Range("value", 0.75, 0.75), "sliding_teeth": band.Range("choice", None)}
+
+
+@pytest.fixture(scope="module")
+def model(model_path):
+    return read_model(model_path)
+
+
+def ordinary(model, plan, comm):
+    scene = Scene(model, plan, comm)
+    try:
+        last = [s for s in scene.steps()][-1]
+        return last.dofs[0:3 * len(scene.uv):3] - scene.skin0
+    finally:
+        scene.close()
+
+
+def test_the_default_member_is_the_ordinary_prediction_exactly(model):
+    plan = parse_plan(PLAN)
+    want = ordinary(model, plan, PETSc.COMM_SELF)
+    e = band.Ensemble(model, plan, PETSc.COMM_SELF)
+    try:
+        first = e.displacement(band.DEFAULT_MEMBER)
+        other = e.displacement(band.draw_members(1, seed=3)[0])
+        again = e.displacement(band.DEFAULT_MEMBER)       # after another member: nothing of it is kept
+    finally:
+        e.close()
+    np.testing.assert_array_equal(first, want)
+    np.testing.assert_array_equal(again, want)
+    assert np.abs(other - want).max() > 0.05               # a member with other parameters differs
+
+
+def test_the_band_widens_with_a_range_and_collapses_to_a_point(model):
+    plan = parse_plan(PLAN)
+    narrow = band.run_band(model, plan, 6, seed=1, ranges={**POINTS, "force_scale": band.Range("factor", 0.8, 1.25)},
+                           comm=PETSc.COMM_SELF)[0]
+    wide = band.run_band(model, plan, 6, seed=1, ranges={**POINTS, "force_scale": band.Range("factor", 0.5, 2.0)},
+                         comm=PETSc.COMM_SELF)[0]
+    point = band.run_band(model, plan, 4, seed=1, ranges=POINTS, comm=PETSc.COMM_SELF)[0]
+    moving = np.linalg.norm(wide["default"], axis=1) > 0.5
+    assert np.median(wide["radius_90"][moving]) > 1.5 * np.median(narrow["radius_90"][moving]) > 0.0
+    assert np.all(wide["radius_90"] >= narrow["radius_90"] - 1e-9)
+    assert point["radius_90"].max() == 0.0 and point["std"].max() == 0.0
+    np.testing.assert_array_equal(point["p05"], point["default"])
+    np.testing.assert_array_equal(point["p95"], point["default"])
+    # the default member is the same in all three
+    np.testing.assert_array_equal(wide["default"], point["default"])
+
+
+def test_one_and_two_ranks_give_the_same_band(model):
+    plan = parse_plan(PLAN)
+    world = band.run_band(model, plan, 4, seed=2, comm=PETSc.COMM_WORLD)[0]
+    alone = band.run_band(model, plan, 4, seed=2, comm=PETSc.COMM_SELF)[0]
+    for key in ("radius_90", "p05", "p95", "std", "default"):
+        np.testing.assert_array_equal(world[key], alone[key])
+    assert world["radius_90"].max() > 0.05
+
+
+def test_the_members_are_drawn_from_their_ranges():
+    members = band.draw_members(200, seed=0)
+    kc = np.array([m["force_scale"] for m in members])
+    tr = np.array([m["transverse_ratio"] for m in members])
+    assert 0.5 <= kc.min() < 0.6 and 1.8 < kc.max() <= 2.0 and abs(np.median(np.log(kc))) < 0.15
+    assert 0.05 <= tr.min() and tr.max() <= 0.2
+    assert 60 < sum(m["sliding_teeth"] for m in members) < 140
+    assert band.draw_members(5, seed=0) == members[:5]
+    with pytest.raises(InputError, match="unknown parameter"):
+        band.draw_members(2, ranges={"poisson": band.Range("value", 0.4, 0.49)})
+
+
+def test_simulate_band_adds_the_band_to_an_ordinary_result(model_path, tmp_path):
+    model_path = COMM.bcast(model_path, root=0)
+    folder = COMM.bcast(str(tmp_path), root=0)
+    plan, plain, banded = (os.path.join(folder, n) for n in ("p.toml", "plain.h5", "band.h5"))
+    if COMM.rank == 0:
+        with open(plan, "w") as f:
+            f.write(PLAN)
+    COMM.barrier()
+    assert cli.main(["simulate", model_path, "--plan", plan, "--out", plain, "-q"]) == 0
+    assert cli.main(["simulate", model_path, "--plan", plan, "--band", "3", "--out", banded, "-q"]) == 0
+    with ResultFile(plain) as a, ResultFile(banded) as b:
+        np.testing.assert_array_equal(a.step()["displacement"], b.step()["displacement"])
+        nv = b.nv
+    with h5py.File(banded, "r") as h5:
+        assert h5["band"].attrs["members"] == 3
+        assert h5["band/radius_90"].shape == (nv,) and h5["band/p05"].shape == (nv, 3)
+        for name in ("radius_90", "p05", "p95", "std", "default"):
+            assert h5[f"band/{name}"].attrs["units"] == "mm"
+        assert np.all(h5["band/p05"][()] <= h5["band/p95"][()])
