@@ -118,15 +118,17 @@ def bench_studio(model_path, plan_path, folder, label, repeats=15):
              "headless chromium composits in software (SwiftShader)")]
 
 
-def discrepancy_radius(radius_90, default, kappa):
-    """The band's radius with a model-discrepancy term: sqrt(radius_90^2 + (kappa |u_0|)^2)."""
-    return np.sqrt(radius_90 ** 2 + (kappa * np.linalg.norm(default, axis=1)) ** 2)
+def discrepancy_radius(radius_90, delta):
+    """The band's radius with a model-discrepancy term: sqrt(radius_90^2 + delta^2), delta (mm)
+    the same over the free skin (a term proportional to |u_0| was tried: the misses lie where
+    the skin moves least, at the free region's edge, so it needed kappa = 1.9 and a median
+    radius of 8 mm on the lower-jaw plan)."""
+    return np.sqrt(radius_90 ** 2 + delta ** 2)
 
 
-def fit_kappa(radius_90, default, miss, free, coverage=0.9):
-    """The smallest kappa for which discrepancy_radius covers `coverage` of the free skin."""
-    u = np.linalg.norm(default, axis=1)[free]
-    need = np.sqrt(np.maximum(miss[free] ** 2 - radius_90[free] ** 2, 0.0)) / np.maximum(u, 1e-12)
+def fit_delta(radius_90, miss, free, coverage=0.9):
+    """The smallest delta (mm) for which discrepancy_radius covers `coverage` of the free skin."""
+    need = np.sqrt(np.maximum(miss[free] ** 2 - radius_90[free] ** 2, 0.0))
     return float(np.quantile(need, coverage))
 
 
@@ -153,11 +155,11 @@ def calibration(reference_specs, members=32):
         u0 = stats["default"]
         cases.append((os.path.basename(plan_path), stats, free & (np.linalg.norm(u_ref, axis=1) > 0.5), free,
                       np.linalg.norm(u_ref - u0, axis=1)))
-    kappa = fit_kappa(cases[0][1]["radius_90"], cases[0][1]["default"], cases[0][4], cases[0][3])
+    delta = fit_delta(cases[0][1]["radius_90"], cases[0][4], cases[0][3])
     for name, stats, moving, free, miss in cases:
         for label, radius in (("parameters", stats["radius_90"]),
-                              (f"+ discrepancy {kappa:.3f}|u0| (fit on {cases[0][0]})",
-                               discrepancy_radius(stats["radius_90"], stats["default"], kappa))):
+                              (f"+ discrepancy {delta:.2f} mm (fit on {cases[0][0]})",
+                               discrepancy_radius(stats["radius_90"], delta))):
             covered = miss <= radius
             rows.append((f"calibration {name} {label}: covered", float(covered[free].mean()),
                          float(covered[moving].mean()), 0.0, "fraction", "free skin / skin the reference moves > 0.5"))

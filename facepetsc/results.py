@@ -69,6 +69,7 @@ BAND_DATASETS = {
     "band/p95": ("mm", "per skin vertex and component: the 95th percentile of the members' displacement"),
     "band/std": ("mm", "per skin vertex and component: the standard deviation of the members' displacement"),
     "band/default": ("mm", "the default member's displacement u_default (the plan's parameters, on one rank group)"),
+    "band/members": ("mm", "(N, nv, 3) float32: each member's skin displacement (the landmark intervals)"),
 }
 
 # model.h5 root attributes a result carries over (the anatomical and coordinate frame)

@@ -347,3 +347,39 @@ def _draw_outlines(img, depth, layout, rows, thickness):
             panel = np.ascontiguousarray(img[b0:b0 + hh, a0:a0 + ww])
             cv2.drawContours(panel, contours, -1, colour, thickness, lineType=cv2.LINE_AA)
             img[b0:b0 + hh, a0:a0 + ww] = panel
+
+
+def read_band(path: str | os.PathLike) -> dict | None:
+    """The result's /band datasets (simulate --band N) as arrays, None when it has none."""
+    import h5py
+    with h5py.File(path, "r") as h5:
+        if "band" not in h5:
+            return None
+        return {**{k: h5["band"][k][()] for k in h5["band"]}, "members_count": int(h5["band"].attrs["members"])}
+
+
+def render_band(source: str | os.PathLike | Result, out: str | os.PathLike, size: tuple[int, int] = (1500, 700)):
+    """The band map (PNG): the skin in profile and frontal views, before, the prediction, and
+    coloured by the band's radius_90 (mm: 90 % of the ensemble's members lie within it of
+    the default member). InputError when the result has no band."""
+    result = as_result(source)
+    band = read_band(result.path)
+    if band is None:
+        raise InputError(f"{result.path}: no /band (simulate --band N)")
+    radius = np.asarray(band["radius_90"], float)
+    rmax = max(float(radius.max()), 1e-6)
+    rows = []
+    for view in ("profile", "frontal"):
+        titles = {"before": f"{view}: before", "after": f"{view}: prediction",
+                  "signed_distance": f"{view}: band radius_90 mm ({band['members_count']} members)"}
+        rows.append(PanelRow(view, view, result.skin_before, result.skin_after, result.triangles, titles,
+                             f"{view} band mm", radius, "magma_r", (0.0, rmax), SKIN_RGB))
+    layout = picture_layout(size, ["profile", "frontal"], False)
+    grid, _ = draw_grid(rows, result.frame, layout, depth=False)
+    w, h = size
+    gx0, gy0, gx1, gy1 = layout.box
+    img = np.full((h, w, 3), 255, np.uint8)
+    img[gy0:gy1, gx0:gx1] = grid
+    _draw_header(img, layout.extra["header"], result, step_label(result))
+    write_rgb(out, img)
+    return layout

@@ -316,6 +316,13 @@ def _pictures_html(res, result, comparison, reference, size, warnings):
                                        "mid-sagittal plane (mm, last step)"))
             else:
                 warnings.append(f"no volume slice picture: {reason}")
+        band = _band_of(result)
+        if band is not None:
+            from .render import render_band
+            png = os.path.join(tmp, "band.png")
+            render_band(result, png, size=(size[0], int(0.55 * size[1])))
+            parts.append(_img(png, f"prediction band: radius_90 (mm), within which 90 % of the "
+                                   f"{band['members_count']} ensemble members lie (docs/planning.md)"))
         if comparison is not None:
             png = os.path.join(tmp, "difference.png")
             compare.render_difference(comparison, png, size=(size[0], int(0.47 * size[1])))
@@ -331,6 +338,12 @@ def _landmarks_html(rows, lm_info):
                  f'direction, undefined when the bone moved less than {lm.MIN_BONE_MOVE_MM:g} mm. '
                  f'Definitions: docs/outputs.md.</p>')
     parts.append(_table("landmark_summary", SUMMARY_COLUMNS, summary_rows(rows), text_cols=(0, 6)))
+    band = _band_of(lm_info["path"])
+    if band is not None:
+        parts.append(f'<p class="small">The prediction band ({band["members_count"]} members over the unknown '
+                     'parameters, docs/planning.md): 5th to 95th percentile of each landmark\'s movement.</p>')
+        parts.append(_table("landmark_band", BAND_COLUMNS, band_interval_rows(rows, lm_info, band),
+                            text_cols=(0, 2, 3)))
     bone = bone_landmark_rows(rows)
     if bone:
         parts.append('<p class="small">Bone landmarks (on the bone surface before surgery, the file\'s '
@@ -370,6 +383,35 @@ def _summary_html(info, petsc, steps, warnings):
 
 
 SUMMARY_COLUMNS = ("landmark", "forward mm", "up mm", "|d| mm", "bone forward mm", "soft/bone", "note")
+BAND_COLUMNS = ("landmark", "forward mm", "forward, band 5-95 %", "|d|, band 5-95 %")
+
+
+def _band_of(source):
+    """The result's /band (render.read_band), or None."""
+    from .render import read_band
+    return read_band(source.path if hasattr(source, "path") else source)
+
+
+def interval_text(lo, hi):
+    """An interval as the tables write it: '7.6–8.0 mm'."""
+    return f"{lo:.1f}–{hi:.1f} mm"
+
+
+def band_interval_rows(rows, lm_info, band):
+    """Per located landmark: its forward movement and the band's 5-95 % intervals of its forward
+    movement and of |d| (the members' displacement at the landmark's vertices and weights)."""
+    ant = lm_info["frame"][0]
+    prof, members = lm_info["profile"], np.asarray(band["members"], float)
+    out = []
+    for row in rows:
+        idx, _ = lm_info["found"][row["landmark"]]
+        if idx is None or row["status"] != "ok":
+            continue
+        d = np.einsum("k,mkc->mc", prof.weights[idx], members[:, prof.verts[idx], :])
+        fwd, norm = d @ ant, np.linalg.norm(d, axis=1)
+        out.append((row["label"], lm.fmt(row["d_anterior"]), interval_text(*np.percentile(fwd, [5, 95])),
+                    interval_text(*np.percentile(norm, [5, 95]))))
+    return out
 
 
 def summary_rows(rows):

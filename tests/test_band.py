@@ -103,7 +103,8 @@ def test_simulate_band_adds_the_band_to_an_ordinary_result(model_path, tmp_path)
     assert cli.main(["simulate", model_path, "--plan", plan, "--out", plain, "-q"]) == 0
     assert cli.main(["simulate", model_path, "--plan", plan, "--band", "3", "--out", banded, "-q"]) == 0
     with ResultFile(plain) as a, ResultFile(banded) as b:
-        np.testing.assert_array_equal(a.step()["displacement"], b.step()["displacement"])
+        # the ordinary job, as without --band (two 2-rank runs agree to rounding, not bit for bit)
+        np.testing.assert_allclose(a.step()["displacement"], b.step()["displacement"], atol=1e-9)
         nv = b.nv
     with h5py.File(banded, "r") as h5:
         assert h5["band"].attrs["members"] == 3
@@ -111,3 +112,36 @@ def test_simulate_band_adds_the_band_to_an_ordinary_result(model_path, tmp_path)
         for name in ("radius_90", "p05", "p95", "std", "default"):
             assert h5[f"band/{name}"].attrs["units"] == "mm"
         assert np.all(h5["band/p05"][()] <= h5["band/p95"][()])
+
+
+def test_the_report_shows_the_band_map_and_the_landmark_intervals(model_path, tmp_path):
+    import re
+    model_path = COMM.bcast(model_path, root=0)
+    folder = COMM.bcast(str(tmp_path), root=0)
+    plan, banded, page = (os.path.join(folder, n) for n in ("p.toml", "band.h5", "r.html"))
+    if COMM.rank == 0:
+        with open(plan, "w") as f:
+            f.write(PLAN)
+    COMM.barrier()
+    assert cli.main(["simulate", model_path, "--plan", plan, "--band", "4", "--out", banded, "-q"]) == 0
+    if COMM.rank == 0:
+        assert cli.main(["report", banded, "--out", page, "-q"]) == 0
+        text = open(page, encoding="utf-8").read()
+        assert "prediction band: radius_90" in text and 'id="landmark_band"' in text
+        intervals = re.findall(r"(-?\d+\.\d)–(-?\d+\.\d) mm", text)
+        assert intervals and all(float(lo) <= float(hi) for lo, hi in intervals)
+    COMM.barrier()
+
+
+def test_a_result_without_a_band_has_no_band_map(model_path, tmp_path):
+    from facepetsc.outputs.render import render_band
+    model_path = COMM.bcast(model_path, root=0)
+    folder = COMM.bcast(str(tmp_path), root=0)
+    plan, plain = os.path.join(folder, "p.toml"), os.path.join(folder, "plain.h5")
+    if COMM.rank == 0:
+        with open(plan, "w") as f:
+            f.write(PLAN)
+    COMM.barrier()
+    assert cli.main(["simulate", model_path, "--plan", plan, "--out", plain, "-q"]) == 0
+    with pytest.raises(InputError, match="no /band"):
+        render_band(plain, os.path.join(str(tmp_path), "b.png"))

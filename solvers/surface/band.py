@@ -184,7 +184,7 @@ def run_band(model, plan, n, seed=0, ranges=None, comm=None, group_size=GROUP_SI
     return stats, U, members, time.perf_counter() - t0
 
 
-def write_band(path, stats, members, n, seed, ranges, seconds):
+def write_band(path, stats, displacements, members, n, seed, ranges, seconds):
     """The /band group of result.h5 (rank 0), replaced if present; on an error it is removed."""
     import h5py
 
@@ -196,6 +196,7 @@ def write_band(path, stats, members, n, seed, ranges, seconds):
             g = h5.create_group("band")
             for name in ("radius_90", "p05", "p95", "std", "default"):
                 write_dataset(h5, f"band/{name}", stats[name], table=BAND_DATASETS)
+            write_dataset(h5, "band/members", np.asarray(displacements, np.float32), table=BAND_DATASETS)
             g.attrs["members"] = n
             g.attrs["seed"] = seed
             g.attrs["group_size"] = GROUP_SIZE
@@ -223,7 +224,7 @@ def run_band_simulation(model_path, plan_path, out, members, quiet=True, overwri
     from ..job import read_inputs
     model, plan = read_inputs(world, model_path, plan_path)
     stats, U, params, seconds = run_band(model, plan, members, seed=seed, ranges=ranges, comm=comm)
-    on_root(world, write_band, out, stats, params, members, seed, ranges, seconds)
+    on_root(world, write_band, out, stats, U, params, members, seed, ranges, seconds)
     say(f"simulate --band: {members} members in {seconds:.2f} s on {world.size} rank(s); median radius_90 over "
         f"the moving skin {float(np.median(stats['radius_90'][np.linalg.norm(d, axis=1) > 0.1])):.2f} mm")
     return d, stats
