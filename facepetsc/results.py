@@ -65,6 +65,8 @@ STEP_DATASETS = {
 # /band (simulate --band N, solvers/surface/band.py): the prediction band, per skin vertex
 BAND_DATASETS = {
     "band/radius_90": ("mm", "per skin vertex: the 90th percentile over the band's members of |u_member - u_default|"),
+    "band/radius_90_total": ("mm", "per skin vertex: sqrt(radius_90^2 + d^2), d the stated model-discrepancy term "
+                                   "(attribute model_discrepancy_mm; docs/planning.md, Calibration)"),
     "band/p05": ("mm", "per skin vertex and component: the 5th percentile of the members' displacement"),
     "band/p95": ("mm", "per skin vertex and component: the 95th percentile of the members' displacement"),
     "band/std": ("mm", "per skin vertex and component: the standard deviation of the members' displacement"),

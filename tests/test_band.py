@@ -109,8 +109,10 @@ def test_simulate_band_adds_the_band_to_an_ordinary_result(model_path, tmp_path)
     with h5py.File(banded, "r") as h5:
         assert h5["band"].attrs["members"] == 3
         assert h5["band/radius_90"].shape == (nv,) and h5["band/p05"].shape == (nv, 3)
-        for name in ("radius_90", "p05", "p95", "std", "default"):
+        for name in ("radius_90", "radius_90_total", "p05", "p95", "std", "default", "members"):
             assert h5[f"band/{name}"].attrs["units"] == "mm"
+        r90, total = h5["band/radius_90"][()], h5["band/radius_90_total"][()]
+        np.testing.assert_allclose(total, np.hypot(r90, h5["band"].attrs["model_discrepancy_mm"]))
         assert np.all(h5["band/p05"][()] <= h5["band/p95"][()])
 
 

@@ -34,10 +34,15 @@ from ..mpi import collective, mpi_comm, on_root
 from .scene import Scene
 
 __all__ = ["PARAMETERS", "Range", "draw_members", "band_statistics", "Ensemble", "run_band", "run_band_simulation",
-           "BAND_DATASETS", "GROUP_SIZE", "DEFAULT_MEMBER"]
+           "BAND_DATASETS", "GROUP_SIZE", "DEFAULT_MEMBER",
+           "MODEL_DISCREPANCY_MM"]
 
 log = get_logger(__name__)
 
+# the model-discrepancy term of radius_90_total (mm): fitted so that sqrt(radius_90^2 + delta^2) covers
+# 90 % of the free skin's |u_volume - u_default| on the shipped lower-jaw plan (7k mesh, 32 members), checked
+# on the upper-jaw plan (99 % covered) and the phantom (74 %): docs/planning.md, "Calibration"
+MODEL_DISCREPANCY_MM = 1.43
 GROUP_SIZE = 1   # ranks per member: a member's system (one face) is small; the ensemble is the parallel work
 DEFAULT_MEMBER = {"force_scale": 1.0, "alpha": 1.0, "beta": 1.0, "transverse_ratio": None, "ray_share": None,
                   "sliding_teeth": None}
@@ -95,12 +100,15 @@ def draw_members(n, seed=0, ranges=None):
 
 
 def band_statistics(members, default):
-    """{radius_90 (nv,), p05, p95, std (nv, 3), default} of members (N, nv, 3) around default."""
+    """{radius_90, radius_90_total (nv,), p05, p95, std (nv, 3), default} of members (N, nv, 3) around
+    default; radius_90_total adds the model-discrepancy term MODEL_DISCREPANCY_MM in quadrature."""
     U = np.asarray(members, float)
     u0 = np.asarray(default, float)
     dist = np.linalg.norm(U - u0[None], axis=2)
-    return {"radius_90": np.percentile(dist, 90, axis=0), "p05": np.percentile(U, 5, axis=0),
-            "p95": np.percentile(U, 95, axis=0), "std": U.std(axis=0), "default": u0}
+    r90 = np.percentile(dist, 90, axis=0)
+    return {"radius_90": r90, "radius_90_total": np.sqrt(r90 ** 2 + MODEL_DISCREPANCY_MM ** 2),
+            "p05": np.percentile(U, 5, axis=0), "p95": np.percentile(U, 95, axis=0), "std": U.std(axis=0),
+            "default": u0}
 
 
 class Ensemble:
@@ -194,7 +202,7 @@ def write_band(path, stats, displacements, members, n, seed, ranges, seconds):
             del h5["band"]
         try:
             g = h5.create_group("band")
-            for name in ("radius_90", "p05", "p95", "std", "default"):
+            for name in ("radius_90", "radius_90_total", "p05", "p95", "std", "default"):
                 write_dataset(h5, f"band/{name}", stats[name], table=BAND_DATASETS)
             write_dataset(h5, "band/members", np.asarray(displacements, np.float32), table=BAND_DATASETS)
             g.attrs["members"] = n
@@ -204,6 +212,7 @@ def write_band(path, stats, displacements, members, n, seed, ranges, seconds):
             g.attrs["ranges"] = json.dumps({k: [r.kind, r.lo, r.hi] for k, r in used.items()})
             g.attrs["member_parameters"] = json.dumps(members)
             g.attrs["seconds"] = seconds
+            g.attrs["model_discrepancy_mm"] = MODEL_DISCREPANCY_MM
             g.attrs["description"] = ("prediction band: an ensemble over the unknown parameters "
                                       "(docs/planning.md); per skin vertex, mm")
         except BaseException:
