@@ -127,5 +127,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s = subparsers.add_parser("studio", help="an interactive planner in one offline HTML file, from a basis")
     s.add_argument("basis", help="basis.h5 (facepetsc basis)")
     s.add_argument("--out", required=True, help="studio.html")
-    s.add_argument("--skull-faces", type=int, default=20000, help="the skull's display mesh, decimated to this")
+    s.add_argument("--skull-faces", type=int, default=8000, help="the skull's display mesh, decimated to this")
     s.set_defaults(func=cmd_studio)

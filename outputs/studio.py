@@ -104,7 +104,7 @@ def _display_skull(bone, names, segment_index, faces):
     return {"vertices": v, "triangles": t, "segment": seg}
 
 
-def studio_html(arrays, points, skull_faces=20000, title="facepetsc studio"):
+def studio_html(arrays, points, skull_faces=8000, title="facepetsc studio"):
     """The page's text. arrays: names, centers (nseg, 3), skin_basis (nseg, 12, nv, 3),
     skin_init (nv, 3) a_init's values, skin0 (nv, 3), triangles, free (nv,), bone (dict),
     attrs (the frame); points: landmark_points."""
@@ -144,7 +144,7 @@ def studio_html(arrays, points, skull_faces=20000, title="facepetsc studio"):
             .replace("{{DATA}}", json.dumps(data)).replace("{{APP}}", _APP))
 
 
-def write_studio(path, arrays, points, skull_faces=20000):
+def write_studio(path, arrays, points, skull_faces=8000):
     """studio.html, written atomically; returns its size in bytes."""
     text = studio_html(arrays, points, skull_faces)
     atomic_write_text(path, text)
