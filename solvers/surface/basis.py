@@ -85,8 +85,8 @@ def plan_fingerprint(plan) -> dict:
 
 
 def rigid_matrix(rotation_deg=(0.0, 0.0, 0.0), translation_mm=(0.0, 0.0, 0.0), pivot_mm=(0.0, 0.0, 0.0)):
-    """4x4 map p -> R (p - pivot) + pivot + t, R = Rz(yaw) Ry(roll)... as rotations about the
-    model's x, y, z axes by rotation_deg = (rx, ry, rz) degrees, applied x first (R = Rz Ry Rx)."""
+    """4x4 map p -> R (p - pivot) + pivot + t, R = Rz Ry Rx the rotations about the model's x, y
+    and z axes by rotation_deg = (rx, ry, rz) degrees (x first)."""
     rx, ry, rz = (math.radians(a) for a in rotation_deg)
     cx, sx, cy, sy, cz, sz = math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry), math.cos(rz), math.sin(rz)
     Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
@@ -270,8 +270,8 @@ def compute_basis(model, plan, comm=None, quiet=True):
 
 
 def write_basis(path, arrays, attrs, model, model_path, parameters=None):
-    """basis.h5 (rank 0 only; the caller's output claim holds `path`), written to a temporary
-    name and renamed (schema.atomic_path is not needed: the claim's discard handles failure)."""
+    """basis.h5 (rank 0 only; the command's output claim holds `path`): written to a temporary
+    name beside it and renamed, so a failure leaves no half-written basis."""
     from facepetsc.results import FRAME_ATTRS
     frame = {k: model["attrs"][k] for k in FRAME_ATTRS if k in model["attrs"]}
     tmp = f"{os.fspath(path)}.tmp{os.getpid()}"
