@@ -294,10 +294,15 @@ if (skull) traces.push({type: 'mesh3d', x: skull.X, y: skull.Y, z: skull.Z, i: s
 // the camera in front of the face and to its side, the head upright
 const eye = [0, 1, 2].map(i => 1.6 * ANT[i] + 1.2 * LAT[i]);
 const layout = {margin: {l: 0, r: 0, t: 0, b: 0}, uirevision: 'keep',
-                scene: {aspectmode: 'data', camera: {eye: {x: eye[0], y: eye[1], z: eye[2]},
+                // orbit: plotly's default turntable keeps +z up, and a CT's superior may be -z
+                scene: {aspectmode: 'data', dragmode: 'orbit', camera: {eye: {x: eye[0], y: eye[1], z: eye[2]},
                                                      up: {x: SUP[0], y: SUP[1], z: SUP[2]}}}};
 // the axes fixed around everything the controls can reach, so nothing moves out of the box
-const pad = 25, span3 = [X, Y, Z].map(a => [Math.min(...a) - pad, Math.max(...a) + pad]);
+const pad = 25, span3 = [0, 1, 2].map(c => {
+  let lo = Infinity, hi = -Infinity;
+  for (let v = 0; v < nv; v++) { lo = Math.min(lo, init[3 * v + c]); hi = Math.max(hi, init[3 * v + c]); }
+  return [lo - pad, hi + pad];
+});
 ['xaxis', 'yaxis', 'zaxis'].forEach((ax, i) => { layout.scene[ax] = {range: span3[i], autorange: false}; });
 // plotly's own update (Plotly.restyle) recomputes the whole figure (hundreds of ms); the fast path hands
 // the new arrays to the scene's mesh objects and redraws the WebGL scene once, as plotly itself does at
@@ -360,6 +365,7 @@ window.studio = {
     return {x: p.map(q => q[0] / s[0]), y: p.map(q => q[1] / s[1]), z: p.map(q => q[2] / s[2])};
   },
   landmarks: landmarkRows,
+  ranges() { const sc = view._fullLayout.scene; return [sc.xaxis.range, sc.yaxis.range, sc.zaxis.range]; },
   // input-to-redraw time (ms): set a control, wait for plotly and two animation frames
   async timeRedraw(segment, control, values_, frames) {
     const times = [];

@@ -59,11 +59,14 @@ def test_a_control_moves_the_displayed_face_as_the_basis_does(studio):
                 page.evaluate(f"studio.set({seg!r}, {control!r}, {value}).then(() => 1)")
         shown = page.evaluate("studio.displayed()")
         table = page.evaluate("studio.landmarks()")
+        ranges = np.array(page.evaluate("studio.ranges()"))
     moves = {seg: control_matrix(values, frame, b.centers[b.index(seg)]) for seg, values in settings.items()}
     want = b.skin(moves)
     got = np.column_stack([shown["x"], shown["y"], shown["z"]])
     assert np.abs(want - b.skin(None)).max() > 2.0     # the controls moved the face
     np.testing.assert_allclose(got, want, atol=1e-4)
+    # the view's box holds the whole face (the axes are fixed around what the controls reach)
+    assert np.all(got.min(axis=0) > ranges[:, 0]) and np.all(got.max(axis=0) < ranges[:, 1])
     # the landmark table: each landmark's movement as `facepetsc landmarks` measures it
     from facepetsc.outputs.studio import landmark_points
     points = landmark_points(b.skin0, b.tris, b.attrs)
