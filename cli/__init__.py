@@ -140,7 +140,7 @@ OUTPUT_RULES: dict[str, tuple[Output, ...]] = {
 def command_name(args: argparse.Namespace) -> str:
     """The OUTPUT_RULES key of a parsed command line ("render", "bench plate", ...)."""
     if args.command == "plan":
-        return f"plan {args.plan_command}"
+        return f"plan {getattr(args, 'plan_command', None)}"
     return f"bench {args.bench}" if args.command == "bench" else args.command
 
 

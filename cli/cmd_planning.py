@@ -122,7 +122,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     f.add_argument("--max-translation-mm", type=float, default=None, help="bound on each translation component")
     f.add_argument("--max-rotation-deg", type=float, default=None, help="bound on each rotation angle")
     f.add_argument("--out", required=True, help="plan.toml, an ordinary plan (simulate it to check)")
-    f.set_defaults(func=cmd_plan_fit)
+    f.set_defaults(func=cmd_plan_fit, plan_command="fit")   # whatever the group's dest is (OUTPUT_RULES "plan fit")
 
     s = subparsers.add_parser("studio", help="an interactive planner in one offline HTML file, from a basis")
     s.add_argument("basis", help="basis.h5 (facepetsc basis)")
