@@ -10,6 +10,15 @@ from facepetsc.schema import atomic_write_text
 
 
 def cmd_landmarks(args: argparse.Namespace) -> int:
+    if args.bone:
+        from facepetsc.outputs import bone_landmarks
+        rows, frame = bone_landmarks.model_bone_landmarks(args.file)
+        text = bone_landmarks.csv_text(rows) if args.csv else bone_landmarks.text_table(rows, frame) + "\n"
+        if args.csv and args.out:
+            atomic_write_text(args.out, text)
+        else:
+            print(text, end="")
+        return 0
     rows, info = landmarks.result_landmarks(args.file, step=args.step)
     if not args.csv:
         print(landmarks.text_table(rows, info))
@@ -36,7 +45,9 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("landmarks", help="soft-tissue landmark movements (mm) and soft/hard ratios")
-    p.add_argument("file", help="result.h5")
+    p.add_argument("file", help="result.h5 (with --bone: model.h5)")
+    p.add_argument("--bone", action="store_true", help="the bone landmarks a model holds, in the model's "
+                   "coordinates and the clinical frame (docs/landmarks.md)")
     p.add_argument("--step", type=int, default=None, help="step K (1-based; default the last)")
     p.add_argument("--csv", action="store_true", help="CSV instead of the text table")
     p.add_argument("--out", default=None, help="with --csv: write the CSV to this file instead of stdout")

@@ -52,10 +52,19 @@ MODEL_DATASETS = {
     "labels/volume": ("1", "the --labels map on the CT grid (z, y, x; ct_affine): 0 none, N > 0 label N"),
     "skull/label": ("1", "label of the labelled voxel nearest each attachment point (0: none within reach)"),
     "bone/label": ("1", "label of the labelled voxel nearest each bone surface vertex (0: none within reach)"),
+    "bone/part": ("1", "the bone part of each bone surface vertex: 0 none, 1 skull (cranium, maxilla, spine), "
+                       "2 mandible, 3 other bone (hyoid, loose fragments); preprocess/bone_landmarks.py"),
+    "landmarks/bone_names": ("1", "the bone landmarks' names (docs/landmarks.md)"),
+    "landmarks/bone_positions": ("mm", "each bone landmark's position (NaN: not found)"),
+    "landmarks/bone_confidence": ("1", "each bone landmark's confidence in [0, 1] (0: not found)"),
+    "landmarks/bone_status": ("1", "'ok', or 'not found: ' and the reason"),
 }
 # Datasets holding positions and directions: written in the file's coordinate frame (root attribute
 # coordinate_frame; docs/schema.md), mapped there from preprocess's internal frame on writing.
-MODEL_POSITIONS = ("skin/vertices", "skull/vertices", "bone/vertices")
+MODEL_POSITIONS = ("skin/vertices", "skull/vertices", "bone/vertices", "landmarks/bone_positions")
+# root attributes of the clinical frame (preprocess/clinical_frame.py), in the file's frame like the positions
+CLINICAL_FRAME_ATTRS = ("clinical_origin_mm", "clinical_anterior", "clinical_superior", "clinical_left",
+                        "clinical_frame_source", "mid_sagittal_point_mm", "mid_sagittal_normal", "mid_sagittal_rms_mm")
 MODEL_DIRECTIONS = ("skin/normals", "skull/normals", "bone/normals")
 # the root attribute coordinate_frame's values, in words a file of another tool can carry (docs/schema.md)
 COORDINATE_FRAMES = {
@@ -221,3 +230,26 @@ def read_model(path: str | os.PathLike) -> dict[str, Any]:
         if bt.ndim != 2 or bt.shape[1] != 3 or (bt.size and (bt.min() < 0 or bt.max() >= nb)):
             raise SchemaError(f"{path}: bone/triangles must be (mb, 3) indices into {nb} bone vertices")
     return model
+
+
+def clinical_frame(attrs: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, str]:
+    """(origin, anterior, superior, left, source) of a model's or result's clinical frame (root attributes
+    CLINICAL_FRAME_ATTRS; preprocess/clinical_frame.py). A file without them (written before they existed, or
+    by hand) gets its `anterior`/`superior` (the npz convention -y, -z when absent), left = superior x
+    anterior, origin 0, said in `source`."""
+    def vec(name, default):
+        v = np.asarray(attrs.get(name, default), float).ravel()
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise SchemaError(f"root attribute {name} must be a finite 3-vector")
+        return v
+    if "clinical_anterior" in attrs:
+        src = attrs.get("clinical_frame_source", "")
+        src = src.decode() if isinstance(src, bytes) else str(src)
+        a, s, lf = (vec(f"clinical_{n}", None) for n in ("anterior", "superior", "left"))
+        return vec("clinical_origin_mm", (0.0, 0.0, 0.0)), a, s, lf, src
+    a = vec("anterior", (0.0, -1.0, 0.0))
+    a = a / np.linalg.norm(a)
+    s = vec("superior", (0.0, 0.0, -1.0))
+    s = s - (s @ a) * a
+    s = s / np.linalg.norm(s)
+    return np.zeros(3), a, s, np.cross(s, a), "the file's anterior/superior (no clinical frame stored)"

@@ -28,7 +28,7 @@ from facepetsc.schema import (
     write_root_attrs,
 )
 
-from . import bone, meshing, springs, surface, tissue
+from . import bone, bone_landmarks, meshing, springs, surface, tissue
 from .ct_io import Volume, read_labels, read_volume
 from .defaults import FACE_DIRECTIONS
 from .labels import label_points
@@ -148,6 +148,8 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
                                 step=p["stiffness_step_mm"])
     lap("springs")
     model = model_tables(mesh, skull, ranges.theta, face.skin_r, thresholds, table, spr, labels, sp, p)
+    frame_attrs = landmark_tables(hu, sp, face_theta, bone_thr, skull.bone_vertices, model, p)
+    lap("bone_landmarks")
     used = dict(p)
     used.update({"thresholds_used": thresholds, "stiffness_table": {n: table[n] for n in tissue.NAMES},
                  "ntheta": len(ranges.theta), "z_rows": [int(face.rows[0]), int(face.rows[-1])],
@@ -155,7 +157,7 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
     if face.face_range is not None:
         used["face_range"] = face.face_range
     info = {"volume": vol, "geometry": vol.geometry, "times": times, "mesh": mesh.info, "axis_xy": ranges.axis_xy,
-            "R": mesh.radius, "theta_seam": ranges.theta_seam,
+            "R": mesh.radius, "theta_seam": ranges.theta_seam, "clinical_frame": frame_attrs,
             "params": used, "spikes_replaced": int(face.spikes.sum()), "holes_kept": int(face.holes.sum()),
             "streak_replaced": face.streaks,
             "metal_rows": face.metal_rows, "skin_raw": face.skin_raw, "rows": face.rows,
@@ -308,6 +310,21 @@ def skull_attachments(hu: np.ndarray, sp: np.ndarray, skin_v: np.ndarray, tris: 
     return Skull(normals, bone_v, bone_t, teeth, att, smooth)
 
 
+def landmark_tables(hu: np.ndarray, sp: np.ndarray, face_theta: float, bone_thr: float, bone_vertices: np.ndarray,
+                    model: dict[str, np.ndarray], p: dict[str, Any]) -> tuple[dict, dict, dict]:
+    """The `bone_landmarks` stage (preprocess/bone_landmarks.py): the bone landmarks, /bone/part and the
+    clinical frame into `model`; returns the frame's (points, vectors, attrs) for the root attributes."""
+    anterior = np.array([np.cos(face_theta), np.sin(face_theta), 0.0])
+    found = bone_landmarks.find_bone_landmarks(hu, sp, bone_thr, anterior, np.array([0.0, 0.0, -1.0]),
+                                               air_threshold=p["air_threshold"])
+    datasets, points, vectors, attrs = bone_landmarks.model_entries(found, sp, bone_vertices)
+    model.update(datasets)
+    n_found = sum(found.found(n) for n in bone_landmarks.NAMES)
+    log.info("bone landmarks: %d of %d found; clinical frame from %s; mid-sagittal plane mirror RMS %.2f mm",
+             n_found, len(bone_landmarks.NAMES), found.frame_source, found.plane_rms_mm)
+    return points, vectors, attrs
+
+
 def model_tables(mesh: SkinMesh, skull: Skull, theta: np.ndarray, skin_r: np.ndarray, thresholds: np.ndarray,
                  table: dict, spr: dict[str, np.ndarray], labels: np.ndarray | None, sp: np.ndarray,
                  p: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -349,6 +366,11 @@ def write_model(path: str | os.PathLike, model: dict[str, Any], info: dict[str, 
             if vol.source_affine is not None:
                 frame["source_affine"] = np.asarray(vol.source_affine, float)
                 frame["source_orientation"] = describe(vol.source_affine)
+            if "clinical_frame" in info:
+                points, vectors, attrs = info["clinical_frame"]
+                frame.update({k: geo.to_frame(v) for k, v in points.items()})
+                frame.update({k: geo.vectors_to_frame(v) for k, v in vectors.items()})
+                frame.update(attrs)
             write_root_attrs(h5, MODEL_FORMAT, info["params"], source=str(vol.source), source_sha256=vol.sha256,
                              intensity_offset=float(vol.intensity_offset), spacing_mm=np.asarray(vol.spacing, float),
                              volume_shape=np.asarray(vol.shape, np.int64), origin_mm=geo.ct_affine[:3, 3].copy(),
