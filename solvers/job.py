@@ -33,11 +33,11 @@ __all__ = ["ResultJob", "read_inputs"]
 
 def read_inputs(mpicomm: Any, model_path: str, plan_path: str) -> tuple[dict, Any]:
     """(model, plan) of a job, read on every rank in the `input` stage: the model checked
-    (solvers/inputs.py) and the plan checked to move something (plan.load_plan)."""
+    (solvers/inputs.py) and the plan resolved on it and checked to move something (plan.load_plan)."""
     with log_stage("facepetsc: input"):
         model = collective(mpicomm, read_model, model_path)
         collective(mpicomm, validate_model, model, model_path)
-        plan = collective(mpicomm, load_plan, plan_path)
+        plan = collective(mpicomm, load_plan, plan_path, model)     # presets and clinical moves resolved on it
     return model, plan
 
 

@@ -65,8 +65,11 @@ import numpy as np
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger
 
+from .osteotomy import PIVOTS, PRESETS, report_segments, resolve_text
+
 __all__ = ["Plan", "Segment", "Region", "Halfspace", "Boundary", "Material", "MaterialMap", "Loading", "Param",
-           "Kind", "TABLES", "parse_plan", "load_plan", "read_table", "plan_reference", "plan_epilog",
+           "Kind", "TABLES", "parse_plan", "load_plan", "resolve_plan", "LANDMARK_NAMES",
+           "read_table", "plan_reference", "plan_epilog",
            "coefficient_triple", "SPRING_MODELS", "MAX_STEPS", "DEFAULT_FORCE_SCALE", "DEFAULT_TRANSVERSE_RATIO",
            "DEFAULT_RAY_SHARE", "DEFAULT_RAY_HALF_ANGLE_DEG", "DEFAULT_RAY_REACH_MM", "MAX_RAY_REACH_MM",
            "CLINICAL_TRANSLATION_MM", "CLINICAL_ROTATION_DEG"]
@@ -95,6 +98,10 @@ MAX_RAY_REACH_MM = 400.0  # a ray is marched in RAY_STEP_MM steps: memory and ti
 # some degrees; a larger number is more often a typo (80 for 8) or a mistaken frame than a plan.
 CLINICAL_TRANSLATION_MM = 20.0
 CLINICAL_ROTATION_DEG = 30.0
+# the bone landmarks a pivot may name (preprocess/bone_landmarks.py NAMES; tests/test_plan_clinical.py keeps them equal)
+LANDMARK_NAMES = ("nasion", "orbitale_right", "orbitale_left", "porion_right", "porion_left", "ans", "pns", "a_point",
+                  "upper_incisal_tip", "lower_incisal_tip", "b_point", "pogonion", "gnathion", "menton",
+                  "gonion_right", "gonion_left", "condylion_right", "condylion_left")
 
 
 # ---------------------------------------------------------------- how a key is declared and read
@@ -345,11 +352,42 @@ class Segment(Region):
     move of its bone: the rotation about rotation_axis through rotation_center_mm,
     then the translation."""
     name: str | None = key(TEXT, None, "its name in messages and outputs", default_text="segment<N>, N its place")
-    translation_mm: np.ndarray = key(VEC3, (0.0, 0.0, 0.0), "the translation", unit="mm")
-    rotation_deg: float = key(NUMBER, 0.0, "the rotation's angle, right-handed about rotation_axis", unit="degree")
+    translation_mm: np.ndarray = key(VEC3, (0.0, 0.0, 0.0), "the translation, in the model's coordinates (raw; "
+                                     "or advance_mm, impact_mm, shift_mm)", unit="mm")
+    rotation_deg: float = key(NUMBER, 0.0, "the rotation's angle, right-handed about rotation_axis (raw; or "
+                              "pitch_deg, yaw_deg, roll_deg)", unit="degree")
     rotation_axis: np.ndarray = key(VEC3, (1.0, 0.0, 0.0), "the rotation's axis (any length but zero)")
     rotation_center_mm: np.ndarray | None = key(VEC3, None, "a point of the rotation's axis (needed with a rotation)",
                                                 unit="mm")
+    preset: str | None = key(TEXT, None, "an osteotomy whose cutting planes the model's bone landmarks place "
+                             "(docs/plan.md, Presets); the segment's own box/halfspaces/label narrow it",
+                             choices=tuple(PRESETS))
+    cut_mm: float | None = key(NUMBER, None, "the preset's cut, overriding its rule of thumb: lefort1 the height "
+                               "above the upper incisal tip, bsso the split plane's distance in front of the gonia, "
+                               "genioplasty the height above the menton", unit="mm", within=">= 0",
+                               default_text="lefort1 25, bsso 12, genioplasty 10")
+    back_mm: float | None = key(NUMBER, None, "the preset's back plane, overriding its rule: lefort1 behind the upper "
+                                "incisal tip (default: through the PNS, or 50 without one), genioplasty behind the "
+                                "pogonion", unit="mm", within=">= 0", default_text="lefort1 PNS or 50, genioplasty 25")
+    advance_mm: float = key(NUMBER, 0.0, "forward along the clinical anterior (the Frankfort horizontal, porion to "
+                            "orbitale); negative: set back", unit="mm")
+    impact_mm: float = key(NUMBER, 0.0, "up along the clinical superior (an impaction of the maxilla); negative: "
+                           "down (a down-graft)", unit="mm")
+    shift_mm: float = key(NUMBER, 0.0, "to the patient's left; negative: to the right", unit="mm")
+    pitch_deg: float = key(NUMBER, 0.0, "about the patient's left-right axis through the pivot; positive: "
+                           "counter-clockwise seen from the patient's right with the face to the right (the front "
+                           "up; about the condyles the chin goes forward and up)", unit="degree")
+    yaw_deg: float = key(NUMBER, 0.0, "about the clinical superior through the pivot; positive: the front turns "
+                         "towards the patient's left", unit="degree")
+    roll_deg: float = key(NUMBER, 0.0, "about the clinical anterior through the pivot; positive: the patient's right "
+                          "side goes down", unit="degree")
+    pivot: str | None = key(TEXT, None, "the rotations' centre: a bone landmark (docs/landmarks.md), 'condyles' "
+                            "(the condylia's midpoint) or 'incisors' (the incisal tips' midpoint)",
+                            choices=tuple(LANDMARK_NAMES) + PIVOTS)
+    pivot_mm: np.ndarray | None = key(VEC3, None, "the rotations' centre in the model's coordinates (instead of "
+                                      "pivot)", unit="mm")
+    resolved: bool = key(BOOLEAN, False, "written by the job: the raw keys are what the preset and the clinical "
+                         "moves became on the model (solvers/osteotomy.py); not resolved again")
 
     @property
     def what(self):
@@ -366,7 +404,8 @@ class Segment(Region):
         return self.rotation_axis / np.linalg.norm(self.rotation_axis)
 
     def check(self, where):
-        super().check(where)
+        if self.preset is None or self.resolved:
+            super().check(where)
         if np.linalg.norm(self.rotation_axis) == 0:
             raise InputError(f"plan: {where}.rotation_axis must not be zero")
         if self.rotation_deg != 0.0 and self.rotation_center_mm is None:
@@ -385,6 +424,13 @@ class Segment(Region):
 
     def moves(self):
         return bool(np.any(self.translation_mm != 0.0) or self.angle != 0.0)
+
+    @property
+    def unresolved(self):
+        """Whether a preset or a clinical move still waits for the model (resolve_plan)."""
+        clinical = self.preset is not None or any(getattr(self, k) != 0.0 for k in (
+            "advance_mm", "impact_mm", "shift_mm", "pitch_deg", "yaw_deg", "roll_deg"))
+        return clinical and not self.resolved
 
     def matrix(self, fraction=1.0):
         """4x4 rigid transform of `fraction` of the move: transform(p) = (M @ [p, 1])[:3]."""
@@ -574,16 +620,34 @@ def parse_plan(text, folder="."):
     return Plan(segments, boundary, material, loading, text, folder, teeth)
 
 
-def load_plan(path):
-    """The plan of a job, from its file: parsed, and checked to move something (Plan.check_moves;
-    parse_plan alone takes a plan that moves nothing, which the solvers' tests use)."""
+def resolve_plan(plan, model):
+    """The plan with its presets and clinical moves resolved on the model (solvers/osteotomy.py): a new Plan
+    whose text holds what was asked and what it became; the plan itself when nothing needs the model."""
+    if not any(seg.unresolved for seg in plan.segments):
+        return plan
+    return parse_plan(resolve_text(plan.text, model), plan.folder)
+
+
+def load_plan(path, model=None):
+    """The plan of a job, from its file: parsed, its presets and clinical moves resolved on `model`
+    (resolve_plan; refused without one), its segments' bone reported (osteotomy.report_segments), and
+    checked to move something (Plan.check_moves; parse_plan alone takes a plan that moves nothing, which
+    the solvers' tests use)."""
     try:
         with open(path, "rb") as f:
             text = f.read().decode("utf-8")
     except OSError as exc:
         raise InputError(f"plan: cannot read {path}: {exc.strerror}") from None
     plan = parse_plan(text, os.path.dirname(os.path.abspath(path)))
+    if model is not None:
+        plan = resolve_plan(plan, model)
+    waiting = [seg.name for seg in plan.segments if seg.unresolved]
+    if waiting:
+        raise InputError(f"plan: segment(s) {', '.join(map(repr, waiting))} give a preset or clinical move, which "
+                         f"needs the model to resolve")
     plan.check_moves()
+    if model is not None and plan.segments:
+        report_segments(plan, model)
     return plan
 
 
@@ -641,7 +705,35 @@ def plan_reference() -> str:
 
     for name, cls, many in TABLES:
         section(f"[[{name}]]" if many else f"[{name}]", cls)
+    lines += _clinical_reference()
     return "\n".join(lines)
+
+
+def _clinical_reference():
+    """docs/plan.md's sections on the clinical frame, the moves' signs and the presets (solvers/osteotomy.py)."""
+    from . import osteotomy
+    doc = textwrap.dedent(osteotomy.__doc__)
+    moves, presets = doc.split("\nPresets (`preset`)", 1)
+    paragraphs = moves.split("\n\n", 1)[1]
+    out = ["## Moves in the patient's terms: the clinical frame and the signs", "",
+           " ".join(paragraphs.split("\n- ")[0].split()), ""]
+    for item in paragraphs.split("\n- ")[1:]:
+        out.append("- " + " ".join(item.split()))
+    out += ["", "A raw move (translation_mm, rotation_*) is in the model's coordinates and is taken as it is; a "
+            "segment gives its move one way or the other. Example, written by `facepetsc plan new MODEL --preset "
+            "lefort1 --advance 5 --impact 2 --out plan.toml`:", "", "```toml", "[[segment]]", 'name = "maxilla"',
+            'preset = "lefort1"', "advance_mm = 5.0", "impact_mm = 2.0", "```", "",
+            "## Presets", "", "Presets " + " ".join(("(`preset`)" + presets.split("\n- ")[0]).split()), "",
+            "| preset | region | needs | cut_mm | back_mm |", "|---|---|---|---|---|"]
+    for name, (rule, needs, cut, back) in osteotomy.PRESETS.items():
+        out.append(f"| `{name}` | {rule} | {', '.join(needs)} | {cut:g} | {'' if back is None else f'{back:g}'} |")
+    out.append("| `bimax` | `plan new` only: a `lefort1` and a `bsso` segment | both's | | |")
+    out += ["", "Each preset's placement is a rule of thumb (the numbers above, from the teeth's typical root "
+            "lengths); check it on the picture `facepetsc plan show MODEL PLAN --out plan.png` and move it with "
+            "cut_mm / back_mm or narrow it with the segment's own box, halfspaces or label. Before the solve the "
+            "job logs each segment's bone volume and the bone parts it holds, and warns of a segment holding no "
+            "bone or bone of more than one part (a box catching the hyoid, the other jaw).", ""]
+    return out
 
 
 def plan_epilog() -> str:
