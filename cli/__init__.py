@@ -37,11 +37,12 @@ from facepetsc import __version__, log, results
 from facepetsc.errors import FacepetscError, InputError
 from facepetsc.paths import OutputClaim, claim_output
 
-from . import cmd_bench, cmd_outputs, cmd_preprocess, cmd_reports, cmd_simulate
+from . import cmd_bench, cmd_outputs, cmd_plan, cmd_preprocess, cmd_reports, cmd_simulate
 
 # in the order of the pipeline; each has register(subparsers)
 COMMAND_MODULES = (
     cmd_preprocess,   # preprocess, phantom
+    cmd_plan,         # plan new|show (a group: more sub-commands register in cmd_plan.register)
     cmd_simulate,     # simulate
     cmd_outputs,      # render, export, inspect
     cmd_reports,      # landmarks, compare, report
@@ -122,6 +123,8 @@ OUTPUT_RULES: dict[str, tuple[Output, ...]] = {
     "landmarks": (Output("out", ("file",), when="csv"),),
     "compare": (Output("png", ("a", "b"), (".png",)),),
     "report": (Output("out", ("file", "reference")),),
+    "plan new": (Output("out", ("model",), (".toml",)),),
+    "plan show": (Output("out", ("model", "plan"), IMAGE_SUFFIXES),),
     "bench plate": (_bench("csv", "bench_plate.csv"),),
     "bench system": (_bench("csv", lambda args: f"bench_system_np{_ranks()}.csv"),),
     "bench preprocess": (_bench("csv", "bench_preprocess.csv"), Output("picture", suffixes=(".png",))),
@@ -134,8 +137,12 @@ OUTPUT_RULES: dict[str, tuple[Output, ...]] = {
 
 
 def command_name(args: argparse.Namespace) -> str:
-    """The OUTPUT_RULES key of a parsed command line ("render", "bench plate", ...)."""
-    return f"bench {args.bench}" if args.command == "bench" else args.command
+    """The OUTPUT_RULES key of a parsed command line ("render", "bench plate", "plan new", ...)."""
+    if args.command == "bench":
+        return f"bench {args.bench}"
+    if args.command == "plan":
+        return f"plan {args.plan_command}"
+    return args.command
 
 
 def claim_outputs(args: argparse.Namespace) -> list[OutputClaim]:

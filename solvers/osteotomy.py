@@ -20,9 +20,11 @@ each, with the landmarks it needs; `cut_mm` and `back_mm` override the rule-of-t
 
 - lefort1: the maxilla below a plane parallel to the Frankfort horizontal cut_mm (25) above the
   upper incisal tip (the upper canine's apex lies 25-27 mm above its cusp: the cut runs above the
-  apices), above the occlusal plane (midway between the incisal tips' heights), in front of a
-  coronal plane through the PNS (the pterygomaxillary junction: the pterygoid plates stay; without
-  a PNS, back_mm (50) behind the upper incisal tip);
+  apices), above the occlusal plane (through the incisal tips' midpoint, tilted to part the upper
+  jaw's bone from the mandible's best: `occlusal_normal`), in front of a coronal plane through the
+  PNS (the pterygomaxillary junction: the pterygoid plates stay; without a PNS, back_mm (50) behind
+  the upper incisal tip), and, where the mandible's rami or coronoid processes rise above the
+  occlusal plane beside it, between sagittal planes 2 mm medial of them;
 - bsso: the tooth-bearing mandible in front of a coronal plane cut_mm (12) in front of the gonia's
   midpoint (the split lines behind the last molars), below the occlusal plane, above the
   mandibular plane (gonia-menton) lowered by 3 mm (the hyoid below it stays), so the rami and the
@@ -98,8 +100,36 @@ def _hs(point, normal):
     return {"point_mm": [float(x) for x in point], "normal": [float(x) for x in normal]}
 
 
-def preset_halfspaces(preset, marks, frame, cut_mm=None, back_mm=None):
-    """The half-spaces ({point_mm, normal} dicts) of a preset's region (the module's rules)."""
+def occlusal_normal(marks, frame, bone=None):
+    """The occlusal plane's upward normal: through the incisal tips' midpoint, parallel to the left-right axis,
+    tilted (pitch, 1 degree steps within 30) to leave the fewest mandible vertices above it and skull vertices
+    below it (/bone/part) in front of the rami and under the upper incisal tip + 25 mm; the least tilt of the
+    best (Frankfort-parallel when the jaws part cleanly, or without /bone/part)."""
+    _, ant, sup, left, _ = frame
+    if bone is None:
+        return sup
+    vertices, part = bone
+    uit, lit = marks["upper_incisal_tip"], marks["lower_incisal_tip"]
+    mid = 0.5 * (uit + lit)
+    d = np.asarray(vertices, float) - mid
+    a, h, lt = d @ ant, d @ sup, d @ left
+    near = (np.abs(lt) <= 30.0) & (a >= (uit - mid) @ ant - 50.0) & (h <= 25.0) & (h >= -15.0)
+    upper, lower = near & (part == 1), near & (part == 2)
+    best = (np.inf, 0.0)
+    for deg in sorted(range(-30, 31), key=abs):
+        t = np.radians(deg)
+        above = h * np.cos(t) - a * np.sin(t) > 0
+        wrong = int(np.sum(lower & above) + np.sum(upper & ~above))
+        if wrong < best[0]:
+            best = (wrong, t)
+    t = best[1]
+    return np.cos(t) * sup - np.sin(t) * ant
+
+
+def preset_halfspaces(preset, marks, frame, cut_mm=None, back_mm=None, bone=None):
+    """The half-spaces ({point_mm, normal} dicts) of a preset's region (the module's rules); bone: the model's
+    (bone vertices, /bone/part), which places the occlusal plane and keeps the Le Fort I segment in front of the
+    rami."""
     if preset not in PRESETS:
         raise InputError(f"plan: preset must be one of {sorted(PRESETS)}, got {preset!r}")
     _, needs, cut0, back0 = PRESETS[preset]
@@ -111,13 +141,24 @@ def preset_halfspaces(preset, marks, frame, cut_mm=None, back_mm=None):
     if preset in ("lefort1", "bsso"):
         uit, lit = marks["upper_incisal_tip"], marks["lower_incisal_tip"]
         occlusal = 0.5 * (uit + lit)
+        n_occ = occlusal_normal(marks, frame, bone)
     if preset == "lefort1":
         out.append(_hs(uit + cut * sup, -sup))                     # below the cut
-        out.append(_hs(occlusal, sup))                              # above the occlusal plane
-        if "pns" in marks and back_mm is None:
-            out.append(_hs(marks["pns"], ant))                      # in front of the PNS
-        else:
-            out.append(_hs(uit - back * ant, ant))
+        out.append(_hs(occlusal, n_occ))                            # above the occlusal plane
+        back_at = marks["pns"] if "pns" in marks and back_mm is None else uit - back * ant
+        out.append(_hs(back_at, ant))                               # in front of the PNS
+        if bone is not None:
+            # beside the mandible's rami and coronoid processes where they rise above the occlusal plane in the
+            # segment: sagittal planes 2 mm medial of them, each side
+            vertices = np.asarray(bone[0], float)
+            d = vertices - occlusal
+            inside = ((bone[1] == 2) & (d @ n_occ > 0) & ((vertices - back_at) @ ant > 0)
+                      & ((vertices - uit) @ sup <= cut))
+            for sign in (1.0, -1.0):
+                side = inside & (sign * ((vertices - occlusal) @ left) > 10.0)
+                if side.any():
+                    edge = float(np.min(sign * (vertices[side] - occlusal) @ left)) - 2.0
+                    out.append(_hs(occlusal + sign * edge * left, -sign * left))
         return out
     gonia = 0.5 * (marks["gonion_left"] + marks["gonion_right"])
     me = marks["menton"]
@@ -127,7 +168,7 @@ def preset_halfspaces(preset, marks, frame, cut_mm=None, back_mm=None):
     n_mp = n_mp / np.linalg.norm(n_mp)
     if preset == "bsso":
         out.append(_hs(gonia + cut * ant, ant))                     # in front of the split
-        out.append(_hs(occlusal, -sup))                             # below the occlusal plane
+        out.append(_hs(occlusal, -n_occ))                           # below the occlusal plane
     else:                                                           # genioplasty
         out.append(_hs(me + cut * sup, -sup))                       # below the cut
         out.append(_hs(marks["pogonion"] - back * ant, ant))        # the chin's back
@@ -234,7 +275,9 @@ def resolve_text(text, model):
                              f"({', '.join(k for k in RAW_KEYS if k in seg)}): give one")
         if "preset" in seg:
             preset = seg["preset"]
-            hs = preset_halfspaces(preset, marks, frame, seg.get("cut_mm"), seg.get("back_mm"))
+            bone = ((model["bone/vertices"], np.asarray(model["bone/part"])) if "bone/part" in model
+                    and "bone/vertices" in model else None)
+            hs = preset_halfspaces(preset, marks, frame, seg.get("cut_mm"), seg.get("back_mm"), bone)
             seg["halfspaces"] = hs + list(seg.get("halfspaces", []))
         if moved:
             seg.update(clinical_transform(seg, marks, frame, where))

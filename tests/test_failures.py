@@ -341,6 +341,20 @@ CASES = {
     "compare-png-folder-missing": lambda w: (["compare", w.result, w.result, "--png", w.path("none/d.png")],
                                              NO_FOLDER),
     "report-out-folder-missing": lambda w: (["report", w.result, "--out", w.path("none/r.html")], NO_FOLDER),
+    "plan new-out-folder-missing": lambda w: (["plan", "new", w.model, "--preset", "lefort1", "--advance", "3",
+                                               "--out", w.path("none/p.toml")], NO_FOLDER_SPACED),
+    "plan show-out-folder-missing": lambda w: (["plan", "show", w.model, w.plan, "--out", w.path("none/p.png")],
+                                               NO_FOLDER_SPACED),
+    "plan new-out-is-model": lambda w: (["plan", "new", copy_of(w, w.model, "m.toml"), "--preset", "lefort1",
+                                         "--advance", "3", "--out", w.path("m.toml")], IS_INPUT),
+    "plan show-out-is-model": lambda w: (["plan", "show", copy_of(w, w.model, "m.png"), w.plan, "--out",
+                                          w.path("m.png")], IS_INPUT),
+    "plan show-out-is-plan": lambda w: (["plan", "show", w.model, copy_of(w, w.plan, "p.png"), "--out",
+                                         w.path("p.png")], IS_INPUT),
+    "plan-new-preset-needs-landmarks": lambda w: (["plan", "new", w.model, "--preset", "genioplasty", "--advance",
+                                                   "3"], r"needs the bone landmark\(s\) menton"),
+    "plan-clinical-move-needs-model-landmarks": lambda w: (sim(w, plan=w.plan_file(
+        '[[segment]]\npreset = "bsso"\nadvance_mm = 4\n')), r"preset 'bsso' needs the bone landmark\(s\)"),
     "bench-csv-folder-missing": lambda w: (["bench", "plate", "--levels", "1", "--csv", w.path("none/b.csv")],
                                            NO_FOLDER),
     # ... no output is an input (by any name: a copy named like the output) ...
@@ -379,6 +393,7 @@ CASES = {
                                             r"/springs/skull_vertex row 0 is 1000000, outside 0\.\.\d+"),
 }
 NO_FOLDER = r"cannot write in \S*/none\S*: no such folder"
+NO_FOLDER_SPACED = r"cannot write in .*/none: no such folder"     # a case of a two-word command: a space in its path
 IS_INPUT = r"is an input of this command"
 LOCKED = r"being written by another run"
 # the CASES that hold a rule of the output policy under an older name: command-option-is-input -> case

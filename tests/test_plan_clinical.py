@@ -208,3 +208,36 @@ def test_segments_bone_is_reported(model_path, rank0, caplog):
                      "translation_mm = [0, -1, 0]\n")
     _, ok = osteotomy.segment_report(one, model)
     assert ok == []
+
+
+def test_plan_new_and_show(model_path, tmp_path, capsys):
+    """`plan new` writes a commented plan that parses to what it says (and records what it becomes on the
+    model); `plan show` draws it; a preset the model cannot place, or no move, is refused in one line."""
+    out = tmp_path / "lf1.toml"
+    assert cli.main(["plan", "new", model_path, "--preset", "lefort1", "--advance", "5", "--impact", "2",
+                     "--out", str(out), "-q"]) == 0
+    text = out.read_text()
+    assert text.startswith("# Le Fort I: advance 5.0 mm, impact 2.0 mm.") and "docs/plan.md" in text
+    assert "# pitch_deg = 0.0" in text and "On this model" in text
+    model = read_model(model_path)
+    plan = load_plan(str(out), model)
+    seg = plan.segments[0]
+    assert seg.preset == "lefort1" and seg.advance_mm == 5.0 and seg.impact_mm == 2.0 and seg.resolved
+    _, ant, sup, _, _ = clinical_frame(model["attrs"])
+    assert np.allclose(seg.translation_mm, 5 * ant + 2 * sup)
+    png = tmp_path / "plan.png"
+    assert cli.main(["plan", "show", model_path, str(out), "--out", str(png), "-q"]) == 0
+    import cv2
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[0] > 400 and img.shape[1] > 800
+    # the segment's colour is in the picture (tab:red, BGR about (40, 39, 214))
+    red = np.all(np.abs(img.astype(int) - [40, 39, 214]) < 40, axis=2)
+    assert red.sum() > 50
+    capsys.readouterr()
+    assert cli.main(["plan", "new", model_path, "--preset", "bsso", "--advance", "5"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "gonion" in err[0]
+    assert cli.main(["plan", "new", model_path, "--preset", "lefort1"]) == 2
+    assert "give a move" in capsys.readouterr().err
+    assert cli.main(["plan", "new", model_path, "--preset", "lefort1", "--pitch", "2"]) == 2
+    assert "--pivot" in capsys.readouterr().err
