@@ -752,9 +752,12 @@ def landmark_reference() -> str:
               "frontal bone's lower end, 0.3). 0 and a reason: not found.", "",
               "Measured (tests/test_bone_landmarks.py): on a phantom with orbits, ear canals and a chin underside "
               "at known places, within 2 mm; on the shipped CT (2 mm slices, dental metal) the midline order holds "
-              "and each left/right pair mirrors within 5 mm; the CT turned 10 degrees about each axis moves the "
-              "clinical frame with it within 2.5 degrees (landmarks by 2-10 mm: the 2 mm slices resampled, and "
-              "the weak ones, B point and nasion, more).", "",
+              "and each left/right pair mirrors within 5 mm; the CT turned 10 degrees about each axis "
+              "(tests/test_clinical_frame.py) moves the clinical frame with it within 3.5 degrees (a 2 mm slice is "
+              "1.4 degrees on the porion-orbitale line) and a clinical move (advance 5, impact 2, shift 1, pitch 3 "
+              "about the condyles) moves the chin by the same vector in the clinical frame within 0.6 mm; the "
+              "landmarks themselves move by 2-10 mm (the 2 mm slices resampled; the weak ones, B point and nasion, "
+              "more).", "",
               "## The landmarks", "", "| name | label | rule | source |", "|---|---|---|---|"]
     for name, label, rule, source in LANDMARKS:
         lines.append(f"| `{name}` | {label} | {rule} | {source} |")

@@ -732,7 +732,10 @@ def _clinical_reference():
             "lengths); check it on the picture `facepetsc plan show MODEL PLAN --out plan.png` and move it with "
             "cut_mm / back_mm or narrow it with the segment's own box, halfspaces or label. Before the solve the "
             "job logs each segment's bone volume and the bone parts it holds, and warns of a segment holding no "
-            "bone or bone of more than one part (a box catching the hyoid, the other jaw).", ""]
+            "bone or bone of more than one part (a box catching the hyoid, the other jaw).", "",
+            "Each preset on the shipped CT (`run/plans/cthead_*` plans; `plan show`):", "",
+            "![Le Fort I](plan_lefort1_cthead.png)", "", "![BSSO](plan_bsso_cthead.png)", "",
+            "![Genioplasty](plan_genioplasty_cthead.png)", ""]
     return out
 
 
