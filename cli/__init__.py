@@ -120,7 +120,7 @@ OUTPUT_RULES: dict[str, tuple[Output, ...]] = {
     "render": (Output("out", ("file",), IMAGE_SUFFIXES),),
     # --out DIR/ (or an existing DIR) writes DIR/<result name>_*; without --out beside the result
     "export": (Output("out", ("file",), folder_ok=True, files=_export_files),),
-    "landmarks": (Output("out", ("file",), when="csv"),),
+    "landmarks": (Output("out", ("file",), when="csv"), Output("png", ("file",), (".png",), when="bone")),
     "compare": (Output("png", ("a", "b"), (".png",)),),
     "report": (Output("out", ("file", "reference")),),
     "plan new": (Output("out", ("model",), (".toml",)),),

@@ -10,9 +10,14 @@ from facepetsc.schema import atomic_write_text
 
 
 def cmd_landmarks(args: argparse.Namespace) -> int:
+    if args.png and not args.bone:
+        from facepetsc.errors import InputError
+        raise InputError("--png draws the bone landmarks of a model: give --bone")
     if args.bone:
         from facepetsc.outputs import bone_landmarks
         rows, frame = bone_landmarks.model_bone_landmarks(args.file)
+        if args.png:
+            bone_landmarks.landmark_picture(args.file, args.png)
         text = bone_landmarks.csv_text(rows) if args.csv else bone_landmarks.text_table(rows, frame) + "\n"
         if args.csv and args.out:
             atomic_write_text(args.out, text)
@@ -48,6 +53,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("file", help="result.h5 (with --bone: model.h5)")
     p.add_argument("--bone", action="store_true", help="the bone landmarks a model holds, in the model's "
                    "coordinates and the clinical frame (docs/landmarks.md)")
+    p.add_argument("--png", default=None, help="with --bone: the landmarks labelled on the skull, profile and "
+                   "frontal views (PNG)")
     p.add_argument("--step", type=int, default=None, help="step K (1-based; default the last)")
     p.add_argument("--csv", action="store_true", help="CSV instead of the text table")
     p.add_argument("--out", default=None, help="with --csv: write the CSV to this file instead of stdout")

@@ -3,6 +3,7 @@
 (mm from its origin along anterior, superior, left; docs/landmarks.md)."""
 import csv
 import io
+import os
 
 import numpy as np
 
@@ -68,3 +69,21 @@ def text_table(rows, frame):
         else:
             lines.append(fmt.format(r["landmark"], f"{r['confidence']:.2f}", *(_cell(r, c) for c in COLUMNS[3:]), ""))
     return "\n".join(lines)
+
+
+def landmark_picture(path, out, dpi=100):
+    """The model's bone landmarks labelled on its skull, profile and frontal views (outputs/plan_show.py's
+    drawing, no segment): a PNG."""
+    from facepetsc.schema import read_model
+
+    from .plan_show import PlanPicture, draw_plan
+    rows, frame = model_bone_landmarks(path)
+    model = read_model(path)
+    if "bone/vertices" not in model:
+        raise InputError(f"{path}: the model holds no bone surface")
+    marks = {r["landmark"]: np.array([r["x"], r["y"], r["z"]]) for r in rows if "x" in r}
+    vertices = np.asarray(model["bone/vertices"], float)
+    missing = [r["landmark"] for r in rows if "x" not in r]
+    title = f"bone landmarks of {os.path.basename(str(path))} (clinical frame: {frame[4]})" + (
+        f"\nnot found: {', '.join(missing)}" if missing else "")
+    draw_plan(PlanPicture(vertices, np.full(len(vertices), -1), frame[:4], [], marks, title), out, dpi=dpi)

@@ -117,9 +117,11 @@ def draw_plan(picture: PlanPicture, out: str, dpi: int = 110) -> None:
         ax.grid(True, alpha=0.3)
     handles = [plt.Line2D([], [], marker="o", ls="", color=COLOURS[s % len(COLOURS)],
                           label=f"{sp.name}: {sp.words}") for s, sp in enumerate(picture.segments)]
-    handles.append(plt.Line2D([], [], marker="o", ls="", color="0.75", label="fixed bone"))
-    handles.append(plt.Line2D([], [], ls="--", color="k", label="cut planes"))
-    handles.append(plt.Line2D([], [], marker="*", ls="", color="k", ms=10, label="pivot"))
+    handles.append(plt.Line2D([], [], marker="o", ls="", color="0.75",
+                              label="fixed bone" if picture.segments else "bone surface"))
+    if picture.segments:
+        handles.append(plt.Line2D([], [], ls="--", color="k", label="cut planes"))
+        handles.append(plt.Line2D([], [], marker="*", ls="", color="k", ms=10, label="pivot"))
     fig.legend(handles=handles, loc="lower center", ncol=2, fontsize=9, frameon=False)
     fig.suptitle(picture.title, fontsize=11)
     fig.tight_layout(rect=(0, 0.1, 1, 0.96))

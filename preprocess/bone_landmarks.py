@@ -758,6 +758,8 @@ def landmark_reference() -> str:
               "about the condyles) moves the chin by the same vector in the clinical frame within 0.6 mm; the "
               "landmarks themselves move by 2-10 mm (the 2 mm slices resampled; the weak ones, B point and nasion, "
               "more).", "",
+              "On the shipped CT (`facepetsc landmarks --bone cthead_model.h5 --png docs/landmarks_cthead.png`):", "",
+              "![bone landmarks on the shipped CT](landmarks_cthead.png)", "",
               "## The landmarks", "", "| name | label | rule | source |", "|---|---|---|---|"]
     for name, label, rule, source in LANDMARKS:
         lines.append(f"| `{name}` | {label} | {rule} | {source} |")

@@ -20,7 +20,7 @@ import numpy as np
 
 from facepetsc.paths import claim_result
 from facepetsc.results import FRAME_ATTRS, ResultWriter, xdmf_paths
-from facepetsc.schema import read_model, sha256_file
+from facepetsc.schema import CLINICAL_FRAME_ATTRS, read_model, sha256_file
 
 from .checks import options_in_effect
 from .inputs import validate_model
@@ -80,7 +80,7 @@ class ResultJob:
         self.plan = plan
 
         def create():
-            frame = {k: model["attrs"][k] for k in FRAME_ATTRS if k in model["attrs"]}
+            frame = {k: model["attrs"][k] for k in FRAME_ATTRS + CLINICAL_FRAME_ATTRS if k in model["attrs"]}
             common = {**frame, "model_path": os.path.abspath(self.model_path),
                       "model_sha256": sha256_file(self.model_path), "plan": plan.text,
                       "petsc_options": json.dumps(options_in_effect()), "ranks": self.mpicomm.size,

@@ -166,6 +166,13 @@ def test_landmarks_bone_command(model_path, tmp_path, capsys):
         assert (r["x"] == "") == (not np.all(np.isfinite(p)))
         if r["x"]:
             assert abs(float(r["x"]) - p[0]) < 0.006
+    png = tmp_path / "bone.png"
+    assert cli.main(["landmarks", "--bone", model_path, "--png", str(png)]) == 0
+    import cv2
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[1] > 800 and (img < 60).all(axis=2).sum() > 100   # dark labels and dots
+    assert cli.main(["landmarks", model_path, "--png", str(png)]) == 2
+    assert "give --bone" in capsys.readouterr().err
     bare = tmp_path / "bare.h5"
     with h5py.File(model_path) as src, h5py.File(bare, "w") as dst:
         for k, v in src.attrs.items():

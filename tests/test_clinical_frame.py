@@ -73,3 +73,47 @@ def test_turned_head_same_frame_same_move(ct, axis):
     there = _move_in_clinical(turned, centre + rot @ (pog - centre))
     assert np.linalg.norm(here) > 5.0
     assert np.linalg.norm(here - there) <= 0.6, (here, there)
+
+
+def test_feet_first_and_head_first_dicom_same_movement_in_the_clinical_frame(tmp_path):
+    """The skull phantom written as a head-first and as a feet-first DICOM series: the same clinical frame and
+    landmarks in LPS, and the same preset and move (Le Fort I, advance 4, impact 1.5) give the same soft-tissue
+    movement in the clinical frame."""
+    from ct_inputs import VARIANTS, phantom_affine, variant
+    from mpi4py import MPI
+    from skull_phantom import SkullPhantom
+
+    from facepetsc import cli
+    from facepetsc.preprocess.dicom import write_dicom
+    from facepetsc.results import ResultFile
+    from facepetsc.schema import clinical_frame, read_model
+    rank = MPI.COMM_WORLD.rank
+    sp = SkullPhantom()
+    hu = np.round(sp.volume()).astype(np.int16)
+    a0 = phantom_affine(sp.ph.spacing)
+    plan = tmp_path / "plan.toml"
+    plan.write_text('[[segment]]\nname = "maxilla"\npreset = "lefort1"\nadvance_mm = 4\nimpact_mm = 1.5\n'
+                    '[boundary]\nmode = "auto"\nmargin_mm = 15.0\n[loading]\nspring_model = "coupled"\n')
+    moved, frames, marks = {}, {}, {}
+    for name in ("axial feet-to-head HFS (usual DICOM order)", "axial FFS"):
+        tag = "ffs" if "FFS" in name else "hfs"
+        v, a = variant(hu, a0, *VARIANTS[name])
+        write_dicom(tmp_path / tag, v, a)
+        model_path, out = str(tmp_path / f"{tag}.h5"), str(tmp_path / f"{tag}_result.h5")
+        assert cli.main(["preprocess", str(tmp_path / tag), "--out", model_path, "--triangles", "1200", "-q"]) == 0
+        assert cli.main(["simulate", model_path, "--plan", str(plan), "--out", out, "-q", "--overwrite"]) == 0
+        model = read_model(model_path)
+        frames[tag] = clinical_frame(model["attrs"])
+        marks[tag] = model["landmarks/bone_positions"]
+        if rank == 0:                          # the job writes its result on rank 0
+            with ResultFile(out) as r:
+                d = r.step(r.steps[-1])["displacement"]
+            _, ant, sup, left, _ = frames[tag]
+            moved[tag] = np.column_stack([d @ ant, d @ sup, d @ left])
+    assert frames["hfs"][4] == frames["ffs"][4] == FRANKFORT
+    for x, y in zip(frames["hfs"][:4], frames["ffs"][:4]):
+        assert np.allclose(x, y, atol=1e-9)
+    assert np.allclose(np.nan_to_num(marks["hfs"], nan=-1), np.nan_to_num(marks["ffs"], nan=-1), atol=1e-9)
+    if rank == 0:
+        assert np.max(np.abs(moved["hfs"][:, 0])) > 1.0                     # the face moved forward
+        assert np.max(np.abs(moved["hfs"] - moved["ffs"])) <= 1e-6

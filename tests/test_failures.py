@@ -341,6 +341,8 @@ CASES = {
     "compare-png-folder-missing": lambda w: (["compare", w.result, w.result, "--png", w.path("none/d.png")],
                                              NO_FOLDER),
     "report-out-folder-missing": lambda w: (["report", w.result, "--out", w.path("none/r.html")], NO_FOLDER),
+    "landmarks-png-is-file": lambda w: (["landmarks", "--bone", copy_of(w, w.model, "m.png"), "--png",
+                                         w.path("m.png")], IS_INPUT),
     "plan new-out-folder-missing": lambda w: (["plan", "new", w.model, "--preset", "lefort1", "--advance", "3",
                                                "--out", w.path("none/p.toml")], NO_FOLDER_SPACED),
     "plan show-out-folder-missing": lambda w: (["plan", "show", w.model, w.plan, "--out", w.path("none/p.png")],

@@ -184,6 +184,7 @@ def test_preset_plan_equals_the_hand_written_plan(model_path, tmp_path, comm):
     assert np.mean(db[moved] @ ant) > 0.5 and np.mean(db[moved] @ sup) > 0.2
     with h5py.File(b) as h5:
         text = h5.attrs["plan"]
+        assert np.allclose(h5.attrs["clinical_anterior"], ant)         # the result carries the clinical frame
     text = text.decode() if isinstance(text, bytes) else text
     assert text.startswith("# Le Fort I.") and "resolved = true" in text and "advance_mm = 4" in text
     assert "translation_mm" in text and "halfspaces" in text
