@@ -741,7 +741,8 @@ def _clinical_reference():
 
 def plan_epilog() -> str:
     """The plan's tables and keys for `facepetsc simulate --help`."""
-    lines = ["plan (TOML; every key with its default and range: docs/plan.md):"]
+    lines = ["plan (TOML; every key with its default, unit, range and sign, the presets and the clinical frame: "
+             "docs/plan.md):"]
     for name, cls, many in TABLES:
         table = f"[[{name}]]" if many else f"[{name}]"
         lines += textwrap.wrap(f"{table} " + ", ".join(f.name for f in fields(cls)), 100,
