@@ -78,13 +78,15 @@ class ResultJob:
             parameters: the job's parameters (root attribute `parameters`).
         """
         self.plan = plan
+        plan.say_report()                           # each segment's bone, before the first step (rank 0 speaks)
 
         def create():
             frame = {k: model["attrs"][k] for k in FRAME_ATTRS + CLINICAL_FRAME_ATTRS if k in model["attrs"]}
             common = {**frame, "model_path": os.path.abspath(self.model_path),
                       "model_sha256": sha256_file(self.model_path), "plan": plan.text,
                       "petsc_options": json.dumps(options_in_effect()), "ranks": self.mpicomm.size,
-                      "steps": plan.loading.steps}
+                      "steps": plan.loading.steps, "segment_report": json.dumps(list(plan.report[0])),
+                      "segment_warnings": json.dumps(list(plan.report[1]))}
             self.writer = ResultWriter.create(self.out, initial, {**common, **attrs}, parameters, model=self.model)
         with log_stage("facepetsc: output"):
             on_root(self.mpicomm, create)

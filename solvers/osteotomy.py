@@ -53,8 +53,8 @@ from facepetsc.schema import clinical_frame
 
 log = get_logger(__name__)
 
-__all__ = ["PRESETS", "PIVOTS", "CLINICAL_KEYS", "landmarks_of", "preset_halfspaces", "clinical_transform",
-           "resolve_text", "segment_report", "toml_text"]
+__all__ = ["PRESETS", "PIVOTS", "CLINICAL_KEYS", "landmarks_of", "preset_halfspaces", "occlusal_normal",
+           "clinical_transform", "resolve_text", "segment_report", "toml_text"]
 
 # preset -> (rule, landmarks needed, default cut_mm, default back_mm)
 PRESETS = {
@@ -282,7 +282,7 @@ def resolve_text(text, model):
         if moved:
             seg.update(clinical_transform(seg, marks, frame, where))
         seg["resolved"] = True
-    log.info("plan: presets and clinical moves resolved in the clinical frame from %s", frame[4])
+    log.debug("plan: presets and clinical moves resolved in the clinical frame from %s", frame[4])
     return _leading_comments(text) + "# resolved on the model (solvers/osteotomy.py): what was asked (preset, " \
         "advance_mm, ...) and what it became (halfspaces, translation_mm, rotation_*)\n" + toml_text(data)
 
@@ -333,15 +333,5 @@ def segment_report(plan, model):
             problems.append(f"segment {segment.name!r} holds bone of more than one part ("
                             + ", ".join(f"{p} {100 * shares[p]:.0f} %" for p in mixed)
                             + "): its region catches bone it should not (the hyoid, the other jaw?)")
-    return lines, problems
-
-
-def report_segments(plan, model):
-    """segment_report logged before the solve: each segment's line, a warning for each problem."""
-    lines, problems = segment_report(plan, model)
-    for line in lines:
-        log.info("plan: %s", line)
-    for problem in problems:
-        log.warning("plan: %s", problem)
     return lines, problems
 

@@ -53,6 +53,7 @@ Example (run/plans/*.toml)::
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import textwrap
@@ -65,7 +66,7 @@ import numpy as np
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger
 
-from .osteotomy import PIVOTS, PRESETS, report_segments, resolve_text
+from .osteotomy import PIVOTS, PRESETS, resolve_text, segment_report
 
 __all__ = ["Plan", "Segment", "Region", "Halfspace", "Boundary", "Material", "MaterialMap", "Loading", "Param",
            "Kind", "TABLES", "parse_plan", "load_plan", "resolve_plan", "LANDMARK_NAMES",
@@ -539,6 +540,17 @@ class Plan:
     text: str = ""
     folder: str = "."
     teeth: tuple[Region, ...] = ()
+    # what each segment holds (osteotomy.segment_report: lines, problems), found by load_plan with the model;
+    # the job says it before the first step (solvers/job.py ResultJob.create), once its inputs have passed
+    report: tuple[tuple[str, ...], tuple[str, ...]] = ((), ())
+
+    def say_report(self):
+        """Log the segments' report: a line each, a warning for each problem."""
+        lines, problems = self.report
+        for line in lines:
+            log.info("plan: %s", line)
+        for problem in problems:
+            log.warning("plan: %s", problem)
 
     def resolve(self, path):
         """A path from the plan, relative to the plan's folder."""
@@ -630,7 +642,7 @@ def resolve_plan(plan, model):
 
 def load_plan(path, model=None):
     """The plan of a job, from its file: parsed, its presets and clinical moves resolved on `model`
-    (resolve_plan; refused without one), its segments' bone reported (osteotomy.report_segments), and
+    (resolve_plan; refused without one), its segments' bone found (osteotomy.segment_report: Plan.report), and
     checked to move something (Plan.check_moves; parse_plan alone takes a plan that moves nothing, which
     the solvers' tests use)."""
     try:
@@ -647,7 +659,8 @@ def load_plan(path, model=None):
                          f"needs the model to resolve")
     plan.check_moves()
     if model is not None and plan.segments:
-        report_segments(plan, model)
+        lines, problems = segment_report(plan, model)
+        plan = dataclasses.replace(plan, report=(tuple(lines), tuple(problems)))
     return plan
 
 

@@ -188,6 +188,10 @@ def test_preset_plan_equals_the_hand_written_plan(model_path, tmp_path, comm):
     text = text.decode() if isinstance(text, bytes) else text
     assert text.startswith("# Le Fort I.") and "resolved = true" in text and "advance_mm = 4" in text
     assert "translation_mm" in text and "halfspaces" in text
+    import json
+    with h5py.File(b) as h5:                                              # the segment's bone, in the result
+        report = json.loads(h5.attrs["segment_report"])
+    assert len(report) == 1 and "'maxilla'" in report[0] and "cm^3 of bone" in report[0]
     segment = parse_plan(text).segments[0]
     assert np.allclose(segment.translation_mm, 4.0 * ant + 2.0 * sup) and not segment.unresolved
 
@@ -199,8 +203,10 @@ def test_segments_bone_is_reported(model_path, rank0, caplog):
     both = parse_plan("[[segment]]\nname = \"jaws\"\nbox_min_mm = [0, 0, 40]\nbox_max_mm = [96, 47.5, 96]\n"
                       "translation_mm = [0, -1, 0]\n[[segment]]\nname = \"air\"\nbox_min_mm = [-50, -50, -50]\n"
                       "box_max_mm = [-40, -40, -40]\ntranslation_mm = [0, -1, 0]\n")
+    lines, problems = osteotomy.segment_report(both, model)
+    import dataclasses
     with caplog.at_level(logging.INFO):
-        lines, problems = osteotomy.report_segments(both, model)
+        dataclasses.replace(both, report=(tuple(lines), tuple(problems))).say_report()
     assert any("more than one part" in p and "'jaws'" in p for p in problems)
     assert any("'air' holds no bone" in p for p in problems)
     assert "cm^3 of bone" in lines[0] and "skull" in lines[0] and "mandible" in lines[0]
