@@ -43,11 +43,12 @@ from facepetsc import __version__, log, results  # noqa: E402
 from facepetsc.errors import FacepetscError, InputError
 from facepetsc.paths import OutputClaim, claim_output
 
-from . import cmd_bench, cmd_outputs, cmd_planning, cmd_preprocess, cmd_reports, cmd_simulate
+from . import cmd_bench, cmd_outputs, cmd_plan, cmd_planning, cmd_preprocess, cmd_reports, cmd_simulate
 
 # in the order of the pipeline; each has register(subparsers)
 COMMAND_MODULES = (
     cmd_preprocess,   # preprocess, phantom
+    cmd_plan,         # plan new|show (a group: more sub-commands register in cmd_plan.register)
     cmd_simulate,     # simulate
     cmd_outputs,      # render, export, inspect
     cmd_reports,      # landmarks, compare, report
@@ -126,12 +127,14 @@ OUTPUT_RULES: dict[str, tuple[Output, ...]] = {
     "render": (Output("out", ("file",), IMAGE_SUFFIXES),),
     # --out DIR/ (or an existing DIR) writes DIR/<result name>_*; without --out beside the result
     "export": (Output("out", ("file",), folder_ok=True, files=_export_files),),
-    "landmarks": (Output("out", ("file",), when="csv"),),
+    "landmarks": (Output("out", ("file",), when="csv"), Output("png", ("file",), (".png",), when="bone")),
     "compare": (Output("png", ("a", "b"), (".png",)),),
     "report": (Output("out", ("file", "reference")),),
     "basis": (Output("out", ("model", "plan"), (".h5",)),),
     "plan fit": (Output("out", ("basis",), (".toml",)),),
     "studio": (Output("out", ("basis",), (".html", ".htm")),),
+    "plan new": (Output("out", ("model",), (".toml",)),),
+    "plan show": (Output("out", ("model", "plan"), IMAGE_SUFFIXES),),
     "bench plate": (_bench("csv", "bench_plate.csv"),),
     "bench system": (_bench("csv", lambda args: f"bench_system_np{_ranks()}.csv"),),
     "bench preprocess": (_bench("csv", "bench_preprocess.csv"), Output("picture", suffixes=(".png",))),
@@ -145,10 +148,12 @@ OUTPUT_RULES: dict[str, tuple[Output, ...]] = {
 
 
 def command_name(args: argparse.Namespace) -> str:
-    """The OUTPUT_RULES key of a parsed command line ("render", "bench plate", ...)."""
+    """The OUTPUT_RULES key of a parsed command line ("render", "bench plate", "plan new", ...)."""
+    if args.command == "bench":
+        return f"bench {args.bench}"
     if args.command == "plan":
-        return f"plan {getattr(args, 'plan_command', None)}"
-    return f"bench {args.bench}" if args.command == "bench" else args.command
+        return f"plan {args.plan_command}"
+    return args.command
 
 
 def claim_outputs(args: argparse.Namespace) -> list[OutputClaim]:

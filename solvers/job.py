@@ -20,7 +20,7 @@ import numpy as np
 
 from facepetsc.paths import claim_result
 from facepetsc.results import FRAME_ATTRS, ResultWriter, xdmf_paths
-from facepetsc.schema import read_model, sha256_file
+from facepetsc.schema import CLINICAL_FRAME_ATTRS, read_model, sha256_file
 
 from .checks import options_in_effect
 from .inputs import validate_model
@@ -33,11 +33,11 @@ __all__ = ["ResultJob", "read_inputs"]
 
 def read_inputs(mpicomm: Any, model_path: str, plan_path: str) -> tuple[dict, Any]:
     """(model, plan) of a job, read on every rank in the `input` stage: the model checked
-    (solvers/inputs.py) and the plan checked to move something (plan.load_plan)."""
+    (solvers/inputs.py) and the plan resolved on it and checked to move something (plan.load_plan)."""
     with log_stage("facepetsc: input"):
         model = collective(mpicomm, read_model, model_path)
         collective(mpicomm, validate_model, model, model_path)
-        plan = collective(mpicomm, load_plan, plan_path)
+        plan = collective(mpicomm, load_plan, plan_path, model)     # presets and clinical moves resolved on it
     return model, plan
 
 
@@ -78,13 +78,15 @@ class ResultJob:
             parameters: the job's parameters (root attribute `parameters`).
         """
         self.plan = plan
+        plan.say_report()                           # each segment's bone, before the first step (rank 0 speaks)
 
         def create():
-            frame = {k: model["attrs"][k] for k in FRAME_ATTRS if k in model["attrs"]}
+            frame = {k: model["attrs"][k] for k in FRAME_ATTRS + CLINICAL_FRAME_ATTRS if k in model["attrs"]}
             common = {**frame, "model_path": os.path.abspath(self.model_path),
                       "model_sha256": sha256_file(self.model_path), "plan": plan.text,
                       "petsc_options": json.dumps(options_in_effect()), "ranks": self.mpicomm.size,
-                      "steps": plan.loading.steps}
+                      "steps": plan.loading.steps, "segment_report": json.dumps(list(plan.report[0])),
+                      "segment_warnings": json.dumps(list(plan.report[1]))}
             self.writer = ResultWriter.create(self.out, initial, {**common, **attrs}, parameters, model=self.model)
         with log_stage("facepetsc: output"):
             on_root(self.mpicomm, create)
