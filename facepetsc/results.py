@@ -203,13 +203,15 @@ def check_bone_reference(h5: h5py.File, path: str) -> None:
     if not isinstance(link, h5py.ExternalLink):
         return
     from .schema import sha256_file
-    # the link names the model relative to the result's folder (a folder moved whole keeps working);
-    # HDF5 resolves it the same way, against the parent file's directory
-    source = link.filename if os.path.isabs(link.filename) else \
-        os.path.join(os.path.dirname(os.path.abspath(path)), link.filename)
+    # HDF5 opens the link's absolute path, else the file of that name in the result's folder (a case
+    # folder moved whole keeps working): check the one it will read
+    source = link.filename
+    beside = os.path.join(os.path.dirname(os.path.abspath(path)), os.path.basename(source))
+    if not os.path.exists(source) and os.path.exists(beside):
+        source = beside
     if not os.path.exists(source):
         raise InputError(f"{path}: its bone surface is its model's, {source}, which is gone (a result reads the "
-                         "bone from the model it was run on: keep the model where it was, relative to the result)")
+                         "bone from the model it was run on: keep the model where it was, or beside the result)")
     sha = h5["bone"].attrs.get("model_sha256")
     sha = sha.decode() if isinstance(sha, bytes) else sha
     if sha is not None and sha256_file(source) != str(sha):
@@ -243,8 +245,7 @@ class ResultWriter:
         for name, data in initial.items():
             if source is not None and name in BONE_LINKED:
                 h5.require_group("bone")
-                h5[name] = h5py.ExternalLink(os.path.relpath(source, os.path.dirname(os.path.abspath(tmp))),
-                                             "/" + name)
+                h5[name] = h5py.ExternalLink(source, "/" + name)
                 continue
             write_dataset(h5, name, data, table=RESULT_DATASETS,
                           data_options=BONE_STORAGE if name.startswith("bone/") and np.size(data) > 1 else None)
