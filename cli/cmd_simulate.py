@@ -30,7 +30,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             from facepetsc.solvers.volume.simulate import run_volume_simulation
         run_volume_simulation(args.model, args.plan, args.out, voxel_mm=args.voxel_mm, poisson=args.poisson,
                               margin_mm=args.margin_mm, teeth=args.teeth, moduli=args.moduli, cut=args.cut,
-                              quiet=False, overwrite=args.overwrite)
+                              quiet=False, overwrite=args.overwrite, material=args.material)
         return 0
     with log_stage("facepetsc: start-up"):
         from facepetsc.solvers.surface.simulate import run_simulation
@@ -67,4 +67,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the region's cut faces: fixed (default) or traction-free (bounds what the cut does)")
     v.add_argument("--moduli", choices=("table", "homogeneous"), default="table",
                    help="Young's moduli: the model's stiffness table (seed Table 1) or one for all soft tissue")
+    v.add_argument("--material", choices=("linear", "neo-hookean"), default="linear",
+                   help="linear: small-strain elasticity (default); neo-hookean: Total-Lagrangian near-incompressible "
+                        "neo-Hookean, Newton through PETSc SNES (-snes_* options; docs/volume.md)")
     p.set_defaults(func=cmd_simulate, collective=True)

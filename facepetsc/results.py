@@ -60,6 +60,9 @@ STEP_DATASETS = {
     "dofs": ("mm", "C1 DOF vector after this step, columns x, y, z (surface model)"),
     "segment_transforms": ("mm", "(nseg, 4, 4) rigid transform of each plan segment at this step: a bone "
                                  "vertex of segment s moves to (T[s] @ (vertex, 1))[:3]"),
+    "newton_history": ("1", "(n, 4) the step's Newton iterations (volume model, --material neo-hookean): per row "
+                            "the fraction of the plan its load increment goes to, the iteration (0: the predictor), "
+                            "the residual norm, 1 if that increment converged (0: it was cut)"),
 }
 
 
@@ -73,6 +76,11 @@ VOLUME_DATASETS = {
     "displacement": ("mm", "node displacement of the last step, grid frame", np.float32),
     "prescribed": ("1", "1 where the node's displacement is prescribed", np.uint8),
     "carries": ("1", "1 where the node touches tissue or bone (interpolation weights)", np.uint8),
+    "green_strain": ("1", "(nez, ney, nex, 6) Green-Lagrange strain E = (F^T F - I)/2 of the last step per "
+                          "element, mean of its 2x2x2 Gauss points; xx yy zz xy yz zx (tensor components), grid "
+                          "frame; 0 where no element", np.float32),
+    "jacobian": ("1", "volume ratio J per element of the last step (its mean of det F); 1 where no element",
+                 np.float32),
 }
 VOLUME_ATTRS = ("origin_mm", "voxel_mm", "rotation", "translation_mm", "label_names")
 VOLUME_DESCRIPTION = ("voxel grid of the volumetric model, in the CT's index-aligned frame "
@@ -381,7 +389,13 @@ def write_volume_xdmf(path: str | os.PathLike, h5: h5py.File) -> None:
         '<Attribute Name="label" AttributeType="Scalar" Center="Cell">'
         f'<DataItem Dimensions="{ne[0]} {ne[1]} {ne[2]}" NumberType="UChar" Precision="1" Format="HDF">'
         f'{fname}:/volume/labels</DataItem></Attribute>'
-        '</Grid></Domain></Xdmf>\n')
+        + ('<Attribute Name="green_strain" AttributeType="Tensor6" Center="Cell">'
+           f'<DataItem Dimensions="{ne[0]} {ne[1]} {ne[2]} 6" NumberType="Float" Precision="4" Format="HDF">'
+           f'{fname}:/volume/green_strain</DataItem></Attribute>'
+           '<Attribute Name="J" AttributeType="Scalar" Center="Cell">'
+           f'<DataItem Dimensions="{ne[0]} {ne[1]} {ne[2]}" NumberType="Float" Precision="4" Format="HDF">'
+           f'{fname}:/volume/jacobian</DataItem></Attribute>' if "green_strain" in g else '')
+        + '</Grid></Domain></Xdmf>\n')
     atomic_write_text(xdmf_paths(path, "volume")[1], text)
 
 

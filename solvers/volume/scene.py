@@ -38,6 +38,7 @@ from facepetsc.errors import InputError
 
 from ..log_stages import log_stage
 from .elasticity import VoxelElasticity
+from .hyperelastic import MATERIALS, VoxelHyperelastic
 
 __all__ = ["VolumeScene", "interpolate_nodes", "coarsen", "anchored_tissue", "voxels_to_nodes", "membership",
            "LABEL_NAMES", "SOFT_CLASSES", "AIR_CLASSES"]
@@ -132,7 +133,9 @@ class VolumeScene:
 
     def __init__(self, labels, names, frame, plan, skin, free_vertex, voxel_mm=2.0, poisson=0.45,
                  margin_mm=20.0, moduli=None, teeth="bonded", teeth_points=None, fixed_faces=True,
-                 segment_labels=None, comm=None):
+                 segment_labels=None, comm=None, material="linear"):
+        if material not in MATERIALS:
+            raise InputError(f"--material must be one of {MATERIALS}, got {material!r}")
         if not voxel_mm > 0:
             raise InputError(f"--voxel-mm must be > 0, got {voxel_mm}")
         if voxel_mm < frame.spacing.min() - 1e-9:
@@ -155,6 +158,9 @@ class VolumeScene:
         if not kept.any():
             raise InputError("the region of interest holds no soft tissue attached to bone")
         self._boundary_conditions(plan)
+        self.bridging = 0
+        if material == "neo-hookean":
+            self._drop_bridging_elements(plan)
         self.teeth = teeth
         self.slip_normals = None
         if teeth == "slip":
@@ -164,7 +170,10 @@ class VolumeScene:
             self._slip_nodes(frame.to_grid(teeth_points))
         elif teeth != "bonded":
             raise InputError(f"--teeth must be 'bonded' or 'slip', got {teeth!r}")
-        self.solver = VoxelElasticity(self.young, (self.h,) * 3, self.lo, poisson=poisson, comm=comm)
+        self.material = material
+        self.fraction = 0.0      # the plan's fraction of the last solve (the nonlinear model goes on from it)
+        model = VoxelHyperelastic if material == "neo-hookean" else VoxelElasticity
+        self.solver = model(self.young, (self.h,) * 3, self.lo, poisson=poisson, comm=comm)
         self.solver.set_loads(slip_normals=self.slip_normals)
 
     def _labels_at(self, points):
@@ -232,6 +241,34 @@ class VolumeScene:
         self.prescribed = self.bone_node | face | ~self.tissue_node
         self.nfree_nodes = int((~self.prescribed).sum())
 
+    def bridging_elements(self):
+        """Tissue elements with bone nodes of two segments (or of a segment and the fixed bone)."""
+        seg = np.where(self.bone_node, self.node_segment, -2)
+        nez, ney, nex = self.young.shape
+        lo = np.full(self.young.shape, np.iinfo(np.int64).max)
+        hi = np.full(self.young.shape, -3)
+        for a in hex8.CORNERS:
+            s = seg[a[2]:a[2] + nez, a[1]:a[1] + ney, a[0]:a[0] + nex]
+            lo = np.minimum(lo, np.where(s > -2, s, lo))
+            hi = np.maximum(hi, s)
+        return (self.young > 0) & (hi > -2) & (lo < hi)
+
+    def _drop_bridging_elements(self, plan):
+        """The nonlinear model leaves out the tissue elements that bridge two bones moving
+        relative to each other (bridging_elements): a voxel of tissue cannot follow both
+        through a move larger than itself (at the occlusal plane and the cuts the plan
+        inverts them), and the bones are separate bodies there. Counted in `bridging`."""
+        bridging = self.bridging_elements()
+        self.bridging = int(bridging.sum())
+        if self.bridging:
+            tissue = (self.young > 0) & ~bridging
+            kept = anchored_tissue(tissue, self.bone, self.fixed_faces)
+            self.dropped += int(tissue.sum() - kept.sum())
+            self.young = np.where(kept, self.young, 0.0)
+            if not kept.any():
+                raise InputError("the region of interest holds no soft tissue attached to bone")
+            self._boundary_conditions(plan)
+
     def _slip_nodes(self, teeth_q):
         """Tissue nodes on teeth voxels slide: only their normal motion is prescribed.
 
@@ -271,9 +308,15 @@ class VolumeScene:
 
     def solve(self, fraction=1.0):
         """Node displacement (grid frame) and skin displacement (file frame) at `fraction`."""
-        with log_stage("facepetsc: assembly"):
-            values = self.prescribed_values(fraction)
-        u = self.solver.solve(self.prescribed, values, slip_values=values if self.teeth == "slip" else None)
+        slip = self.teeth == "slip"
+        if self.material == "neo-hookean":   # load increments from the last solve, the bones' exact map at each
+            u = self.solver.solve_path(self.prescribed, self.prescribed_values, self.fraction, fraction,
+                                       slip_values_at=self.prescribed_values if slip else None)
+        else:
+            with log_stage("facepetsc: assembly"):
+                values = self.prescribed_values(fraction)
+            u = self.solver.solve(self.prescribed, values, slip_values=values if slip else None)
+        self.fraction = fraction
         with log_stage("facepetsc: output"):
             return u, self.skin_displacement(u)
 

@@ -29,9 +29,11 @@ from ..free_skin import surface_free_vertices
 from ..job import ResultJob, read_inputs
 from ..log_stages import log_stage
 from ..mpi import collective
+from .hyperelastic import element_strains
 from .scene import LABEL_NAMES, SOFT_CLASSES, VolumeScene
 
-__all__ = ["run_volume_simulation", "read_labels", "young_moduli", "slip_teeth_points", "MODULI_CHOICES"]
+__all__ = ["run_volume_simulation", "newton_history", "read_labels", "young_moduli", "slip_teeth_points",
+           "MODULI_CHOICES"]
 
 log = get_logger(__name__)
 
@@ -86,15 +88,26 @@ def slip_teeth_points(model, plan):
 
 def write_volume(writer, scene, u):
     """The voxel grid and the last step's node field u (grid frame) into the open result file."""
+    strain, jbar = element_strains(u, scene.young > 0, scene.h)
     writer.write_volume(
         {"origin_mm": scene.lo, "voxel_mm": scene.h, "rotation": scene.frame.rotation,
          "translation_mm": scene.frame.translation, "label_names": list(LABEL_NAMES)},
         {"labels": scene.label, "element": scene.young > 0, "young": scene.young, "displacement": u,
-         "prescribed": scene.prescribed, "carries": scene.tissue_node | scene.bone_node})
+         "prescribed": scene.prescribed, "carries": scene.tissue_node | scene.bone_node,
+         "green_strain": strain, "jacobian": jbar})
+
+
+def newton_history(history):
+    """The Newton iterations of a step's load increments (VoxelHyperelastic.history) as rows
+    (fraction of the plan the increment went to, iteration, residual norm, converged 1/0)."""
+    rows = [(r["fraction"], k, res, r["reason"].startswith("CONVERGED"))
+            for r in history for k, res in enumerate(r["residuals"])]
+    return np.array(rows, dtype=float).reshape(-1, 4)
 
 
 def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45, margin_mm=None,
-                          teeth="bonded", moduli="table", cut="fixed", quiet=True, comm=None, overwrite=False):
+                          teeth="bonded", moduli="table", cut="fixed", quiet=True, comm=None, overwrite=False,
+                          material="linear"):
     """The batch job (collective: call it on every rank).
 
     The model is checked first, as the surface job checks it (solvers/inputs.py: one
@@ -107,7 +120,7 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
     Args:
         model_path, plan_path: model.h5 (with its label volume) and plan.toml.
         out: result.h5.
-        voxel_mm, poisson, margin_mm, teeth, moduli, cut: the model's options
+        voxel_mm, poisson, margin_mm, teeth, moduli, cut, material: the model's options
             (`simulate --model volume --help`; margin_mm None: the plan's boundary.margin_mm).
         quiet: no status lines (else rank 0 logs them).
         comm: the PETSc or mpi4py communicator (default: PETSc.COMM_WORLD).
@@ -128,7 +141,7 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
         collective(mpicomm, check_solver_options, mpicomm.size, "", default_pc="gamg", default_package=None)
         options = {"voxel_mm": voxel_mm, "poisson": poisson,
                    "margin_mm": plan.boundary.margin_mm if margin_mm is None else float(margin_mm),
-                   "teeth": teeth, "moduli": moduli, "cut": cut}
+                   "teeth": teeth, "moduli": moduli, "cut": cut, "material": material}
         table = collective(mpicomm, young_moduli, model, moduli)
         if cut not in ("fixed", "free"):
             raise InputError(f"--cut must be 'fixed' or 'free', got {cut!r}")
@@ -162,7 +175,7 @@ def _scene(model, labels, names, plan, options, table, pcomm, mpicomm):
                            voxel_mm=options["voxel_mm"], poisson=options["poisson"], margin_mm=options["margin_mm"],
                            moduli=table, teeth=options["teeth"], teeth_points=teeth_points,
                            fixed_faces=options["cut"] == "fixed", segment_labels=model.get("labels/volume"),
-                           comm=pcomm)
+                           comm=pcomm, material=options["material"])
         bone = plan.bone_surface(model)
     return scene, free, bone
 
@@ -194,7 +207,14 @@ def _steps(scene, model, plan, free, bone, options, table, job, say, t_start):
         say(f"  step {k}/{steps}: max skin displacement {np.linalg.norm(skin, axis=1).max():.3f} mm, "
             f"{s.iterations} iterations ({s.reason}, true residual {s.residual:.1e}), assemble "
             f"{info['assemble_s']:.2f} s, PC set-up {info['pc_setup_s']:.2f} s, solve {info['solve_s']:.2f} s")
-        job.write_step(k, {"displacement": skin}, info)
+        data = {"displacement": skin}
+        if scene.material != "linear":
+            data["newton_history"] = newton_history(s.history)
+            info.update(increments=len(s.history), newton_iterations=sum(r["iterations"] for r in s.history),
+                        snes_reason=s.reason, min_j=min(r["min_j"] for r in s.history))
+            say(f"  step {k}/{steps}: {len(s.history)} load increment(s), {info['newton_iterations']} Newton "
+                f"iterations ({s.reason}), smallest J {info['min_j']:.3f}")
+        job.write_step(k, data, info)
     with log_stage("facepetsc: output"):
         peak_mb = mpicomm.allgather(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
     job.finish(add=lambda writer: write_volume(writer, scene, u), ksps=(scene.solver.ksp,),

@@ -1,0 +1,506 @@
+"""Total-Lagrangian neo-Hookean elasticity on the voxel grid, solved by Newton (PETSc SNES).
+
+Strain energy (the isochoric-volumetric split near-incompressibility calls for; FElupe's
+`ThreeFieldVariation(NeoHooke(mu, bulk))` has exactly this one, the peer of
+tests/test_hyperelastic_peer.py):
+
+    Pi(u) = sum_e [ int_e mu/2 (J^(-2/3) tr C - 3) dV + V_e kappa/2 (Jbar_e - 1)^2 ]
+
+with F = I + grad u, C = F^T F, J = det F, and Jbar_e = (1/V_e) int_e J dV the element's
+volume ratio (mean dilatation: the u-p-J three-field element with a constant pressure and
+dilatation per element, condensed). The isochoric part is integrated with 2x2x2 Gauss
+points, the volumetric one exactly (J of a trilinear field has degree 2 along each axis, the
+same 2x2x2 rule integrates it). At u = 0 the tangent is mu K_dev + kappa K_vol, the linear
+model's selectively reduced element (facepetsc.hex8): on a voxel the mean of div u is its
+value at the centre, so nothing locks as nu -> 1/2 for the same reason the linear element
+does not.
+
+Newton (SNES newtonls, line search bt by default; a plan step split into load increments
+that move no prescribed node more than one voxel; every SNES option un-prefixed, the inner
+KSP as the linear model's: CG + GAMG with the rigid-body near null space) with the
+consistent tangent. Each load increment starts from a linear predictor: the tangent at the
+last converged state solved for the increment of the prescribed values (K_ff du = -K_fp dg),
+so no element next to a bone that jumps is inverted before Newton starts. A line-search
+pre-check shortens any Newton step that would make J <= 0 at a Gauss point; an increment
+whose SNES diverges is halved (up to MAX_CUTS times) from the last converged state. Element
+inversion is never returned: a converged state is checked (J > 0 at every Gauss point of
+every element in the equations), and an increment that cannot be cut further fails naming the
+worst element's position. Elements whose nodes are all prescribed (tissue between two bones)
+are no part of the equations: those the plan inverts are counted and said.
+"""
+import time
+
+import numpy as np
+from petsc4py import PETSc
+
+from facepetsc import hex8
+from facepetsc.errors import InputError, NumericalError
+
+from ..log_stages import log_stage
+from .elasticity import CHUNK, DEFAULT_RTOL, VoxelElasticity
+
+__all__ = ["VoxelHyperelastic", "element_response", "gauss_rule", "deformation_gradients", "MATERIALS",
+           "SNES_RTOL", "MAX_CUTS", "InversionError", "element_strains", "green_strain"]
+
+MATERIALS = ("linear", "neo-hookean")
+SNES_RTOL = 1e-8      # Newton: the residual norm down by this from the increment's predictor
+SNES_MAX_IT = 25
+MAX_CUTS = 6          # an increment is halved at most this often (1/64 of a step)
+MAX_INCREMENT_VOXELS = 1.0   # the first increments move no prescribed node more than this many voxels
+NEWTON_KSP_MAX_IT = 1000     # the inner KSP's default limit (an indefinite tangent fails fast, the increment is cut)
+
+
+class InversionError(NumericalError):
+    """An element's J <= 0: where it happened is in the message."""
+
+
+def gauss_rule(h):
+    """Shape gradients (8 points, 8 nodes, 3) and weights w_q det J (8,) of the 2x2x2 rule on a voxel h."""
+    h = np.asarray(h, dtype=float)
+    xi, w = hex8.tensor_rule(2)
+    return hex8.shape_gradients(xi, h), w * np.prod(h) / 8.0
+
+
+def deformation_gradients(ue, grad):
+    """F (ne, q, 3, 3) of element displacements ue (ne, 8, 3) at the points of grad (q, 8, 3)."""
+    ne, q = len(ue), len(grad)
+    h = ue.transpose(0, 2, 1).reshape(3 * ne, 8) @ grad.transpose(1, 0, 2).reshape(8, 3 * q)   # (e i, q j)
+    return h.reshape(ne, 3, q, 3).transpose(0, 2, 1, 3) + np.eye(3)
+
+
+def det_inv(f):
+    """det and inverse of 3x3 matrices (..., 3, 3) by cofactors (NaN inverse where det = 0)."""
+    cof = np.empty_like(f)
+    for i in range(3):
+        for j in range(3):
+            r, c = [k for k in range(3) if k != i], [k for k in range(3) if k != j]
+            cof[..., i, j] = (-1) ** (i + j) * (f[..., r[0], c[0]] * f[..., r[1], c[1]]
+                                                - f[..., r[0], c[1]] * f[..., r[1], c[0]])
+    det = np.sum(f[..., 0, :] * cof[..., 0, :], axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = cof.transpose(*range(f.ndim - 2), -1, -2) / det[..., None, None]
+    return det, inv
+
+
+def _times_grad(grad, m):
+    """sum_j grad[q, a, j] m[e, q, j, i] for each (e, q, a, i): (e, q, 24)."""
+    out = grad[None, :, :, 0, None] * m[:, :, None, 0, :]
+    for k in (1, 2):
+        out += grad[None, :, :, k, None] * m[:, :, None, k, :]
+    return out.reshape(len(m), len(grad), 24)
+
+
+def element_response(ue, mu, kappa, grad, weights, tangent=True):
+    """Internal forces (ne, 24), tangents (ne, 24, 24) or None, J at the Gauss points (ne, q).
+
+    The energy of the module docstring; mu, kappa (ne,). Elements with J <= 0 at a point
+    give NaN forces (their energy is not defined): the caller checks J first."""
+    mu = np.asarray(mu, dtype=float)[:, None]
+    kappa = np.asarray(kappa, dtype=float)
+    f = deformation_gradients(ue, grad)                         # (e, q, 3, 3)
+    j, finv = det_inv(f)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = np.cbrt(j) ** -2.0                                 # J^(-2/3)
+    ne, q = len(ue), len(weights)
+    i1 = np.sum(f * f, axis=(2, 3))
+    fg = _times_grad(grad, f.transpose(0, 1, 3, 2))            # F grad N_a
+    bq = _times_grad(grad, finv)                               # F^-T grad N_a: dJ/du_a = J bq_a
+    volume = weights.sum()
+    alpha = weights * mu * c                                   # (e, q)
+    bvec = np.matmul((weights * j)[:, None, :], bq)[:, 0]      # d(V Jbar)/du (e, 24)
+    jbar = j @ weights / volume
+    dU = kappa * (jbar - 1.0)                                  # U'(Jbar)
+    fe = np.matmul(alpha[:, None, :], fg - i1[..., None] / 3.0 * bq)[:, 0] + dU[:, None] * bvec
+    if not tangent:
+        return fe, None, j
+    beta = weights * dU[:, None] * j                           # (e, q)
+    b, fgf = bq, fg
+
+    def outer(coef, x, y):                                    # sum_q coef x_(ai) y_(bk): (e, 24, 24)
+        return np.matmul((x * coef[..., None]).transpose(0, 2, 1), y)
+    gg = np.einsum("qaj,qbj->qab", grad, grad).reshape(q, 64)
+    iso = (alpha @ gg).reshape(ne, 8, 1, 8, 1) * np.eye(3).reshape(1, 1, 3, 1, 3)
+    ke = iso.reshape(ne, 24, 24) + outer(2.0 / 9.0 * alpha * i1 + beta, b, b)
+    cross = outer(-2.0 / 3.0 * alpha, fgf, b)
+    ke += cross + cross.transpose(0, 2, 1)
+    swap = outer(alpha * i1 / 3.0 - beta, b, b).reshape(ne, 8, 3, 8, 3)     # x_(ak) x_(bi)
+    ke += swap.transpose(0, 1, 4, 3, 2).reshape(ne, 24, 24)
+    ke += (kappa / volume)[:, None, None] * bvec[:, :, None] * bvec[:, None, :]
+    return fe, ke, j
+
+
+def green_strain(ue, grad):
+    """Mean Green-Lagrange strain E = (C - I)/2 over the Gauss points, (ne, 6) Voigt (xx yy zz xy yz zx,
+    tensor components)."""
+    f = deformation_gradients(ue, grad)
+    e = 0.5 * (np.einsum("eqki,eqkj->eqij", f, f) - np.eye(3)).mean(axis=1)
+    return np.stack([e[:, 0, 0], e[:, 1, 1], e[:, 2, 2], e[:, 0, 1], e[:, 1, 2], e[:, 2, 0]], axis=1)
+
+
+def element_strains(u, element, h):
+    """Per voxel of a grid: mean Green strain (nez, ney, nex, 6; element_response's Voigt order) and
+    Jbar (nez, ney, nex) of a node field u (nnz, nny, nnx, 3); 0 and 1 where element is False."""
+    grad, weights = gauss_rule((h,) * 3 if np.ndim(h) == 0 else h)
+    kz, ky, kx = np.nonzero(element)
+    strain = np.zeros(element.shape + (6,))
+    jbar = np.ones(element.shape)
+    for start in range(0, len(kz), CHUNK):
+        part = slice(start, start + CHUNK)
+        corner = np.stack([kx[part], ky[part], kz[part]], axis=1)[:, None, :] + hex8.CORNERS    # (n, 8, 3) x y z
+        ue = u[corner[..., 2], corner[..., 1], corner[..., 0]]
+        at = (kz[part], ky[part], kx[part])
+        strain[at] = green_strain(ue, grad)
+        jbar[at] = np.einsum("q,eq->e", weights, np.linalg.det(deformation_gradients(ue, grad))) / weights.sum()
+    return strain, jbar
+
+
+class VoxelHyperelastic(VoxelElasticity):
+    """The neo-Hookean voxel model (collective, as VoxelElasticity, whose grid, numbering,
+    preallocation, slip penalty and body force it shares). Only the compact layout
+    (-pc_type mg is refused).
+
+    solve_path(prescribed, values_at, f0, f1) goes from the converged state at fraction f0
+    of the plan to f1, values_at(f) giving the prescribed displacement at any fraction (the
+    bone's exact rigid map). `history` lists the increments of the last solve_path, each
+    {fraction, reason, iterations, residuals, ksp_iterations}."""
+
+    def __init__(self, young, spacing, origin=(0.0, 0.0, 0.0), poisson=0.45, comm=None, **kwargs):
+        super().__init__(young, spacing, origin, poisson=poisson, comm=comm, **kwargs)
+        self.grad, self.weights = gauss_rule(self.spacing)
+        self.mu, self.kappa = hex8.shear_bulk(self.elem_young, self.poisson)
+        self.state = np.zeros(self.node_shape + (3,))            # the last converged node displacement
+        self.snes = None
+        self.history = []
+        self._load_factor = 1.0    # the body force (set_loads) is the load at the path's end, t = 1
+        self._gvec = self.da.createGlobalVec()
+        self._lvec = self.da.createLocalVec()
+
+    # ------------------------------------------------------------ fields
+
+    def _local_field(self, x, values_own):
+        """Ghosted node displacement (nghost, 3) of the free values x (compact Vec) and the owned
+        prescribed values (natural box order)."""
+        arr = self._gvec.array.reshape(-1, 3)
+        arr[:] = values_own
+        arr[self._free_own] = x.array.reshape(-1, 3)
+        self.da.globalToLocal(self._gvec, self._lvec)
+        return self._lvec.array.reshape(-1, 3)
+
+    def _free_vector(self, u_full):
+        """Compact Vec of the free nodes' values of a full node field (nnz, nny, nnx, 3)."""
+        x = self.mat.createVecRight()
+        x.array[:] = u_full[self.owned_nodes()].reshape(-1, 3)[self._free_own].ravel()
+        return x
+
+    def _used(self):
+        if getattr(self, "_used_elements", None) is None:
+            self._used_elements = np.flatnonzero(np.any(self.elem_rows >= 0, axis=1))
+        return self._used_elements
+
+    # ------------------------------------------------------------ residual and tangent
+
+    def _assemble(self, local, f=None, mat=None, lift=None):
+        """Internal forces at the ghosted field `local` into f (free rows, minus the load, plus the
+        slip penalty's force) and the tangent into mat; lift (nghost, 3): f += K_fp lift too.
+        Returns the smallest J at a Gauss point over all ranks (collective)."""
+        used = self._used()
+        if f is not None:
+            f.set(0.0)
+        if mat is not None:
+            mat.zeroEntries()
+        jmin = np.inf
+        for start in range(0, len(used), CHUNK):
+            part = used[start:start + CHUNK]
+            nodes = self.elem_nodes[part]
+            fe, ke, j = element_response(local[nodes], self.mu[part], self.kappa[part], self.grad, self.weights,
+                                         tangent=mat is not None or lift is not None)
+            jmin = min(jmin, float(j.min()) if len(j) else np.inf)
+            if lift is not None:
+                fe = fe + np.matmul(ke, lift[nodes].reshape(-1, 24, 1))[..., 0]
+            if f is not None:
+                self._add_element_vectors(f, fe, part)
+            if mat is not None:
+                rows = self.elem_rows[part]
+                mat.setValuesBlockedRCV(rows, rows, ke.reshape(len(part), -1), addv=PETSc.InsertMode.ADD_VALUES)
+        if mat is not None:
+            if self.slip_normals is not None:
+                mu, kappa = hex8.shear_bulk(self.elem_young, self.poisson)
+                self._add_slip_penalty(mat, mu, kappa)
+            mat.assemble()
+        if f is not None:
+            f.assemble()
+            f.axpy(-self._load_factor, self.load)
+            if self.slip_normals is not None:
+                self._add_slip_force(f, local)
+        return self.mpicomm.allreduce(jmin, op=_min_op())
+
+    def _add_slip_force(self, f, local):
+        """The slip penalty P n (n.(u - g)) of the owned free slip nodes."""
+        own = self.slip_normals[self.owned_nodes()].reshape(-1, 3)
+        n = own[self._free_own]
+        u = self._gvec.array.reshape(-1, 3)[self._free_own]
+        g = self._slip_target_own[self._free_own]
+        force = self.penalty * np.sum(n * (u - g), axis=1)[:, None] * n
+        f.array[:] += force.ravel()
+
+    def _residual(self, snes, x, f):
+        local = self._local_field(x, self._values_own)
+        jmin = self._assemble(local, f=f)
+        self._last_jmin = jmin
+        if not jmin > 0.0:
+            f.set(np.nan)      # outside the energy's domain: SNES's line search steps back or it diverges
+
+    def _jacobian(self, snes, x, a, p):
+        local = self._local_field(x, self._values_own)
+        self._assemble(local, mat=p)
+        if a != p:
+            a.assemble()
+
+    def _precheck(self, x, y, *args):
+        """Shorten the Newton step y (x - y next) until J > 0 at every Gauss point."""
+        trial = x.duplicate()
+        scale = 1.0
+        for _ in range(12):
+            trial.waxpy(-scale, y, x)
+            if self._jmin(self._local_field(trial, self._values_own)) > 0.0:
+                break
+            scale *= 0.5
+        trial.destroy()
+        if scale != 1.0:
+            y.scale(scale)
+            self._say(f"Newton step shortened to {scale:g} (an element would invert)")
+        return scale != 1.0
+
+    def _jmin(self, local):
+        used = self._used()
+        jmin = np.inf
+        for start in range(0, len(used), CHUNK):
+            part = used[start:start + CHUNK]
+            j = np.linalg.det(deformation_gradients(local[self.elem_nodes[part]], self.grad))
+            if j.size:
+                jmin = min(jmin, float(j.min()))
+        return self.mpicomm.allreduce(jmin, op=_min_op())
+
+    # ------------------------------------------------------------ SNES
+
+    def _create_snes(self):
+        if PETSc.Options().getString("pc_type", "") == "mg":
+            raise InputError("--material neo-hookean solves on the compact layout: -pc_type mg is not supported "
+                             "(use GAMG, the default)")
+        snes = PETSc.SNES().create(self.comm)
+        snes.setType("newtonls")
+        self.rvec = self.mat.createVecLeft()
+        snes.setFunction(self._residual, self.rvec)
+        snes.setJacobian(self._jacobian, self.mat)
+        snes.setTolerances(rtol=SNES_RTOL, max_it=SNES_MAX_IT)
+        ksp = snes.getKSP()
+        ksp.setType("cg")
+        ksp.getPC().setType("gamg")
+        ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+        ksp.setTolerances(rtol=DEFAULT_RTOL, max_it=NEWTON_KSP_MAX_IT)
+        snes.setConvergenceHistory(length=SNES_MAX_IT + 1, reset=True)
+        snes.setFromOptions()
+        snes.setLineSearchPreCheck(self._precheck)
+        self.snes = snes
+        self.ksp = ksp
+        return snes
+
+    def solve(self, prescribed, values, slip_values=None):
+        """VoxelElasticity.solve's signature: from the converged state to `values` in one
+        increment (values linear in the fraction between the two)."""
+        start = self.state.copy()
+        values = np.asarray(values, dtype=float)
+        return self.solve_path(prescribed, lambda t: start + t * (values - start), 0.0, 1.0,
+                               None if slip_values is None else (lambda t: start + t * (slip_values - start)))
+
+    def solve_path(self, prescribed, values_at, f0, f1, slip_values_at=None):
+        """The converged displacement (nnz, nny, nnx, 3, every rank) at fraction f1, from the
+        converged state at f0 (collective); values_at(f): the prescribed nodes' values at
+        fraction f (the others ignored). Raises InversionError or NumericalError when no
+        increment, however cut, converges to a state with J > 0 everywhere."""
+        t0 = time.perf_counter()
+        prescribed = np.asarray(prescribed, dtype=bool)
+        if prescribed.shape != self.node_shape:
+            raise InputError(f"prescribed nodes: shape {prescribed.shape}, expected {self.node_shape}")
+        if self.mat is None or not np.array_equal(prescribed, self._prescribed):
+            self._say(f"assembling {self.nelements} hexahedra, {self.mpicomm.size} rank(s)")
+            with log_stage("facepetsc: assembly"):
+                if self.snes is not None:
+                    self.snes.destroy()
+                    self.snes = None
+                self._build(prescribed)
+                self._used_elements = None
+                self._check_prescribed_elements(prescribed, values_at, f1)
+        snes = self.snes or self._create_snes()
+        self.history = []
+        self.timings.update(pc_setup_s=0.0, ksp_solve_s=0.0)
+        move = np.abs(np.where(prescribed[..., None], values_at(f1) - values_at(f0), 0.0)).max()
+        done, cuts = f0, 0
+        step = (f1 - f0) / max(1, int(np.ceil(move / (MAX_INCREMENT_VOXELS * self.spacing.min()) - 1e-9)))
+        self.iterations = 0
+        while done < f1 - 1e-12 * max(abs(f1), 1.0):
+            target = min(done + step, f1)
+            ok, record = self._increment(snes, prescribed, values_at, slip_values_at, done, target)
+            self.history.append(record)
+            if ok:
+                done = target
+                continue
+            cuts += 1
+            if cuts > MAX_CUTS:
+                self._fail(record, target)
+            step *= 0.5
+            self._say(f"Newton diverged ({record['reason']}) towards fraction {target:.4g}: increment halved to "
+                      f"{step:.4g}")
+        self.reason = self.history[-1]["reason"] if self.history else "none"
+        self.residual = self.history[-1]["residuals"][-1] if self.history else 0.0
+        self.timings["solve_total_s"] = time.perf_counter() - t0
+        return self.state.copy()
+
+    def _increment(self, snes, prescribed, values_at, slip_values_at, f_from, f_to):
+        """One load increment f_from -> f_to from self.state: (converged?, record)."""
+        own = self.owned_nodes()
+        old = np.where(prescribed[..., None], values_at(f_from), 0.0) if f_from != 0.0 or self.state.any() else None
+        new = np.where(prescribed[..., None], values_at(f_to), 0.0)
+        start = self.state.copy()
+        start[prescribed] = (old if old is not None else start)[prescribed]
+        if slip_values_at is not None:
+            self._slip_target_own = np.asarray(slip_values_at(f_to), float)[own].reshape(-1, 3)
+        # predictor: the tangent at the converged state, K_ff du = -(r_f + K_fp dg)
+        self._values_own = start[own].reshape(-1, 3)
+        x = self._free_vector(start)
+        dg = np.where(prescribed[..., None], new - start, 0.0)
+        ghost = dg[self.gzs:self.gzs + self.gzm, self.gys:self.gys + self.gym,
+                   self.gxs:self.gxs + self.gxm].reshape(-1, 3)
+        rhs = self.rvec.duplicate()
+        self._load_factor = f_to
+        t1 = time.perf_counter()
+        with log_stage("facepetsc: assembly"):
+            local = self._local_field(x, self._values_own)
+            self._assemble(local, f=rhs, mat=self.mat, lift=ghost)
+        self.timings["assemble_s"] = time.perf_counter() - t1
+        ksp = self.ksp
+        ksp.setOperators(self.mat)
+        du = x.duplicate()
+        t1 = time.perf_counter()
+        with log_stage("facepetsc: PC set-up"):
+            ksp.setUp()
+        self.timings["pc_setup_s"] += time.perf_counter() - t1
+        t1 = time.perf_counter()
+        with log_stage("facepetsc: solve"):
+            ksp.solve(rhs, du)
+            predictor_its = ksp.getIterationNumber()
+            x.axpy(-1.0, du)
+            self._values_own = new[own].reshape(-1, 3)
+            predicted_jmin = self._jmin(self._local_field(x, self._values_own))
+            snes.setConvergenceHistory(length=SNES_MAX_IT + 1, reset=True)
+            if predicted_jmin > 0.0:
+                try:
+                    snes.solve(None, x)
+                except PETSc.Error as exc:
+                    raise NumericalError(f"the Newton solve failed: PETSc error {exc.ierr}") from None
+        self.timings["ksp_solve_s"] += time.perf_counter() - t1
+        if predicted_jmin > 0.0:
+            reason = snes.getConvergedReason()
+            residuals, ksp_its = snes.getConvergenceHistory()
+            reason_name, iterations = _snes_reason_name(reason), snes.getIterationNumber()
+        else:
+            reason, residuals, ksp_its = -1, [], []
+            reason_name, iterations = "PREDICTOR_INVERTS", 0
+        record = {"fraction": float(f_to), "reason": reason_name, "iterations": iterations,
+                  "residuals": [float(r) for r in residuals], "ksp_iterations": int(predictor_its + np.sum(ksp_its)),
+                  "min_j": float(predicted_jmin)}
+        self.iterations += record["ksp_iterations"]
+        ok = reason > 0
+        if ok:
+            local = self._local_field(x, self._values_own)
+            record["min_j"] = self._jmin(local)
+            ok = record["min_j"] > 0.0
+            if ok:
+                box = self._values_own.copy()
+                box[self._free_own] = x.array.reshape(-1, 3)
+                self.state = self.gather_boxes(box)
+        self._trial = x if not ok else None
+        if ok:
+            x.destroy()
+        rhs.destroy()
+        du.destroy()
+        return ok, record
+
+    # ------------------------------------------------------------ inversion
+
+    def element_jacobians(self, u_full, elements=None):
+        """J at the Gauss points (ne, 8) of this rank's elements (all, or `elements`) for a full node field."""
+        ghost = u_full[self.gzs:self.gzs + self.gzm, self.gys:self.gys + self.gym,
+                       self.gxs:self.gxs + self.gxm].reshape(-1, 3)
+        idx = np.arange(self.nlocal_elements) if elements is None else elements
+        return np.linalg.det(deformation_gradients(ghost[self.elem_nodes[idx]], self.grad))
+
+    def _where(self, elements):
+        """Centre (x, y, z) mm of this rank's elements."""
+        return self.origin + (self.elem_ijk[elements] + 0.5) * self.spacing
+
+    def _worst_element(self, u_full, elements=None):
+        """(min J, centre) over all ranks of the elements (this rank's list, or all)."""
+        idx = np.arange(self.nlocal_elements) if elements is None else np.asarray(elements)
+        if len(idx):
+            j = self.element_jacobians(u_full, idx).min(axis=1)
+            k = int(np.argmin(j))
+            mine = (float(j[k]), tuple(self._where(idx[k:k + 1])[0]), int(np.sum(j <= 0.0)))
+        else:
+            mine = (np.inf, (np.nan,) * 3, 0)
+        parts = self.mpicomm.allgather(mine)
+        best = min(parts, key=lambda p: p[0])
+        return best[0], np.array(best[1]), sum(p[2] for p in parts)
+
+    def _check_prescribed_elements(self, prescribed, values_at, f1):
+        """Elements whose 8 nodes are all prescribed (tissue between two bones) follow the bones
+        and are no part of the equations; where bones slide past each other (the occlusal
+        plane, a cut) the plan may invert them: said, not refused (the bone-bone collision
+        check, solvers/collision.py, refuses bone driven into bone)."""
+        ghost_pres = prescribed[self.gzs:self.gzs + self.gzm, self.gys:self.gys + self.gym,
+                                self.gxs:self.gxs + self.gxm].ravel()
+        fixed = np.flatnonzero(np.all(ghost_pres[self.elem_nodes], axis=1))
+        self.prescribed_inverted = 0
+        if not self.mpicomm.allreduce(len(fixed)):
+            return
+        jmin, where, count = self._worst_element(np.where(prescribed[..., None], values_at(f1), 0.0), fixed)
+        self.prescribed_inverted = count
+        if count:
+            self._say(f"{count} tissue element(s) between bones, all nodes prescribed, are inverted by the plan "
+                      f"(J down to {jmin:.3g} at {np.array2string(where, precision=1)} mm, grid frame); they follow "
+                      "the bones and are no part of the equations")
+
+    def _fail(self, record, target):
+        where = ""
+        if getattr(self, "_trial", None) is not None:
+            box = self._values_own.copy()
+            box[self._free_own] = self._trial.array.reshape(-1, 3)
+            u = self.gather_boxes(box)
+            jmin, centre, count = self._worst_element(u)
+            if jmin <= 0.0:
+                raise InversionError(f"element inversion: {count} element(s) with J <= 0 (J = {jmin:.3g} at x, y, "
+                                     f"z = {np.array2string(centre, precision=1)} mm, grid frame) towards "
+                                     f"{target:.4g} of the plan, after {MAX_CUTS} cuts of the load increment")
+            where = f"; smallest J {jmin:.3g} at {np.array2string(centre, precision=1)} mm"
+        raise NumericalError(f"Newton did not converge towards {target:.4g} of the plan after {MAX_CUTS} cuts of "
+                             f"the load increment ({record['reason']}{where})")
+
+    def destroy(self):
+        for obj in (self.snes, self._gvec, self._lvec, getattr(self, "rvec", None)):
+            if obj is not None:
+                obj.destroy()
+        self.snes = None
+        super().destroy()
+
+
+def _min_op():
+    from mpi4py import MPI
+    return MPI.MIN
+
+
+_SNES_REASONS = {getattr(PETSc.SNES.ConvergedReason, k): k for k in dir(PETSc.SNES.ConvergedReason)
+                 if not k.startswith("_") and isinstance(getattr(PETSc.SNES.ConvergedReason, k), int)}
+
+
+def _snes_reason_name(reason):
+    return _SNES_REASONS.get(reason, str(reason))
