@@ -23,6 +23,7 @@ from facepetsc.results import FRAME_ATTRS, ResultWriter, xdmf_paths
 from facepetsc.schema import read_model, sha256_file
 
 from .checks import options_in_effect
+from .collision import check_bone_collisions
 from .inputs import validate_model
 from .log_stages import log_stage
 from .mpi import collective, on_root
@@ -33,11 +34,13 @@ __all__ = ["ResultJob", "read_inputs"]
 
 def read_inputs(mpicomm: Any, model_path: str, plan_path: str) -> tuple[dict, Any]:
     """(model, plan) of a job, read on every rank in the `input` stage: the model checked
-    (solvers/inputs.py) and the plan checked to move something (plan.load_plan)."""
+    (solvers/inputs.py), the plan checked to move something (plan.load_plan) and to drive no
+    bone into bone (solvers/collision.py, on rank 0)."""
     with log_stage("facepetsc: input"):
         model = collective(mpicomm, read_model, model_path)
         collective(mpicomm, validate_model, model, model_path)
         plan = collective(mpicomm, load_plan, plan_path)
+        on_root(mpicomm, check_bone_collisions, model_path, model, plan)
     return model, plan
 
 
