@@ -42,7 +42,7 @@ setup(
     extras_require={
         # the PETSc stack from PyPI, for machines without a system PETSc (not what we test)
         "petsc": ["petsc4py", "mpi4py", "h5py", "numpy", "scipy"],
-        "test": ["pytest", "scikit-fem==12.*", "ruff"],
+        "test": ["pytest", "scikit-fem==12.*", "felupe==11.3.*", "ruff"],
     },
     entry_points={"console_scripts": ["facepetsc = facepetsc.cli:main"]},
 )
