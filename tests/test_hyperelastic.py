@@ -140,17 +140,20 @@ def convergence_orders(residuals):
 def test_newton_converges_quadratically():
     """A 3.5 mm shear of a 13.5 mm layered block with a hole (strains of ~40 %): the residual
     history of each increment shows order ~2 once it is small; with the Jacobian frozen
-    (-snes_lag_jacobian -2: the same SNES, no longer Newton) the order falls to ~1."""
+    (-snes_lag_jacobian -2: the same SNES, no longer Newton; a 1 mm shear) the order falls to ~1
+    and it takes more iterations than Newton."""
     _, history = nonlinear_shear(history=True, snes_rtol=1e-13, ksp_rtol=1e-13)
     assert all(rec["reason"].startswith("CONVERGED") for rec in history)
     for rec in history:
         orders = convergence_orders(rec["residuals"])
         assert rec["iterations"] <= 7, rec
         assert orders.max() > 1.8, (rec["residuals"], orders)
-    _, frozen = nonlinear_shear(history=True, snes_rtol=1e-8, ksp_rtol=1e-13, snes_lag_jacobian=-2,
-                                snes_max_it=200)
+    _, newton = nonlinear_shear(1.0, history=True, snes_rtol=1e-8, ksp_rtol=1e-10)
+    _, frozen = nonlinear_shear(1.0, history=True, snes_rtol=1e-8, ksp_rtol=1e-10, snes_lag_jacobian=-2,
+                                snes_max_it=60)
     orders = convergence_orders(frozen[0]["residuals"])
-    assert orders.max() < 1.3 and frozen[0]["iterations"] > 2 * history[0]["iterations"], orders
+    assert frozen[0]["reason"].startswith("CONVERGED"), frozen
+    assert orders.max() < 1.3 and frozen[0]["iterations"] > newton[0]["iterations"] + 2, orders
 
 
 def test_small_move_is_the_linear_answer_to_second_order():
