@@ -379,3 +379,36 @@ def test_simulate_neo_hookean_writes_strain_j_and_newton_history(model_path, tmp
                 assert "newton_history" not in h5["steps/0001"]
     diff = np.linalg.norm(skins["neo-hookean"] - skins["linear"], axis=1)
     assert 1e-3 < diff.max() < 0.5 * np.linalg.norm(skins["linear"], axis=1).max(), diff.max()
+
+
+def test_slip_teeth_small_move_is_the_linear_answer(model_path):
+    """--teeth slip in the nonlinear model (its penalty force and tangent): a 0.05 mm advance of
+    the phantom's lower bone gives the skin of the linear model on the same elements (the
+    nonlinear scene leaves out the elements bridging two bones) to O(move^2); the scene's
+    bridging elements are counted, and leaving them in changes the answer."""
+    from test_volume import phantom_scene
+
+    from facepetsc.schema import read_model
+    model = read_model(model_path)
+    skull = model["skull/vertices"][model["skull/hit"].astype(bool)]
+    teeth = skull[(skull[:, 2] > 66.0) & (skull[:, 2] < 80.0)]
+    scene, _ = phantom_scene(model_path, t=(0.0, -0.05, 0.0), teeth="slip", teeth_points=teeth,
+                             material="neo-hookean")
+    assert scene.slip_node.sum() > 10 and scene.bridging > 0
+    with petsc_options(ksp_rtol=1e-10, snes_rtol=1e-10):
+        _, skin = scene.solve(1.0)
+        values = scene.prescribed_values(1.0)
+        linear = VoxelElasticity(scene.young, (scene.h,) * 3, scene.lo, poisson=0.45)
+        linear.set_loads(slip_normals=scene.slip_normals)
+        u_linear = linear.solve(scene.prescribed, values, slip_values=values)
+    linear.destroy()
+    skin_linear = scene.skin_displacement(u_linear)
+    scene.destroy()
+    scale = np.abs(skin_linear).max()
+    assert scale > 0.02
+    assert np.abs(skin - skin_linear).max() < 2e-3 * scale
+    full, _ = phantom_scene(model_path, t=(0.0, -0.05, 0.0), teeth="slip", teeth_points=teeth)
+    with petsc_options(ksp_rtol=1e-10):
+        _, skin_full = full.solve(1.0)
+    full.destroy()
+    assert np.abs(skin_full - skin_linear).max() > 1e-2 * scale
