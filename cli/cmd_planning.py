@@ -64,11 +64,15 @@ def cmd_plan_fit(args: argparse.Namespace) -> int:
     from facepetsc.log import get_logger
     from facepetsc.outputs.studio import landmark_points
     from facepetsc.solvers.surface.basis import read_basis
-    from facepetsc.solvers.surface.plan_fit import fit_plan, parse_targets, write_fitted_plan
+    from facepetsc.solvers.surface.plan_fit import fit_plan, parse_targets, target_frame, write_fitted_plan
     say = get_logger(__name__).info
     basis = read_basis(args.basis)
+    frame = target_frame(basis.attrs, args.frame)
     points = landmark_points(basis.skin0, basis.tris, basis.attrs)
-    targets = parse_targets(args.target, points, len(basis.skin0))
+    targets = parse_targets(args.target, points, len(basis.skin0), frame)
+    say(f"plan fit: targets in the {frame[0]} frame"
+        + (" (forward along the anterior, up along the superior, to the patient's left)" if frame[1] is not None
+           else " (the model's x, y, z)"))
     fit = fit_plan(basis, targets, segments=args.segments, max_translation_mm=args.max_translation_mm,
                    max_rotation_deg=args.max_rotation_deg)
     write_fitted_plan(args.out, basis, fit)
@@ -116,8 +120,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     f = plan.add_parser("fit", help="the bone move that best gives soft-tissue targets, from a basis")
     f.add_argument("basis", help="basis.h5 (facepetsc basis)")
     f.add_argument("--target", action="append", required=True,
-                   help="NAME=dx,dy,dz (mm, the model's frame): a landmark (Pog', B', Li, Ls, Sn, Sto, Prn, Me' "
+                   help="NAME=dx,dy,dz (mm, in --frame): a landmark (Pog', B', Li, Ls, Sn, Sto, Prn, Me' "
                         "or its CSV name) or vertex:INDEX; optional @WEIGHT; repeat for more")
+    f.add_argument("--frame", choices=("clinical", "model"), default=None,
+                   help="the targets' frame: clinical = (forward, up, the patient's left) in the patient's "
+                        "clinical frame (the default when the basis has one), model = the model's x, y, z")
     f.add_argument("--segments", nargs="+", default=None, help="the segments allowed to move (default: all)")
     f.add_argument("--max-translation-mm", type=float, default=None, help="bound on each translation component")
     f.add_argument("--max-rotation-deg", type=float, default=None, help="bound on each rotation angle")

@@ -39,7 +39,7 @@ def read_skin(source, step=None):
     settings = {k: _plain(r.attrs[k]) for k in VOLUME_SETTINGS if k in r.attrs}
     return {"path": r.path, "kind": r.model_kind, "step": r.step, "settings": settings,
             "skin": r.skin_before, "triangles": r.triangles, "displacement": r.displacement,
-            "free": r.free, "frame": r.frame, "plan": plan_summary(r.plan)}
+            "free": r.free, "frame": r.frame, "plan": plan_summary(r.plan, r.move_frame)}
 
 
 def plan_summary(text, frame=None, short=False):

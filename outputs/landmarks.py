@@ -110,6 +110,36 @@ def anatomical_frame(attrs):
     return ant, sup, np.cross(ant, sup)
 
 
+def movement_frame(attrs):
+    """(anterior, superior, lateral) unit vectors in which movements are said (the landmark table's
+    d_anterior/d_superior/d_lateral, the plan's moves): the file's clinical frame
+    (facepetsc.schema.clinical_frame: Frankfort horizontal and mid-sagittal plane) when it stores one,
+    else the file's anterior/superior; lateral = anterior x superior (the patient's right, = -left)."""
+    from facepetsc.schema import clinical_frame
+    _, ant, sup, _, _ = clinical_frame(attrs)          # a SchemaError (an InputError) when malformed
+    ant = ant / np.linalg.norm(ant)
+    sup = sup - (sup @ ant) * ant
+    if np.linalg.norm(sup) < 1e-6:
+        raise InputError("the clinical frame's anterior and superior are parallel")
+    sup = sup / np.linalg.norm(sup)
+    return ant, sup, np.cross(ant, sup)
+
+
+CLINICAL, FILE_FRAME = "clinical", "file_anterior_superior"     # the CSV's `frame` column
+
+
+def movement_frame_name(attrs, words=False):
+    """Which frame movement_frame(attrs) is: CLINICAL or FILE_FRAME (the CSV's `frame` column);
+    words: said with its source (the tables' headers)."""
+    if "clinical_anterior" not in attrs:
+        return "the file's anterior/superior (no clinical frame stored)" if words else FILE_FRAME
+    if not words:
+        return CLINICAL
+    src = attrs.get("clinical_frame_source", "")
+    src = src.decode(errors="replace") if isinstance(src, bytes) else str(src)
+    return "the clinical frame" + (f" ({src})" if src else "")
+
+
 # ---------------------------------------------------------------- profile
 
 class Profile:
@@ -546,17 +576,22 @@ def moved_bone(vertices, segment, transforms):
 
 # ---------------------------------------------------------------- movements
 
-def movement_rows(skin_before, skin_after, triangles, frame, bone=None, attach=None):
+def movement_rows(skin_before, skin_after, triangles, frame, bone=None, attach=None, move_frame=None):
     """One dict per soft-tissue landmark (with its bone counterpart) holding
     the positions before/after, the movement (x, y, z, anterior, superior,
     lateral, |d|) and the soft/hard ratio along the face direction.
+
+    frame: the frame the landmarks are found in (anatomical_frame); move_frame:
+    the one the movement's anterior/superior/lateral and the ratio are in
+    (movement_frame; default `frame`).
 
     bone: optional dict vertices, triangles, segment (per vertex, or None),
     transforms (the step's segment_transforms, or None), names (the plan's
     segment names); attach: optional (before, after) (nv, 3) skull
     attachment points, used for the bone movement under a landmark when
     there is no bone surface."""
-    ant, sup, lat = frame
+    move_frame = frame if move_frame is None else move_frame
+    ant = move_frame[0]
     prof = mid_sagittal_profile(skin_before, triangles, frame)
     found = soft_landmarks(prof)
     hard, names = {}, []
@@ -570,7 +605,7 @@ def movement_rows(skin_before, skin_after, triangles, frame, bone=None, attach=N
         row = {"landmark": name, "label": LABELS[name], "status": "ok" if idx is not None else reason}
         if idx is not None:
             p0, p1 = prof.points(skin_before, idx), prof.points(skin_after, idx)
-            row.update(_move_fields("", p0, p1, frame))
+            row.update(_move_fields("", p0, p1, move_frame))
             counterpart = HARD_COUNTERPART[name]
             h0 = h1 = None
             if counterpart is not None and bone is not None:
@@ -597,7 +632,7 @@ def movement_rows(skin_before, skin_after, triangles, frame, bone=None, attach=N
                     row[f"{key}_before"], row[f"{key}_after"] = m0[key], m1[key]
                     row[f"{key}_change"] = m1[key] - m0[key]
             if h0 is not None:
-                row.update(_move_fields("bone_", h0, h1, frame))
+                row.update(_move_fields("bone_", h0, h1, move_frame))
                 hard_move = float((h1 - h0) @ ant)
                 row["ratio"] = (row["d_anterior"] / hard_move if abs(hard_move) >= MIN_BONE_MOVE_MM
                                 else None)
@@ -668,9 +703,15 @@ def step_landmarks(result):
         b = result.bone
         bone = {"vertices": b.vertices, "triangles": b.triangles, "segment": b.segment, "transforms": b.transforms,
                 "names": segment_names(result.plan)}
+    move_frame = getattr(result, "move_frame", None) or movement_frame(result.attrs)
+    frame_name = movement_frame_name(result.attrs)
+    frame_words = movement_frame_name(result.attrs, words=True)
     rows, prof, found = movement_rows(result.skin_before, result.skin_after, result.triangles, result.frame,
-                                      bone=bone, attach=result.attach)
+                                      bone=bone, attach=result.attach, move_frame=move_frame)
+    for row in rows:
+        row["frame"] = frame_name
     info = {"path": result.path, "step": result.step, "fraction": result.fraction, "frame": result.frame,
+            "move_frame": move_frame, "move_frame_name": frame_words,
             "bone_source": ("bone surface" if bone else "attachment points" if result.attach
                             else "nowhere: the result stores no moved bone"),
             "profile": prof, "found": found}
@@ -691,8 +732,9 @@ CSV_COLUMNS = (["landmark", "status"]
                + [f"d_{a}" for a in "xyz"] + ["d_anterior", "d_superior", "d_lateral", "d_norm"]
                + ["bone_source", "bone_d_anterior", "bone_d_superior", "bone_d_norm", "ratio"]
                + ["bone_segment"] + [f"bone_before_{a}" for a in "xyz"] + [f"bone_after_{a}" for a in "xyz"]
-               + [f"{key}_{when}" for key, _, _ in NECK_MEASURES for when in ("before", "after", "change")])
-TEXT_COLUMNS = ("landmark", "status", "bone_source", "bone_segment")
+               + [f"{key}_{when}" for key, _, _ in NECK_MEASURES for when in ("before", "after", "change")]
+               + ["frame"])
+TEXT_COLUMNS = ("landmark", "status", "bone_source", "bone_segment", "frame")
 
 
 def fmt(value, digits=2):
@@ -733,7 +775,8 @@ def text_table(rows, info=None):
     """The table `facepetsc inspect` and `facepetsc landmarks` print."""
     lines = []
     if info is not None:
-        lines.append(f"landmarks (step {info['step']}; mm; anterior = the face direction; "
+        lines.append(f"landmarks (step {info['step']}; mm; ant/sup/lat in "
+                     f"{info.get('move_frame_name', 'the anatomical frame')}, lat = the patient's right; "
                      f"bone movement from {info['bone_source']}):")
     head = f"  {'landmark':<28}{'d_ant':>8}{'d_sup':>8}{'d_lat':>8}{'|d|':>8}{'bone_ant':>10}{'ratio':>10}  note"
     lines.append(head)

@@ -1,11 +1,13 @@
 """A plan said in the patient's terms: its title, and each segment's move as a
 surgeon says it ("advance 8 mm", "impact 2 mm", "rotate 8 degrees
-counter-clockwise in profile"), from the file's anatomical frame.
+counter-clockwise in profile"), in the patient's clinical frame.
 
-The frame (outputs/landmarks.py `anatomical_frame`, root attributes
+The frame (outputs/landmarks.py `movement_frame`: the file's clinical frame,
+root attributes `clinical_anterior`, `clinical_superior` — the Frankfort
+horizontal and the mid-sagittal plane — or, in a file without one, its
 `anterior`, `superior`): lateral = anterior x superior, which in a
 right-handed frame (LPS, and the npz convention) points to the patient's
-right. A translation t is split into t.anterior (advance / set back),
+right (the clinical frame's -left). A translation t is split into t.anterior (advance / set back),
 t.superior (up / down; impact / down-graft for a maxilla) and t.lateral
 (towards the patient's right / left). A rotation by angle theta about the
 unit axis k is split into the components of its rotation vector theta k:

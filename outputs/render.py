@@ -291,7 +291,7 @@ def render_result(source: str | os.PathLike | Result, out: str | os.PathLike, st
 def _draw_header(img, box, result, stepname):
     """The plan's name and moves, and the step, in the header band."""
     x0, y0, x1, y1 = box
-    name, moves = plan_summary(result.plan, result.frame, short=True)
+    name, moves = plan_summary(result.plan, result.move_frame, short=True)
     lines = [f"plan: {name} ({stepname})", "moves: " + ("; ".join(moves) or "none")]
     lines = [text.replace("°", " deg") for text in lines]          # Hershey fonts are ASCII
     height = max(y1 - y0, 1)

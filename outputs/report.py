@@ -212,7 +212,7 @@ def _muted(name):
         logger.setLevel(level)
 
 
-def _plan_html(plan_text, frame):
+def _plan_html(plan_text, frame, frame_name=""):
     """The plan section: its description, each segment's move in the patient's terms with the plan
     file's vector beside it, how the directions are meant, and the plan file."""
     title, description = plan_title(plan_text)
@@ -225,7 +225,8 @@ def _plan_html(plan_text, frame):
         f'<li><b>{html.escape(name)}</b>: {html.escape(", ".join(terms))} '
         f'<span class="small">(as written in the plan: {html.escape(raw)})</span></li>' for name, terms, raw in moves)
         + ("" if moves else "<li>no segment moves (or the plan text is not readable)</li>") + "</ul>")
-    out.append('<p class="small">Directions in the patient\'s frame stored with the result: anterior '
+    out.append(f'<p class="small">Directions in the patient\'s frame stored with the result '
+               f'({html.escape(frame_name or "its anterior/superior")}): anterior '
                f'{vector_text(ant)}, superior {vector_text(sup)}, the patient\'s right = anterior × superior '
                f'{vector_text(lat)} '
                '(file coordinates). Rotations in profile are as the profile pictures show the face: seen from '
@@ -264,7 +265,7 @@ def build_report(path, out, reference=None, step=None, pictures=True, size=(1500
         plan_name, _ = plan_title(result.plan)
         label = str(case_label).strip() if case_label else ""
         parts = _title_html(label, plan_name, info, lm_info["step"], _attr(result.attrs, "spring_model", ""))
-        parts += _plan_html(result.plan, lm_info["frame"])
+        parts += _plan_html(result.plan, result.move_frame, lm_info.get("move_frame_name", ""))
         comparison = compare.compare_results(result, reference) if reference is not None else None
         if pictures:
             parts += _pictures_html(res, result, comparison, reference, size, warnings)
@@ -333,9 +334,10 @@ def _pictures_html(res, result, comparison, reference, size, warnings):
 def _landmarks_html(rows, lm_info):
     """The landmark tables: the short one, the bone landmarks, and all the CSV's columns."""
     parts = ["<h2>Landmarks</h2>"]
-    parts.append(f'<p class="small">mm; d_anterior is the movement along the face direction; bone movement '
-                 f'from {html.escape(lm_info["bone_source"])}; ratio = soft / bone movement along the face '
-                 f'direction, undefined when the bone moved less than {lm.MIN_BONE_MOVE_MM:g} mm. '
+    parts.append(f'<p class="small">mm; d_anterior, d_superior, d_lateral: the movement along the anterior, '
+                 f'superior and the patient\'s right of {html.escape(lm_info.get("move_frame_name", "the file"))}; '
+                 f'bone movement from {html.escape(lm_info["bone_source"])}; ratio = soft / bone movement along that '
+                 f'anterior, undefined when the bone moved less than {lm.MIN_BONE_MOVE_MM:g} mm. '
                  f'Definitions: docs/outputs.md.</p>')
     parts.append(_table("landmark_summary", SUMMARY_COLUMNS, summary_rows(rows), text_cols=(0, 6)))
     band = _band_of(lm_info["path"])
@@ -406,7 +408,7 @@ def interval_text(lo, hi):
 def band_interval_rows(rows, lm_info, band):
     """Per located landmark: its forward movement and the band's 5-95 % intervals of its forward
     movement and of |d| (the members' displacement at the landmark's vertices and weights)."""
-    ant = lm_info["frame"][0]
+    ant = lm_info.get("move_frame", lm_info["frame"])[0]
     prof, members = lm_info["profile"], np.asarray(band["members"], float)
     out = []
     for row in rows:

@@ -98,7 +98,9 @@ class Result:
 
     Positions are in mm in the file's coordinates (`coordinate_frame`: (name,
     words), schema.coordinate_frame); `frame` is the anatomical (anterior,
-    superior, lateral) of landmarks.anatomical_frame."""
+    superior, lateral) of landmarks.anatomical_frame (views, landmark detection);
+    `move_frame` the one movements are said in (landmarks.movement_frame: the
+    clinical frame when the file stores one)."""
     path: str
     model_kind: str                 # "surface" or "volume"
     attrs: dict[str, Any]           # the root attributes
@@ -126,6 +128,11 @@ class Result:
         if self.bone is None or self.full_bone:
             return self.bone
         return self.bone.display
+
+    @cached_property
+    def move_frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(anterior, superior, lateral) the moves and landmark movements are said in (landmarks.movement_frame)."""
+        return lm.movement_frame(self.attrs)
 
     @cached_property
     def landmarks(self) -> tuple[list[dict], dict]:

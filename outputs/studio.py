@@ -6,7 +6,9 @@ free vertices), the skull's display mesh (the bone surface decimated, each verte
 its segment) and plotly.js (embedded from the plotly package, so the file opens from
 disk with no network). Per segment six controls in the patient's terms move it about
 its pivot (the basis centre): advance (along anterior), up (superior), shift (lateral),
-in mm; pitch (about the lateral axis), yaw (superior), roll (anterior), in degrees. The
+in mm; pitch (about the lateral axis), yaw (superior), roll (anterior), in degrees, in
+the patient's clinical frame when the basis stores one (outputs/landmarks.py
+`movement_frame`; else the file's anterior/superior). The
 move is M = T(t) R, R = R_lat(pitch) R_sup(yaw) R_ant(roll) about the pivot
 (`control_matrix`, the same in the page), and the skin is a_init's values + sum c phi
 with c the basis coefficients of M (solvers/surface/basis.py); the colour is the
@@ -67,7 +69,8 @@ def _rotation(axis, deg):
 
 def control_matrix(values, frame, pivot):
     """4x4 move of a segment from its controls {advance, up, shift (mm), pitch, yaw, roll
-    (deg)} in the anatomical frame (anterior, superior, lateral), about `pivot`."""
+    (deg)} in `frame` (anterior, superior, lateral = anterior x superior: the studio passes
+    landmarks.movement_frame, the clinical frame when the basis has one), about `pivot`."""
     ant, sup, lat = (np.asarray(v, float) for v in frame)
     v = {name: float(values.get(name, 0.0)) for name, _, _ in CONTROLS}
     R = _rotation(lat, v["pitch"]) @ _rotation(sup, v["yaw"]) @ _rotation(ant, v["roll"])
@@ -112,7 +115,7 @@ def studio_html(arrays, points, skull_faces=8000, title="facepetsc studio"):
     names = list(arrays["names"])
     if not names:
         raise InputError("studio: the basis has no segments")
-    frame = lm.anatomical_frame(arrays["attrs"])
+    frame = lm.movement_frame(arrays["attrs"])           # the controls: the clinical frame when stored
     skin_init = np.asarray(arrays["skin_init"], float)
     skin0 = np.asarray(arrays["skin0"], float)
     tris = np.asarray(arrays["triangles"], np.int64)

@@ -101,7 +101,7 @@ def test_plan_fit_writes_a_plan_that_gives_the_target(model_path, tmp_path):
     COMM.barrier()
     assert cli.main(["basis", model_path, "--plan", plan, "--out", basis, "-q"]) == 0
     if COMM.rank == 0:
-        assert cli.main(["plan", "fit", basis, "--target", "Ls=0,-2,0.5", "--segments", "maxilla",
+        assert cli.main(["plan", "fit", basis, "--frame", "model", "--target", "Ls=0,-2,0.5", "--segments", "maxilla",
                          "--out", fitted, "-q"]) == 0
     COMM.barrier()
     text = open(fitted).read()

@@ -46,7 +46,8 @@ def test_a_control_moves_the_displayed_face_as_the_basis_does(studio):
     if COMM.rank != 0:
         pytest.skip("one browser: rank 0's")
     b = basislib.read_basis(studio["basis"])
-    frame = lm.anatomical_frame(b.attrs)
+    frame = lm.movement_frame(b.attrs)          # the controls are in the clinical frame the basis carries
+    assert "clinical_anterior" in b.attrs
     settings = {"mandible": {"advance": 3.2, "pitch": -4.5, "roll": 2.0}, "maxilla": {"shift": 1.1, "up": -0.7}}
     profile = os.path.join(studio["folder"], "browser")
     os.makedirs(profile, exist_ok=True)

@@ -273,7 +273,8 @@ def write_basis(path, arrays, attrs, model, model_path, parameters=None):
     """basis.h5 (rank 0 only; the command's output claim holds `path`): written to a temporary
     name beside it and renamed, so a failure leaves no half-written basis."""
     from facepetsc.results import FRAME_ATTRS
-    frame = {k: model["attrs"][k] for k in FRAME_ATTRS if k in model["attrs"]}
+    from facepetsc.schema import CLINICAL_FRAME_ATTRS
+    frame = {k: model["attrs"][k] for k in FRAME_ATTRS + CLINICAL_FRAME_ATTRS if k in model["attrs"]}
     tmp = f"{os.fspath(path)}.tmp{os.getpid()}"
     try:
         with h5py.File(tmp, "w") as h5:

@@ -15,6 +15,11 @@ are native to it; the Jacobian by finite differences is 6 x nseg columns of a
 millisecond evaluation), with a small damping residual sqrt(DAMPING) x parameters
 (mm, degrees) so that targets that do not fix every parameter (one landmark gives 3
 equations for 6 unknowns) pick the smallest move that meets them.
+
+Targets are given in the model's frame (dx, dy, dz) or in the patient's clinical frame
+(facepetsc.schema.clinical_frame: forward along the anterior A, up along the superior S,
+to the patient's left L, the signs of a plan's advance_mm/impact_mm/shift_mm): g = a A +
+s S + l L, exact (an orthonormal frame); `target_frame` gives the 3x3 [A S L].
 """
 from __future__ import annotations
 
@@ -29,7 +34,10 @@ from scipy.spatial.transform import Rotation
 
 from facepetsc.errors import InputError, NumericalError
 
-__all__ = ["Target", "Fit", "parse_targets", "fit_plan", "write_fitted_plan", "rigid_move", "DAMPING"]
+__all__ = ["Target", "Fit", "parse_targets", "fit_plan", "write_fitted_plan", "rigid_move", "target_frame",
+           "FRAMES", "DAMPING"]
+
+FRAMES = ("clinical", "model")     # plan fit --frame
 
 DAMPING = 1e-8   # per squared mm / degree of move, against the targets' squared mm
 _TARGET = re.compile(r"^\s*(?P<name>[^=@]+?)\s*=\s*(?P<vec>[^@]+?)\s*(@\s*(?P<w>[^@]+))?\s*$")
@@ -44,11 +52,37 @@ class Target:
     weights: np.ndarray
     vector: np.ndarray
     weight: float = 1.0
+    given: np.ndarray | None = None     # the vector as given, in `frame` (None: the model's frame)
+    frame: str = "model"
 
 
-def parse_targets(texts, points, nv):
+def target_frame(attrs, frame=None):
+    """(name, 3x3 or None) of the frame targets are given in: columns [A S L] of the file's clinical
+    frame for "clinical", None (the model's coordinates) for "model"; frame None: clinical when the
+    file stores one, else model. "clinical" without one stored: an InputError."""
+    if frame is None:
+        frame = "clinical" if "clinical_anterior" in attrs else "model"
+    if frame not in FRAMES:
+        raise InputError(f"--frame {frame!r}: expected one of {', '.join(FRAMES)}")
+    if frame == "model":
+        return "model", None
+    if "clinical_anterior" not in attrs:
+        raise InputError("--frame clinical: the basis stores no clinical frame (a model preprocessed before "
+                         "it existed): recompute the basis from a new model, or give --frame model")
+    from facepetsc.schema import clinical_frame
+    _, a, s, left, _ = clinical_frame(attrs)
+    m = np.column_stack([a, s, left])
+    if not np.allclose(m.T @ m, np.eye(3), atol=1e-6):
+        raise InputError("the basis's clinical frame (clinical_anterior/superior/left) is not orthonormal")
+    return "clinical", m
+
+
+def parse_targets(texts, points, nv, frame=None):
     """Targets from `NAME=dx,dy,dz[@w]` texts. NAME: a landmark of `points` ({name: (vertices,
-    weights)}, each by its abbreviation and its CSV name) or `vertex:INDEX`."""
+    weights)}, each by its abbreviation and its CSV name) or `vertex:INDEX`. frame: (name, 3x3)
+    of target_frame (the vector given is (forward, up, left) there; None: the model's frame);
+    each Target's `vector` is in the model's frame."""
+    frame_name, to_model = frame if frame is not None else ("model", None)
     out = []
     for text in texts:
         m = _TARGET.match(text)
@@ -64,6 +98,7 @@ def parse_targets(texts, points, nv):
             raise InputError(f"--target {text!r}: the displacement must be three finite numbers dx,dy,dz (mm)")
         if not (math.isfinite(weight) and weight > 0):
             raise InputError(f"--target {text!r}: the weight must be > 0")
+        given, vec = vec, (vec if to_model is None else to_model @ vec)
         if name.lower().startswith("vertex:"):
             try:
                 index = int(name.split(":", 1)[1])
@@ -71,13 +106,13 @@ def parse_targets(texts, points, nv):
                 raise InputError(f"--target {text!r}: vertex:INDEX needs an integer index") from None
             if not 0 <= index < nv:
                 raise InputError(f"--target {text!r}: vertex {index} is outside 0..{nv - 1}")
-            out.append(Target(name, np.array([index]), np.array([1.0]), vec, weight))
+            out.append(Target(name, np.array([index]), np.array([1.0]), vec, weight, given, frame_name))
             continue
         if name not in points:
             known = ", ".join(sorted(points))
             raise InputError(f"--target {text!r}: no landmark {name!r} on this face (found: {known})")
         verts, w = points[name]
-        out.append(Target(name, np.asarray(verts), np.asarray(w, float), vec, weight))
+        out.append(Target(name, np.asarray(verts), np.asarray(w, float), vec, weight, given, frame_name))
     if not out:
         raise InputError("plan fit: no --target given")
     return out
@@ -109,8 +144,11 @@ class Fit:
                          f"[{', '.join(f'{v:.3f}' for v in rot / max(np.linalg.norm(rot), 1e-300))}], "
                          f"translation [{', '.join(f'{v:.3f}' for v in t)}] mm")
         for tg, r, got in zip(self.targets, self.residuals, self.achieved):
-            lines.append(f"plan fit: {tg.name}: wanted [{', '.join(f'{v:.2f}' for v in tg.vector)}], "
-                         f"gets [{', '.join(f'{v:.2f}' for v in got)}] mm (residual {np.linalg.norm(r):.3f} mm)")
+            clinical = f" (clinical forward, up, left [{', '.join(f'{v:.2f}' for v in tg.given)}])" \
+                if tg.frame == "clinical" and tg.given is not None else ""
+            lines.append(f"plan fit: {tg.name}: wanted [{', '.join(f'{v:.2f}' for v in tg.vector)}]{clinical}, "
+                         f"gets [{', '.join(f'{v:.2f}' for v in got)}] mm in the model's frame "
+                         f"(residual {np.linalg.norm(r):.3f} mm)")
         return lines
 
 
@@ -186,8 +224,10 @@ def fitted_plan_text(basis, fit):
     index = {int(s): str(n) for s, n in zip(basis.arrays["basis/segment_index"], basis.names)}
     lines = ["# written by `facepetsc plan fit` from a response basis (docs/planning.md)"]
     for tg, r in zip(fit.targets, fit.residuals):
-        lines.append(f"# target {tg.name}: [{', '.join(f'{v:g}' for v in tg.vector)}] mm, "
-                     f"residual {np.linalg.norm(r):.4f} mm")
+        given = (f" (clinical forward, up, left [{', '.join(f'{v:g}' for v in tg.given)}])"
+                 if tg.frame == "clinical" and tg.given is not None else "")
+        lines.append(f"# target {tg.name}: [{', '.join(f'{v:g}' for v in tg.vector)}] mm in the model's frame"
+                     f"{given}, residual {np.linalg.norm(r):.4f} mm")
     for i, seg in enumerate(segs):
         seg = {k: v for k, v in seg.items() if k not in ("translation_mm", "rotation_deg", "rotation_axis",
                                                         "rotation_center_mm")}
