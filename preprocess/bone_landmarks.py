@@ -45,6 +45,10 @@ SPLIT_MAX_HU = 1500.0          # above the bone threshold
 FACE_DEPTH_MM = 40.0          # the midline profile: bone within this of the skull's front
 SLAB_MM = 1.5                  # half width of the mid-sagittal slab
 BIN_MM = 1.0                   # the slab pictures' pixel
+ANS_SPINE_MM = 2.0             # the ANS: its tip at least this in front of the profile 3-8 mm above it
+FALLBACK_CONFIDENCE = 0.2      # ANS without a spine, A/B point without a concavity: the rule's fallback point
+CONDYLE_RISE_MM = 10.0         # the condyle: this far above the side's mandible 40 mm or more in front of it
+GONIAL_DEG = (100.0, 150.0)    # the condylion-gonion-menton angle of a mandible with a ramus
 
 # name, label, definition (the rule as found here), source of the anatomical definition
 LANDMARKS = (
@@ -59,8 +63,9 @@ LANDMARKS = (
      "air tunnel into the head (outside air a 5 mm closing of the head fills) within 3 mm of bone, 50-120 mm "
      "behind the orbitale", "Frankfort plane, Frankfurt 1884 (anatomical porion); Jacobson 1995"),
     ("porion_left", "Po L", "as porion_right, on the left", "Jacobson 1995"),
-    ("ans", "ANS", "the tip of the anterior nasal spine: the most anterior skull point in the slab in the 8 mm "
-     "below the piriform aperture (the midline gap under the nasal bones)", "Jacobson 1995"),
+    ("ans", "ANS", "the tip of the anterior nasal spine: the most anterior skull point in the slab joined to the upper "
+     "incisal tip, 8-40 mm above it; a spine if it stands at least 2 mm in front of the profile 3-8 mm above it (the "
+     "piriform aperture's edge), else the same point with confidence 0.2", "Jacobson 1995"),
     ("pns", "PNS", "the posterior tip of the hard palate: the most posterior slab bone joined to the ANS within "
      "the palate's band (8 mm below to 6 mm above the ANS), at most 65 mm behind it", "Jacobson 1995"),
     ("a_point", "A", "the deepest point of the anterior maxillary profile behind the chord from the ANS to the "
@@ -77,10 +82,12 @@ LANDMARKS = (
      "pogonion and menton on the contour)", "Jacobson 1995"),
     ("menton", "Me", "the lowest mandible point in the slab within 25 mm behind the pogonion", "Downs 1948"),
     ("gonion_right", "Go R", "the right mandible point furthest along the bisector of posterior and inferior "
-     "(the angle's constructed gonion)", "Jacobson 1995"),
+     "(the angle's constructed gonion); not found without the condylion (no ramus) or where the condylion-gonion-"
+     "menton angle is outside 100-150 degrees", "Jacobson 1995"),
     ("gonion_left", "Go L", "as gonion_right, on the left", "Jacobson 1995"),
     ("condylion_right", "Co R", "the highest point of the right mandible within 20 mm of its most posterior point "
-     "(the condyle's head; the coronoid process lies further forward)", "Jacobson 1995"),
+     "(the condyle's head; the coronoid process lies further forward); not found unless it rises at least 10 mm "
+     "above the side's mandible 40 mm or more in front of it (a condylar process)", "Jacobson 1995"),
     ("condylion_left", "Co L", "as condylion_right, on the left", "Jacobson 1995"),
 )
 NAMES = tuple(row[0] for row in LANDMARKS)
@@ -577,7 +584,7 @@ def _midline(out, frame, skull, mand, near_edge):
                 # a straight or convex contour: its point at the middle height, said by the confidence
                 mid = 0.5 * (h[k] + hp)
                 j = int(np.argmin(np.abs(eh - mid)))
-                out.set("b_point", frame.point(ea[j], eh[j]), 0.2)
+                out.set("b_point", frame.point(ea[j], eh[j]), FALLBACK_CONFIDENCE)
             else:
                 out.set("b_point", frame.point(d[1], d[0]), min(1.0, d[2] / 4.0))
             sym = a >= ap - 25.0
@@ -652,7 +659,16 @@ def _midline(out, frame, skull, mand, near_edge):
         return
     k = int(np.argmax(np.where(above, fa + 1e-3 * fh, -np.inf)))
     ans = (fa[k], fh[k])
-    out.set("ans", frame.point(*ans), min(1.0, 0.4 + (ans[1] - uit[1]) / 30.0))
+    # a spine: the tip stands in front of the profile just above it (the piriform aperture's edge)
+    over = (eh >= ans[1] + 3.0) & (eh <= ans[1] + 8.0)
+    spine = ans[0] - ea[over].max() if over.any() else np.inf
+    out.info["ans_spine_mm"] = float(spine)
+    if spine >= ANS_SPINE_MM:
+        out.set("ans", frame.point(*ans), min(1.0, 0.4 + (ans[1] - uit[1]) / 30.0))
+    else:
+        # no spine stands out (a smooth maxilla, or the spine lost in the slab): the most anterior point, said
+        # by the confidence
+        out.set("ans", frame.point(*ans), FALLBACK_CONFIDENCE)
     fe_h = np.unique(fh)
     fe_a = np.array([fa[fh == x].max() for x in fe_h])
     d = _deepest(fe_h, fe_a, ans[1], uit[1])
@@ -661,7 +677,7 @@ def _midline(out, frame, skull, mand, near_edge):
     elif d[2] < 0.3:
         # a straight or convex contour: its point at the middle height, said by the confidence
         j = int(np.argmin(np.abs(fe_h - 0.5 * (ans[1] + uit[1]))))
-        out.set("a_point", frame.point(fe_a[j], fe_h[j]), 0.2)
+        out.set("a_point", frame.point(fe_a[j], fe_h[j]), FALLBACK_CONFIDENCE)
     else:
         out.set("a_point", frame.point(d[1], d[0]), min(1.0, d[2] / 3.0))
     # PNS: the back of that bone in the palate's band (3 mm above the upper incisal tip to 15 mm above the ANS)
@@ -676,6 +692,7 @@ def _midline(out, frame, skull, mand, near_edge):
 
 
 def _mandible_sides(out, frame, mand, near_edge):
+    me = frame.coords(out.positions["menton"])[:2] if out.found("menton") else None
     for side, sign in (("left", 1.0), ("right", -1.0)):
         pts = mand[mand[:, 2] * sign >= 25.0] if len(mand) else mand
         if len(pts) < 50:
@@ -685,12 +702,37 @@ def _mandible_sides(out, frame, mand, near_edge):
             continue
         a, h = pts[:, 0], pts[:, 1]
         back = a <= a.min() + 20.0
+        found = {}
         for name, score in ((f"condylion_{side}", np.where(back, h, -np.inf)), (f"gonion_{side}", -a - h)):
             # the extreme, as the mean of the points within 1 mm of it (a 2 mm slice's points spread 1 mm)
             top = score >= score.max() - 1.0
-            p = pts[top].mean(axis=0)
+            found[name] = pts[top].mean(axis=0)
             if near_edge(pts[int(np.argmax(score))]):
-                out.miss(name, "the mandible reaches the edge of the scan")
+                found[name] = "the mandible reaches the edge of the scan"
+        co, go = found[f"condylion_{side}"], found[f"gonion_{side}"]
+        if not isinstance(co, str):
+            # a condylar process: the back's top rises above the mandible further forward (the body, the teeth)
+            ahead = a >= co[0] + 40.0
+            rise = co[1] - h[ahead].max() if ahead.any() else np.inf
+            out.info[f"condyle_rise_{side}_mm"] = float(rise)
+            if rise < CONDYLE_RISE_MM:
+                co = (f"no condylar process: the top of the mandible's back rises {rise:.1f} mm above its part 40 mm "
+                      f"or more in front (at least {CONDYLE_RISE_MM:g} mm)")
+        if isinstance(co, str):
+            go = go if isinstance(go, str) else "needs the condylion (the ramus)"
+        elif not isinstance(go, str):
+            if me is None:
+                go = "needs the menton (the gonial angle)"
+            else:
+                u, v = co[:2] - go[:2], me - go[:2]
+                angle = float(np.degrees(np.arccos(np.clip(u @ v / (np.linalg.norm(u) * np.linalg.norm(v)), -1, 1))))
+                out.info[f"gonial_angle_{side}_deg"] = angle
+                if not GONIAL_DEG[0] <= angle <= GONIAL_DEG[1]:
+                    go = (f"no mandibular angle: condylion-gonion-menton {angle:.0f} degrees (a ramus and body make "
+                          f"{GONIAL_DEG[0]:g}-{GONIAL_DEG[1]:g})")
+        for name, p in ((f"condylion_{side}", co), (f"gonion_{side}", go)):
+            if isinstance(p, str):
+                out.miss(name, p)
             else:
                 out.set(name, frame.point(*p), 0.7)
 
@@ -748,10 +790,15 @@ def landmark_reference() -> str:
               "The midline and mandible landmarks are found in it.", "",
               "Confidence: 1 for a clear find; lower where the rule's evidence was weak (a shallow pit, a short "
               "palate, a straight contour where a concavity was expected: A and B point then take the contour's "
-              "point at the middle height, confidence 0.2; nasion without the nasal bones in the midline slab: the "
-              "frontal bone's lower end, 0.3). 0 and a reason: not found.", "",
-              "Measured (tests/test_bone_landmarks.py): on a phantom with orbits, ear canals and a chin underside "
-              "at known places, within 2 mm; on the shipped CT (2 mm slices, dental metal) the midline order holds "
+              "point at the middle height, confidence 0.2; ANS without a spine standing 2 mm out: the most anterior "
+              "point, 0.2; nasion without the nasal bones in the midline slab: the frontal bone's lower end, 0.3). 0 "
+              "and a reason: not found (the gonia and condylia on a mandible without a ramus or condylar process).",
+              "",
+              "Measured (tests/test_bone_landmarks.py): on a phantom (tests/skull_phantom.py) with orbits, ear "
+              "canals, an anterior nasal spine, A and B point recesses, a chin, rami and condyles at known places, "
+              "every landmark it has within 2 mm; on the same phantom without the spine, recesses, chin and rami "
+              "(an ellipsoid shell) ANS, A and B point fall back (confidence 0.2) and the gonia and condylia are not "
+              "found; on the shipped CT (2 mm slices, dental metal) the midline order holds "
               "and each left/right pair mirrors within 5 mm; the CT turned 10 degrees about each axis "
               "(tests/test_clinical_frame.py) moves the clinical frame with it within 3.5 degrees (a 2 mm slice is "
               "1.4 degrees on the porion-orbitale line) and a clinical move (advance 5, impact 2, shift 1, pitch 3 "

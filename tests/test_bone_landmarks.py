@@ -11,8 +11,13 @@ from facepetsc.preprocess.clinical_frame import FRANKFORT, clinical_frame
 
 CTHEAD = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "cthead.npz")
 HAS = ("upper_incisal_tip", "lower_incisal_tip", "menton", "orbitale_left", "orbitale_right", "porion_left",
-       "porion_right")
+       "porion_right", "ans", "a_point", "b_point", "pogonion", "gnathion", "gonion_left", "gonion_right",
+       "condylion_left", "condylion_right")
 LACKS = {"nasion": "no concavity", "pns": "palate"}       # the phantom's convex forehead, no palate
+# the plain ellipsoid shell (no spine, recesses, chin or rami): the rules that need a shape fall back or miss
+FALLBACK = ("ans", "a_point", "b_point")
+NO_SHAPE = {"condylion_left": "no condylar process", "condylion_right": "no condylar process",
+            "gonion_left": "needs the condylion", "gonion_right": "needs the condylion"}
 ANTERIOR, SUPERIOR = np.array([0.0, -1.0, 0.0]), np.array([0.0, 0.0, -1.0])
 
 
@@ -26,6 +31,7 @@ def skull():
 def test_phantom_landmarks_within_2_mm(skull):
     sp, _, found = skull
     expected = sp.expected()
+    assert set(expected) == set(HAS) and set(HAS) | set(LACKS) == set(bl.NAMES)
     for name in HAS:
         assert found.found(name), (name, found.status[name])
         err = np.linalg.norm(found.positions[name] - expected[name])
@@ -33,6 +39,40 @@ def test_phantom_landmarks_within_2_mm(skull):
         assert 0 < found.confidence[name] <= 1
     for name, why in LACKS.items():
         assert not found.found(name) and why in found.status[name] and found.confidence[name] == 0
+
+
+def test_phantom_shape_rules_see_the_features(skull):
+    """The rules' shape checks on the phantom's features: the spine stands out by its construction (5 mm, less the
+    ellipsoid's curve over 8 mm), the condyles rise above the body, the gonial angle is the construction's."""
+    sp, _, found = skull
+    e = sp.expected()
+    assert found.info["ans_spine_mm"] >= bl.ANS_SPINE_MM and found.confidence["ans"] > bl.FALLBACK_CONFIDENCE
+    assert found.confidence["a_point"] > bl.FALLBACK_CONFIDENCE and found.confidence["b_point"] > bl.FALLBACK_CONFIDENCE
+    for side in ("left", "right"):
+        assert found.info[f"condyle_rise_{side}_mm"] >= bl.CONDYLE_RISE_MM
+        u = (e[f"condylion_{side}"] - e[f"gonion_{side}"])[1:]
+        v = (e["menton"] - e[f"gonion_{side}"])[1:]
+        want = np.degrees(np.arccos(u @ v / np.linalg.norm(u) / np.linalg.norm(v)))
+        assert bl.GONIAL_DEG[0] < want < bl.GONIAL_DEG[1]
+        assert abs(found.info[f"gonial_angle_{side}_deg"] - want) < 3.0, (side, want)
+
+
+def test_plain_ellipsoid_has_no_spine_concavity_or_ramus():
+    """The featureless phantom (the ellipsoid shell): ANS, A and B point are the rules' fallbacks (confidence at most
+    FALLBACK_CONFIDENCE, the ANS's spine under ANS_SPINE_MM), the gonia and condylia are not found with their
+    reason; the landmarks it does have are still found."""
+    sp = SkullPhantom(features=False)
+    found = bl.find_bone_landmarks(sp.volume(), sp.ph.spacing, 300.0, ANTERIOR, SUPERIOR)
+    assert found.info["ans_spine_mm"] < bl.ANS_SPINE_MM
+    for name in FALLBACK:
+        assert found.found(name) and found.confidence[name] <= bl.FALLBACK_CONFIDENCE, (name, found.confidence[name])
+    for name, why in NO_SHAPE.items():
+        assert not found.found(name) and why in found.status[name] and found.confidence[name] == 0, \
+            (name, found.status[name])
+    expected = sp.expected()
+    assert set(expected) == set(HAS[:7])
+    for name in expected:
+        assert found.found(name) and np.linalg.norm(found.positions[name] - expected[name]) <= 2.0, name
 
 
 def test_phantom_mid_sagittal_plane_and_jaws(skull):
