@@ -46,7 +46,7 @@ FACE_DEPTH_MM = 40.0          # the midline profile: bone within this of the sku
 SLAB_MM = 1.5                  # half width of the mid-sagittal slab
 BIN_MM = 1.0                   # the slab pictures' pixel
 ANS_SPINE_MM = 2.0             # the ANS: its tip at least this in front of the profile 3-8 mm above it
-FALLBACK_CONFIDENCE = 0.2      # ANS without a spine, A/B point without a concavity: the rule's fallback point
+FALLBACK_CONFIDENCE = 0.2      # the rule's point where the shape check failed (ANS, A/B, gonia, condylia)
 CONDYLE_RISE_MM = 10.0         # the condyle: this far above the side's mandible 40 mm or more in front of it
 GONIAL_DEG = (100.0, 150.0)    # the condylion-gonion-menton angle of a mandible with a ramus
 
@@ -82,12 +82,12 @@ LANDMARKS = (
      "pogonion and menton on the contour)", "Jacobson 1995"),
     ("menton", "Me", "the lowest mandible point in the slab within 25 mm behind the pogonion", "Downs 1948"),
     ("gonion_right", "Go R", "the right mandible point furthest along the bisector of posterior and inferior "
-     "(the angle's constructed gonion); not found without the condylion (no ramus) or where the condylion-gonion-"
-     "menton angle is outside 100-150 degrees", "Jacobson 1995"),
+     "(the angle's constructed gonion); confidence 0.2 without a condylar process (no ramus) or where the "
+     "condylion-gonion-menton angle is outside 100-150 degrees", "Jacobson 1995"),
     ("gonion_left", "Go L", "as gonion_right, on the left", "Jacobson 1995"),
     ("condylion_right", "Co R", "the highest point of the right mandible within 20 mm of its most posterior point "
-     "(the condyle's head; the coronoid process lies further forward); not found unless it rises at least 10 mm "
-     "above the side's mandible 40 mm or more in front of it (a condylar process)", "Jacobson 1995"),
+     "(the condyle's head; the coronoid process lies further forward); confidence 0.2 unless it rises at least "
+     "10 mm above the side's mandible 40 mm or more in front of it (a condylar process)", "Jacobson 1995"),
     ("condylion_left", "Co L", "as condylion_right, on the left", "Jacobson 1995"),
 )
 NAMES = tuple(row[0] for row in LANDMARKS)
@@ -710,29 +710,36 @@ def _mandible_sides(out, frame, mand, near_edge):
             if near_edge(pts[int(np.argmax(score))]):
                 found[name] = "the mandible reaches the edge of the scan"
         co, go = found[f"condylion_{side}"], found[f"gonion_{side}"]
+        weak = {}                      # name -> why the shape check failed: the point kept, said by the confidence
         if not isinstance(co, str):
             # a condylar process: the back's top rises above the mandible further forward (the body, the teeth)
             ahead = a >= co[0] + 40.0
             rise = co[1] - h[ahead].max() if ahead.any() else np.inf
             out.info[f"condyle_rise_{side}_mm"] = float(rise)
             if rise < CONDYLE_RISE_MM:
-                co = (f"no condylar process: the top of the mandible's back rises {rise:.1f} mm above its part 40 mm "
-                      f"or more in front (at least {CONDYLE_RISE_MM:g} mm)")
-        if isinstance(co, str):
-            go = go if isinstance(go, str) else "needs the condylion (the ramus)"
-        elif not isinstance(go, str):
-            if me is None:
-                go = "needs the menton (the gonial angle)"
+                weak[f"condylion_{side}"] = (f"no condylar process: the top of the mandible's back rises {rise:.1f} "
+                                             f"mm above its part 40 mm or more in front (at least "
+                                             f"{CONDYLE_RISE_MM:g} mm)")
+        if not isinstance(go, str):
+            if isinstance(co, str) or f"condylion_{side}" in weak:
+                weak[f"gonion_{side}"] = "no ramus: needs the condylion"
+            elif me is None:
+                weak[f"gonion_{side}"] = "no gonial angle: needs the menton"
             else:
                 u, v = co[:2] - go[:2], me - go[:2]
                 angle = float(np.degrees(np.arccos(np.clip(u @ v / (np.linalg.norm(u) * np.linalg.norm(v)), -1, 1))))
                 out.info[f"gonial_angle_{side}_deg"] = angle
                 if not GONIAL_DEG[0] <= angle <= GONIAL_DEG[1]:
-                    go = (f"no mandibular angle: condylion-gonion-menton {angle:.0f} degrees (a ramus and body make "
-                          f"{GONIAL_DEG[0]:g}-{GONIAL_DEG[1]:g})")
+                    weak[f"gonion_{side}"] = (f"no mandibular angle: condylion-gonion-menton {angle:.0f} degrees "
+                                              f"(a ramus and body make {GONIAL_DEG[0]:g}-{GONIAL_DEG[1]:g})")
         for name, p in ((f"condylion_{side}", co), (f"gonion_{side}", go)):
             if isinstance(p, str):
                 out.miss(name, p)
+            elif name in weak:
+                # the shape is not a ramus' (a shell's edge): the extreme kept for the presets that need a point,
+                # FALLBACK_CONFIDENCE and the reason in info["fallback"]
+                out.set(name, frame.point(*p), FALLBACK_CONFIDENCE)
+                out.info.setdefault("fallback", {})[name] = weak[name]
             else:
                 out.set(name, frame.point(*p), 0.7)
 
@@ -792,13 +799,14 @@ def landmark_reference() -> str:
               "palate, a straight contour where a concavity was expected: A and B point then take the contour's "
               "point at the middle height, confidence 0.2; ANS without a spine standing 2 mm out: the most anterior "
               "point, 0.2; nasion without the nasal bones in the midline slab: the frontal bone's lower end, 0.3). 0 "
-              "and a reason: not found (the gonia and condylia on a mandible without a ramus or condylar process).",
+              "and a reason: not found. Gonia and condylia on a mandible without a condylar process or a gonial "
+              "angle of 100-150 degrees: the rule's extreme, 0.2 (the presets need a point).",
               "",
               "Measured (tests/test_bone_landmarks.py): on a phantom (tests/skull_phantom.py) with orbits, ear "
               "canals, an anterior nasal spine, A and B point recesses, a chin, rami and condyles at known places, "
               "every landmark it has within 2 mm; on the same phantom without the spine, recesses, chin and rami "
-              "(an ellipsoid shell) ANS, A and B point fall back (confidence 0.2) and the gonia and condylia are not "
-              "found; on the shipped CT (2 mm slices, dental metal) the midline order holds "
+              "(an ellipsoid shell) ANS, A and B point, the gonia and the condylia fall back (confidence 0.2); "
+              "on the shipped CT (2 mm slices, dental metal) the midline order holds "
               "and each left/right pair mirrors within 5 mm; the CT turned 10 degrees about each axis "
               "(tests/test_clinical_frame.py) moves the clinical frame with it within 3.5 degrees (a 2 mm slice is "
               "1.4 degrees on the porion-orbitale line) and a clinical move (advance 5, impact 2, shift 1, pitch 3 "

@@ -14,10 +14,11 @@ HAS = ("upper_incisal_tip", "lower_incisal_tip", "menton", "orbitale_left", "orb
        "porion_right", "ans", "a_point", "b_point", "pogonion", "gnathion", "gonion_left", "gonion_right",
        "condylion_left", "condylion_right")
 LACKS = {"nasion": "no concavity", "pns": "palate"}       # the phantom's convex forehead, no palate
-# the plain ellipsoid shell (no spine, recesses, chin or rami): the rules that need a shape fall back or miss
+# the plain ellipsoid shell (no spine, recesses, chin or rami): the rules that need a shape fall back (their point,
+# confidence at most FALLBACK_CONFIDENCE; gonia/condylia with the reason in info["fallback"])
 FALLBACK = ("ans", "a_point", "b_point")
 NO_SHAPE = {"condylion_left": "no condylar process", "condylion_right": "no condylar process",
-            "gonion_left": "needs the condylion", "gonion_right": "needs the condylion"}
+            "gonion_left": "no ramus", "gonion_right": "no ramus"}
 ANTERIOR, SUPERIOR = np.array([0.0, -1.0, 0.0]), np.array([0.0, 0.0, -1.0])
 
 
@@ -57,18 +58,21 @@ def test_phantom_shape_rules_see_the_features(skull):
         assert abs(found.info[f"gonial_angle_{side}_deg"] - want) < 3.0, (side, want)
 
 
-def test_plain_ellipsoid_has_no_spine_concavity_or_ramus():
-    """The featureless phantom (the ellipsoid shell): ANS, A and B point are the rules' fallbacks (confidence at most
-    FALLBACK_CONFIDENCE, the ANS's spine under ANS_SPINE_MM), the gonia and condylia are not found with their
-    reason; the landmarks it does have are still found."""
+def test_plain_ellipsoid_has_no_spine_concavity_or_ramus(skull):
+    """The featureless phantom (the ellipsoid shell): ANS, A and B point, the gonia and the condylia are the rules'
+    fallbacks (confidence at most FALLBACK_CONFIDENCE: the ANS's spine under ANS_SPINE_MM, no condylar process, so
+    no ramus for the gonion, each said in info["fallback"]) where the featured phantom's are confident; the
+    landmarks it does have are still found within 2 mm. (The fallback keeps a point: the presets need gonia.)"""
     sp = SkullPhantom(features=False)
     found = bl.find_bone_landmarks(sp.volume(), sp.ph.spacing, 300.0, ANTERIOR, SUPERIOR)
+    featured = skull[2]
     assert found.info["ans_spine_mm"] < bl.ANS_SPINE_MM
-    for name in FALLBACK:
+    for name in FALLBACK + tuple(NO_SHAPE):
         assert found.found(name) and found.confidence[name] <= bl.FALLBACK_CONFIDENCE, (name, found.confidence[name])
+        assert featured.confidence[name] > bl.FALLBACK_CONFIDENCE, (name, featured.confidence[name])
     for name, why in NO_SHAPE.items():
-        assert not found.found(name) and why in found.status[name] and found.confidence[name] == 0, \
-            (name, found.status[name])
+        assert why in found.info["fallback"][name], (name, found.info["fallback"])
+        assert name not in featured.info.get("fallback", {})
     expected = sp.expected()
     assert set(expected) == set(HAS[:7])
     for name in expected:
