@@ -9,12 +9,20 @@ segment's voxel centres are taken into every other body's frame (its inverse mov
 centre inside the other body's bone voxels is penetrating; how deep is how far it has
 travelled in the other body's frame since it went in (a centre that comes out again starts
 afresh: rounding at a contact that slides puts centres in and out of the surface voxels),
-plus one voxel for the sampling. The plan is refused when the deepest exceeds
-`tolerance_mm` (default: MIN_TOLERANCE_MM or two of the CT's largest voxels, the larger).
-Measured on the shipped head CT (1 x 1 x 2 mm voxels, tolerance 4 mm): the lower jaw 4 / 8 /
-12 mm forward and the upper jaw 5 mm find nothing; the mandible turned 3 degrees chin-up or
-10 degrees chin-down 3.1-3.2 mm (the front teeth touching, the box's cut at the axis);
-10 degrees chin-up 8.5 mm (the lower incisors through the upper ones): refused.
+plus one voxel for the sampling.
+
+Two kinds of overlap are told apart. Bone that overlaps where the two bodies were joined
+before the move (the osteotomy's cut faces: bone voxels of a and b touching, teeth excepted)
+is an interference the surgeon trims at the cut (an impaction, a Le Fort I advanced along a
+slanted cut, a BSSO's segments sliding past each other): it is reported (logged, and
+returned with at_cut=True), never refused. A point counts as at the cut when, in b's frame,
+it went into b within two voxels of those cut faces. Bone driven into bone it was not joined to (across a gap, or teeth
+into teeth: occlusal contacts are not cuts) is a collision: the plan is refused when the
+deepest exceeds `tolerance_mm` (default: MIN_TOLERANCE_MM or two of the CT's largest voxels,
+the larger). Measured on the shipped head CT (1 x 1 x 2 mm voxels, tolerance 4 mm): the lower
+jaw 4 / 8 / 12 mm forward and the upper jaw 5 mm find no collision; the presets advanced
+5-6 mm and impacted 2-4 mm overlap only at their cuts; the mandible turned 10 degrees chin-up
+(the lower incisors through the upper ones): refused.
 """
 from __future__ import annotations
 
@@ -23,12 +31,14 @@ from scipy import ndimage
 
 from facepetsc.ct_frame import CTFrame
 from facepetsc.errors import InputError
+from facepetsc.log import get_logger
 from facepetsc.schema import open_h5
 
-__all__ = ["bone_collisions", "check_bone_collisions", "read_bone_voxels", "MIN_TOLERANCE_MM"]
+__all__ = ["bone_collisions", "check_bone_collisions", "read_bone_voxels", "tooth_voxels", "MIN_TOLERANCE_MM"]
 
 MIN_TOLERANCE_MM = 2.0
 FIXED = -1
+log = get_logger(__name__)
 
 
 def read_bone_voxels(path):
@@ -49,15 +59,30 @@ def read_bone_voxels(path):
     return bone, segment_labels
 
 
+def tooth_voxels(model, frame, shape):
+    """Voxels (nz, ny, nx) bool holding the model's tooth vertices (bone/teeth), grown by one
+    voxel; None when the model has no teeth flags."""
+    if "bone/teeth" not in model or "bone/vertices" not in model:
+        return None
+    teeth = np.asarray(model["bone/teeth"]).astype(bool)
+    idx = frame.voxel_index(np.asarray(model["bone/vertices"], dtype=float)[teeth])
+    idx = idx[np.all((idx >= 0) & (idx < shape), axis=1)]
+    out = np.zeros(shape, dtype=bool)
+    out[tuple(idx.T)] = True
+    return ndimage.binary_dilation(out, structure=np.ones((3, 3, 3), dtype=bool))
+
+
 def _fractions(plan):
     steps = plan.loading.steps
     return np.unique(np.concatenate([np.arange(1, steps + 1) / steps, np.arange(1, 9) / 8.0]))
 
 
-def bone_collisions(bone, frame, plan, segment_labels=None, fractions=None):
-    """Per pair of bodies (moving segment a, other body b: a segment index or FIXED), the deepest
-    penetration of a's bone into b's over the fractions: a list of dicts {a, b, depth_mm,
-    fraction, point_mm} (file frame), deepest first; pairs that never overlap are left out."""
+def bone_collisions(bone, frame, plan, segment_labels=None, fractions=None, teeth=None):
+    """Per pair of bodies (moving segment a, other body b: a segment index or FIXED) and kind
+    (at_cut: overlap where they were joined; else a collision), the deepest penetration of a's
+    bone into b's over the fractions: a list of dicts {a, b, depth_mm, fraction, point_mm (file
+    frame), at_cut}, deepest first; pairs that never overlap are left out. teeth: voxels that
+    are tooth (tooth_voxels), never cut faces."""
     kji = np.argwhere(bone)
     if len(kji) == 0:
         return []
@@ -77,6 +102,9 @@ def bone_collisions(bone, frame, plan, segment_labels=None, fractions=None):
         mask = np.zeros(tuple(hi - lo), dtype=bool)
         mask[tuple((at - lo).T)] = True
         depth_maps[b] = (lo, ndimage.distance_transform_edt(mask, sampling=spacing[::-1]))
+    grid = np.full(bone.shape, -2, dtype=np.int64)      # body of every bone voxel, -2 no bone
+    grid[tuple(kji.T)] = body
+    cube = np.ones((3, 3, 3), dtype=bool)
     found = []
     layer = float(spacing.max())
     for a in moving:
@@ -85,8 +113,14 @@ def bone_collisions(bone, frame, plan, segment_labels=None, fractions=None):
             if b == a:
                 continue
             lo, depth = depth_maps[b]
+            box = tuple(slice(int(l), int(l) + n) for l, n in zip(lo, depth.shape))
+            # b's cut faces with a: b's voxels touching a's, teeth excepted; the distance to them
+            faces = ndimage.binary_dilation(_padded(grid, box) == a, structure=cube) & (_padded(grid, box) == b)
+            if teeth is not None:
+                faces &= ~_padded(teeth, box, False)
+            to_cut = ndimage.distance_transform_edt(~faces, sampling=spacing[::-1]) if faces.any() else None
             entered = np.full(len(pa), np.nan)          # the first fraction each point is inside b
-            best = None
+            best = {True: None, False: None}
             for f in fractions:
                 moved = plan.segments[a].transform(pa, f)
                 back = moved if b == FIXED else _inverse_transform(plan.segments[b], moved, f)
@@ -101,13 +135,40 @@ def bone_collisions(bone, frame, plan, segment_labels=None, fractions=None):
                     continue
                 at = np.flatnonzero(inside)
                 travel = _travel(plan, a, b, pa[at], entered[at], f) + layer    # plus the sampling's step
-                k = int(np.argmax(travel))
-                if best is None or travel[k] > best["depth_mm"]:
-                    best = {"a": a, "b": b, "depth_mm": float(travel[k]), "fraction": float(f),
-                            "point_mm": moved[at[k]]}
-            if best is not None:
-                found.append(best)
+                cut = np.zeros(len(at), dtype=bool)
+                if to_cut is not None:      # went in through the cut: where it entered b is on the cut faces
+                    ii = np.clip(frame.voxel_index(_entry(plan, a, b, pa[at], entered[at])) - lo, 0,
+                                 np.array(to_cut.shape) - 1)
+                    cut = to_cut[ii[:, 0], ii[:, 1], ii[:, 2]] <= 2.0 * layer
+                for kind in (True, False):
+                    sel = np.flatnonzero(cut == kind)
+                    if not len(sel):
+                        continue
+                    k = sel[int(np.argmax(travel[sel]))]
+                    if best[kind] is None or travel[k] > best[kind]["depth_mm"]:
+                        best[kind] = {"a": a, "b": b, "depth_mm": float(travel[k]), "fraction": float(f),
+                                      "point_mm": moved[at[k]], "at_cut": kind}
+            found.extend(c for c in best.values() if c is not None)
     return sorted(found, key=lambda c: -c["depth_mm"])
+
+
+def _padded(volume, box, fill=-2):
+    """volume[box] for a box that may reach one voxel past the grid (the depth maps' margin)."""
+    out = np.full(tuple(s.stop - s.start for s in box), fill, dtype=volume.dtype)
+    src = tuple(slice(max(s.start, 0), min(s.stop, n)) for s, n in zip(box, volume.shape))
+    dst = tuple(slice(c.start - s.start, c.stop - s.start) for c, s in zip(src, box))
+    out[dst] = volume[src]
+    return out
+
+
+def _entry(plan, a, b, points, entered):
+    """Where each point of segment a was (b's frame) at the fraction it entered body b."""
+    out = np.empty_like(points)
+    for f0 in np.unique(entered):
+        sel = entered == f0
+        then = plan.segments[a].transform(points[sel], f0)
+        out[sel] = then if b == FIXED else _inverse_transform(plan.segments[b], then, f0)
+    return out
 
 
 def _travel(plan, a, b, points, entered, fraction):
@@ -142,11 +203,19 @@ def check_bone_collisions(model_path, model, plan, tolerance_mm=None):
     frame = CTFrame.from_attrs(model["attrs"])
     if tolerance_mm is None:
         tolerance_mm = max(MIN_TOLERANCE_MM, 2.0 * float(frame.spacing.max()))
-    found = bone_collisions(bone, frame, plan, segment_labels)
-    if found and found[0]["depth_mm"] > tolerance_mm:
-        c = found[0]
-        where = np.array2string(np.asarray(c["point_mm"]), precision=1, separator=", ")
+    found = bone_collisions(bone, frame, plan, segment_labels, teeth=tooth_voxels(model, frame, bone.shape))
+    collisions = [c for c in found if not c["at_cut"]]
+    if collisions and collisions[0]["depth_mm"] > tolerance_mm:
+        c = collisions[0]
         raise InputError(f"plan: bone-bone collision: {_name(plan, c['a'])} is driven {c['depth_mm']:.1f} mm into "
-                         f"{_name(plan, c['b'])} (at {where} mm, {c['fraction']:.3g} of the plan; more than the "
-                         f"{tolerance_mm:g} mm a cut's sliding allows): change the move")
+                         f"{_name(plan, c['b'])} (at {_where(c)} mm, {c['fraction']:.3g} of the plan; more than the "
+                         f"{tolerance_mm:g} mm a contact's sampling allows): change the move")
+    for c in found:
+        if c["at_cut"] and c["depth_mm"] > tolerance_mm:
+            log.info("plan: %s overlaps %s by %.1f mm at their cut (at %s mm): bone the surgeon trims there",
+                     _name(plan, c["a"]), _name(plan, c["b"]), c["depth_mm"], _where(c))
     return found
+
+
+def _where(c):
+    return np.array2string(np.asarray(c["point_mm"]), precision=1, separator=", ")
