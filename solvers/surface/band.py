@@ -15,7 +15,11 @@ per group, member m to group m mod groups); every member is drawn from one seede
 generator before any work, so the band does not depend on the number of ranks. A group
 builds its Scene once and, per member, re-derives what the parameters change (the
 springs' sums, the materials, the solvers: `_apply`), so a member costs a step's
-assembly and solve rather than the scene's set-up (the rays).
+assembly and solve rather than the scene's set-up (the rays). Each soft-tissue class's
+modulus (`modulus_<class>`) changes the rays' series stiffness through the soft length
+each ray keeps per class (TissueSprings.ray_class_stiffness), without a new ray cast;
+the main springs and struts (their stiffness integrated from the CT in preprocess) follow
+k_c only.
 """
 from __future__ import annotations
 
@@ -44,8 +48,10 @@ log = get_logger(__name__)
 # on the upper-jaw plan (99 % covered) and the phantom (74 %): docs/planning.md, "Calibration"
 MODEL_DISCREPANCY_MM = 1.43
 GROUP_SIZE = 1   # ranks per member: a member's system (one face) is small; the ensemble is the parallel work
+# the soft-tissue label classes whose moduli (seed Table 1, the model's /tissue/stiffness) vary one by one
+TISSUE_CLASSES = ("dark_fat", "bright_fat", "muscle", "skin")
 DEFAULT_MEMBER = {"force_scale": 1.0, "alpha": 1.0, "beta": 1.0, "transverse_ratio": None, "ray_share": None,
-                  "sliding_teeth": None}
+                  "sliding_teeth": None, **{f"modulus_{c}": 1.0 for c in TISSUE_CLASSES}}
 
 
 @dataclass(frozen=True)
@@ -66,6 +72,8 @@ PARAMETERS = {
     "transverse_ratio": Range("value", 0.05, 0.2),   # tissue springs: transverse / axial
     "ray_share": Range("value", 0.5, 0.9),           # tissue springs: the share on rays
     "sliding_teeth": Range("choice", 0.5),           # the teeth bonded (False) or sliding (True)
+    # each class's modulus on its own (Table 1 x 0.5..2): the rays' series stiffness from their per-class lengths
+    **{f"modulus_{c}": Range("factor", 0.5, 2.0) for c in TISSUE_CLASSES},
 }
 
 
@@ -121,6 +129,7 @@ class Ensemble:
         self.plan = plan
         self.scene = Scene(model, plan, comm)
         self.alpha0, self.beta0 = self.scene.alpha0.copy(), self.scene.beta0.copy()
+        self.rays0 = self.scene.springs.rays      # the plan's rays (per-class lengths kept), never changed
         self.fresh = True
 
     def _apply(self, member):
@@ -139,6 +148,10 @@ class Ensemble:
         springs.close()                       # the block solver (it would keep a factor)
         springs.block_solver = None
         springs.kc, springs.loading = loading.force_scale, loading
+        if self.rays0 is not None:
+            springs.rays = self.rays0         # the base of ray_class_stiffness: the plan's own stiffness
+            moduli = {c: member[f"modulus_{c}"] for c in TISSUE_CLASSES}
+            springs.rays = {**self.rays0, "stiffness": springs.ray_class_stiffness(moduli)}
         springs.sums = springs._spring_sums()
         if s.system is not None:
             s.system._factored = False        # refactor the scalar matrix of this member

@@ -28,7 +28,7 @@ from ..log_stages import log_stage
 from ..mpi import collective
 from ..options import SCALAR_PREFIX
 from .spring_system import BlockSpringSolver, spring_blocks
-from .tissue_rays import cast_rays, class_tables
+from .tissue_rays import cast_rays, class_tables, scaled_stiffness
 
 __all__ = ["SpringTerms", "SpringModel", "PaperForces", "CoupledSprings", "TissueSprings", "SPRING_MODEL",
            "MIN_SPRING_LENGTH_MM"]
@@ -181,6 +181,9 @@ class TissueSprings(SpringModel):
         self.block_solver = None
         with log_stage("facepetsc: rays"):
             self.rays = self.tissue_rays(model, mpicomm)  # set-up, not part of a step's time
+        if self.rays is not None:   # the label classes the rays crossed, for other moduli (ray_class_stiffness)
+            self.class_names = [n.decode() if isinstance(n, bytes) else str(n) for n in model["tissue/names"]]
+            self.class_inverse = class_tables(model["tissue/names"], model["tissue/stiffness"])[0]
         self.sums = self._spring_sums()
 
     @classmethod
@@ -211,6 +214,13 @@ class TissueSprings(SpringModel):
         n_rays = np.bincount(r["vertex"], minlength=len(self.scene.uv))
         return self.kc * self.loading.ray_share / n_rays[r["vertex"]] * r["stiffness"] / np.maximum(
             r["length"], MIN_SPRING_LENGTH_MM)
+
+    def ray_class_stiffness(self, factors):
+        """The rays' series stiffness (rays,) with the label classes' stiffness scaled by
+        `factors` ({class name: factor}; a class the model lacks is ignored), from the soft
+        length each ray keeps per class (no new ray cast); all factors 1: rays["stiffness"]."""
+        f = np.array([float(factors.get(name, 1.0)) for name in self.class_names])
+        return scaled_stiffness(self.rays, self.class_inverse, f)
 
     def tissue_rays(self, model, mpicomm):
         """The free vertices' ray springs (solvers/surface/tissue_rays.py) with their bone

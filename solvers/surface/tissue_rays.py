@@ -21,7 +21,7 @@ CT-grid labels the volumetric reference coarsens.
 """
 import numpy as np
 
-__all__ = ["cast_rays", "class_tables", "sphere_directions", "RAY_DIRECTIONS", "RAY_STEP_MM"]
+__all__ = ["cast_rays", "class_tables", "sphere_directions", "scaled_stiffness", "RAY_DIRECTIONS", "RAY_STEP_MM"]
 
 RAY_DIRECTIONS = 200     # over the whole sphere: ~66 rays in a 70 degree cone (200 to 800: < 0.01 mm RMS, measured)
 RAY_STEP_MM = 1.0        # march step (the CT's finest spacing; 0.5 mm changed the skin by < 0.01 mm RMS)
@@ -53,7 +53,9 @@ def cast_rays(labels, frame, tables, origins, inward, half_angle_deg, reach_mm, 
 
     Returns a dict of arrays, one entry per ray that reaches bone: vertex (index
     into origins), direction (unit, from the skin inwards), point (first bone
-    sample), length (soft length, mm), stiffness (series c), cos (with `inward`).
+    sample), length (soft length, mm), stiffness (series c), cos (with `inward`),
+    class_length ((rays, classes): the soft length in each label class, mm; their sum
+    is `length`), from which `scaled_stiffness` gives c for other class moduli.
     The rays are marched `block` samples at a time; only those still in the
     tissue go on (most meet bone within a few centimetres)."""
     inv, soft, bone, outside = tables
@@ -69,6 +71,8 @@ def cast_rays(labels, frame, tables, origins, inward, half_angle_deg, reach_mm, 
     flat = labels.ravel()
     nsteps = int(np.ceil(reach_mm / step_mm))
     nsoft, integral = np.zeros(n, np.int64), np.zeros(n)
+    ncls = len(inv)
+    per_class = np.zeros((n, ncls), np.int64)                   # soft samples per label class
     first = np.full(n, -1, np.int64)                            # sample index of the bone entry
     active = np.ones(n, bool)
     for b0 in range(0, nsteps, block):
@@ -100,9 +104,29 @@ def cast_rays(labels, frame, tables, origins, inward, half_angle_deg, reach_mm, 
             left = (is_out & seen & before).any(axis=1)
             nsoft[rows] += (is_soft & before).sum(axis=1)
             integral[rows] += (inv[lab] * (is_soft & before)).sum(axis=1)
+            counted = is_soft & before
+            per_class[rows] += np.bincount(np.nonzero(counted)[0] * ncls + lab[counted],
+                                           minlength=len(rows) * ncls).reshape(len(rows), ncls)
             first[rows[hit & ~left]] = k[cut[hit & ~left]]
             active[rows[hit | left]] = False
     keep = np.flatnonzero((first > 0) & (nsoft > 0))
     point = np.asarray(origins, float)[vi[keep]] + (first[keep] * step_mm)[:, None] * dirs[di[keep]]
     return {"vertex": vi[keep], "direction": dirs[di[keep]], "point": point, "length": nsoft[keep] * step_mm,
-            "stiffness": nsoft[keep] / integral[keep], "cos": cos[vi[keep], di[keep]]}
+            "stiffness": nsoft[keep] / integral[keep], "cos": cos[vi[keep], di[keep]],
+            "class_length": per_class[keep] * step_mm}
+
+
+def scaled_stiffness(rays, inverse, factors):
+    """The rays' series stiffness (rays,) with each label class's stiffness times `factors`
+    (classes,), from their per-class soft lengths: c' = c (sum_c l_c / c_c) / (sum_c l_c / (f_c c_c)),
+    `inverse` the classes' 1/c (class_tables). All factors 1: `rays["stiffness"]` bit for bit."""
+    lengths = np.asarray(rays["class_length"], float)
+    inverse = np.asarray(inverse, float)
+    scaled = inverse / np.asarray(factors, float)
+
+    def compliance(inv):  # class by class, elementwise: the same operations for equal factors, bit for bit
+        total = np.zeros(len(lengths))
+        for c in np.flatnonzero(inverse > 0):
+            total += lengths[:, c] * inv[c]
+        return total
+    return rays["stiffness"] * (compliance(inverse) / compliance(scaled))
