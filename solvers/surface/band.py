@@ -44,9 +44,10 @@ __all__ = ["PARAMETERS", "Range", "draw_members", "band_statistics", "Ensemble",
 log = get_logger(__name__)
 
 # the model-discrepancy term of radius_90_total (mm): fitted so that sqrt(radius_90^2 + delta^2) covers
-# 90 % of the free skin's |u_volume - u_default| on the shipped lower-jaw plan (7k mesh, 32 members), checked
-# on the upper-jaw plan (99 % covered) and the phantom (74 %): docs/planning.md, "Calibration"
-MODEL_DISCREPANCY_MM = 1.43
+# 90 % of the free skin's |u_volume - u_default| on the shipped lower-jaw plan (7k mesh, 32 members, the
+# per-class moduli varied), checked on the upper-jaw plan (99 % covered) and the phantom (74 %):
+# docs/planning.md, "Calibration"
+MODEL_DISCREPANCY_MM = 1.41
 GROUP_SIZE = 1   # ranks per member: a member's system (one face) is small; the ensemble is the parallel work
 # the soft-tissue label classes whose moduli (seed Table 1, the model's /tissue/stiffness) vary one by one
 TISSUE_CLASSES = ("dark_fat", "bright_fat", "muscle", "skin")
