@@ -63,6 +63,31 @@ translation_mm = {t}
     assert meet[0]["depth_mm"] > 4.0
 
 
+def joined_block():
+    """Bone: one block (z 0..20 voxels) that a plan's box cuts at z = 10.5 mm; the first
+    rows of the lower part flagged as teeth-like voxels in the second case."""
+    bone = np.zeros((24, 30, 30), dtype=bool)
+    bone[0:21, 5:25, 5:25] = True
+    return bone, CTFrame((1.0, 1.0, 1.0))
+
+
+def test_overlap_at_the_cut_is_told_apart_from_bone_driven_across_a_gap():
+    """An impaction through the cut (the two parts were joined there): overlap at the cut,
+    as deep as the move, never a collision; the same move across a 1 mm gap is a collision."""
+    bone, frame = joined_block()
+    at_cut = bone_collisions(bone, frame, plan_moving([0.0, 0.0, -5.0]))
+    assert at_cut and all(c["at_cut"] for c in at_cut), at_cut
+    assert 4.0 <= at_cut[0]["depth_mm"] <= 7.0
+    gap, frame = two_blocks()
+    across = bone_collisions(gap, frame, plan_moving([0.0, 0.0, -7.0]))
+    assert across and not any(c["at_cut"] for c in across), across
+    # teeth are not cut faces: the same joined block with its cut rows flagged as teeth collides
+    teeth = np.zeros_like(bone)
+    teeth[8:14] = True
+    tooth = bone_collisions(bone, frame, plan_moving([0.0, 0.0, -5.0]), teeth=teeth)
+    assert any(not c["at_cut"] and c["depth_mm"] >= 4.0 for c in tooth), tooth
+
+
 def test_a_rotation_that_passes_through_bone_between_steps_is_caught():
     """Bone swung a full turn, through the other block and home again by the last step: the check visits
     eighths of the plan, not the steps alone."""
