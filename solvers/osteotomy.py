@@ -53,7 +53,7 @@ from facepetsc.schema import clinical_frame
 
 log = get_logger(__name__)
 
-__all__ = ["PRESETS", "PIVOTS", "CLINICAL_KEYS", "landmarks_of", "preset_halfspaces", "occlusal_normal",
+__all__ = ["toml_value", "PRESETS", "PIVOTS", "CLINICAL_KEYS", "landmarks_of", "preset_halfspaces", "occlusal_normal",
            "clinical_transform", "resolve_text", "segment_report", "toml_text"]
 
 # preset -> (rule, landmarks needed, default cut_mm, default back_mm)
@@ -211,7 +211,9 @@ def clinical_transform(segment, marks, frame, where="segment"):
 
 # ---------------------------------------------------------------- the resolved plan's text
 
-def _value(v):
+def toml_value(v):
+    """One value of a plan table as TOML (booleans, numbers, strings, inline tables, arrays
+    including numpy's); the plan writers' one formatter (toml_text, plan fit)."""
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, (int, float)):
@@ -219,9 +221,9 @@ def _value(v):
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {_value(x)}" for k, x in v.items()) + "}"
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_value(x) for x in v) + "]"
+        return "{" + ", ".join(f"{k} = {toml_value(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
     raise InputError(f"plan: cannot write {v!r} as TOML")
 
 
@@ -237,7 +239,7 @@ def toml_text(data, comments=None):
             lines.append(f"[[{name}]]" if isinstance(value, list) else f"[{name}]")
             for k, v in table.items():
                 note = comments.get((name, i if isinstance(value, list) else None, k))
-                lines.append(f"{k} = {_value(v)}" + (f"    # {note}" if note else ""))
+                lines.append(f"{k} = {toml_value(v)}" + (f"    # {note}" if note else ""))
     return "\n".join(lines) + "\n"
 
 

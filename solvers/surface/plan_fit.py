@@ -34,6 +34,8 @@ from scipy.spatial.transform import Rotation
 
 from facepetsc.errors import InputError, NumericalError
 
+from ..osteotomy import toml_value
+
 __all__ = ["Target", "Fit", "parse_targets", "fit_plan", "write_fitted_plan", "rigid_move", "target_frame",
            "FRAMES", "DAMPING"]
 
@@ -203,20 +205,6 @@ def fit_plan(basis, targets, segments=None, max_translation_mm=None, max_rotatio
     return Fit(segs, list(targets), got - goal, got, res)
 
 
-def _toml_value(v):
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(float(v)) if isinstance(v, float) else str(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple, np.ndarray)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise InputError(f"plan fit: cannot write {v!r} to TOML")
-
-
 def fitted_plan_text(basis, fit):
     """The basis plan's text with the fitted moves in its segments (the others unmoved)."""
     data = tomllib.loads(basis.attrs["plan"])
@@ -242,20 +230,20 @@ def fitted_plan_text(basis, fit):
                 seg["rotation_axis"] = [float(v) for v in rot / angle]
                 seg["rotation_center_mm"] = [float(v) for v in pivot]
         lines.append("\n[[segment]]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in seg.items()]
+        lines += [f"{k} = {toml_value(v)}" for k, v in seg.items()]
     for table, body in data.items():
         if table == "segment":
             continue
         if isinstance(body, list):
             for item in body:
                 lines.append(f"\n[[{table}]]")
-                lines += [f"{k} = {_toml_value(v)}" for k, v in item.items()]
+                lines += [f"{k} = {toml_value(v)}" for k, v in item.items()]
         else:
             lines.append(f"\n[{table}]")
-            lines += [f"{k} = {_toml_value(v)}" for k, v in body.items() if not isinstance(v, dict)]
+            lines += [f"{k} = {toml_value(v)}" for k, v in body.items() if not isinstance(v, dict)]
             for k, v in body.items():
                 if isinstance(v, dict):
-                    lines.append(f"{k} = {_toml_value(v)}")
+                    lines.append(f"{k} = {toml_value(v)}")
     text = "\n".join(lines) + "\n"
     if "loading" in data and data["loading"].get("steps", 1) != 1:
         text = re.sub(r"(?m)^steps = \d+$", "steps = 1", text)
