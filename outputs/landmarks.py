@@ -102,10 +102,16 @@ def anatomical_frame(attrs):
     sup = np.asarray(attrs.get("superior", DEFAULT_SUPERIOR), dtype=float).ravel()
     if ant.shape != (3,) or sup.shape != (3,) or not np.all(np.isfinite(ant)) or not np.all(np.isfinite(sup)):
         raise InputError("root attributes anterior/superior must be finite 3-vectors")
+    return _orthonormal(ant, sup, "root attributes anterior and superior")
+
+
+def _orthonormal(ant, sup, what):
+    """(anterior, superior, anterior x superior): anterior normalised, superior made orthogonal to it
+    (Gram-Schmidt); an InputError naming `what` when the two are parallel."""
     ant = ant / np.linalg.norm(ant)
     sup = sup - (sup @ ant) * ant
     if np.linalg.norm(sup) < 1e-6:
-        raise InputError("root attributes anterior and superior are parallel")
+        raise InputError(f"{what} are parallel")
     sup = sup / np.linalg.norm(sup)
     return ant, sup, np.cross(ant, sup)
 
@@ -117,12 +123,7 @@ def movement_frame(attrs):
     else the file's anterior/superior; lateral = anterior x superior (the patient's right, = -left)."""
     from facepetsc.schema import clinical_frame
     _, ant, sup, _, _ = clinical_frame(attrs)          # a SchemaError (an InputError) when malformed
-    ant = ant / np.linalg.norm(ant)
-    sup = sup - (sup @ ant) * ant
-    if np.linalg.norm(sup) < 1e-6:
-        raise InputError("the clinical frame's anterior and superior are parallel")
-    sup = sup / np.linalg.norm(sup)
-    return ant, sup, np.cross(ant, sup)
+    return _orthonormal(ant, sup, "the clinical frame's anterior and superior")
 
 
 CLINICAL, FILE_FRAME = "clinical", "file_anterior_superior"     # the CSV's `frame` column
