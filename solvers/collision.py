@@ -104,7 +104,6 @@ def bone_collisions(bone, frame, plan, segment_labels=None, fractions=None, teet
         depth_maps[b] = (lo, ndimage.distance_transform_edt(mask, sampling=spacing[::-1]))
     grid = np.full(bone.shape, -2, dtype=np.int64)      # body of every bone voxel, -2 no bone
     grid[tuple(kji.T)] = body
-    cube = np.ones((3, 3, 3), dtype=bool)
     found = []
     layer = float(spacing.max())
     for a in moving:
@@ -114,11 +113,7 @@ def bone_collisions(bone, frame, plan, segment_labels=None, fractions=None, teet
                 continue
             lo, depth = depth_maps[b]
             box = tuple(slice(int(l), int(l) + n) for l, n in zip(lo, depth.shape))
-            # b's cut faces with a: b's voxels touching a's, teeth excepted; the distance to them
-            faces = ndimage.binary_dilation(_padded(grid, box) == a, structure=cube) & (_padded(grid, box) == b)
-            if teeth is not None:
-                faces &= ~_padded(teeth, box, False)
-            to_cut = ndimage.distance_transform_edt(~faces, sampling=spacing[::-1]) if faces.any() else None
+            to_cut = False          # the distance to the cut faces: made at the pair's first overlap only
             entered = np.full(len(pa), np.nan)          # the first fraction each point is inside b
             best = {True: None, False: None}
             for f in fractions:
@@ -135,6 +130,8 @@ def bone_collisions(bone, frame, plan, segment_labels=None, fractions=None, teet
                     continue
                 at = np.flatnonzero(inside)
                 travel = _travel(plan, a, b, pa[at], entered[at], f) + layer    # plus the sampling's step
+                if to_cut is False:
+                    to_cut = _cut_distance(grid, box, a, b, teeth, spacing)
                 cut = np.zeros(len(at), dtype=bool)
                 if to_cut is not None:      # went in through the cut: where it entered b is on the cut faces
                     ii = np.clip(frame.voxel_index(_entry(plan, a, b, pa[at], entered[at])) - lo, 0,
@@ -150,6 +147,16 @@ def bone_collisions(bone, frame, plan, segment_labels=None, fractions=None, teet
                                       "point_mm": moved[at[k]], "at_cut": kind}
             found.extend(c for c in best.values() if c is not None)
     return sorted(found, key=lambda c: -c["depth_mm"])
+
+
+def _cut_distance(grid, box, a, b, teeth, spacing):
+    """Over b's box: the distance (mm) to b's cut faces with a (b's voxels touching a's, tooth
+    voxels excepted), or None when the two bodies do not touch."""
+    faces = ndimage.binary_dilation(_padded(grid, box) == a, structure=np.ones((3, 3, 3), dtype=bool)) & \
+        (_padded(grid, box) == b)
+    if teeth is not None:
+        faces &= ~_padded(teeth, box, False)
+    return ndimage.distance_transform_edt(~faces, sampling=spacing[::-1]) if faces.any() else None
 
 
 def _padded(volume, box, fill=-2):
