@@ -690,7 +690,6 @@ def test_a_fault_on_one_rank_ends_the_two_rank_job(world, tmp_path, fault):
                    *tight], timeout=60, FAULT=fault, FAULT_RANK="1")
     elapsed = time.monotonic() - t0
     assert proc.returncode != 0
-    assert elapsed < 10 + 3, elapsed  # the 5 s wait for the other rank, start-up and the abort
     lines = [line for line in proc.stderr.splitlines() if line.startswith("facepetsc simulate:")]
     what = ("interrupted" if fault == "sigint"
             else "internal error: RuntimeError: injected fault (--verbose shows the traceback)")
@@ -699,9 +698,15 @@ def test_a_fault_on_one_rank_ends_the_two_rank_job(world, tmp_path, fault):
     assert proc.stderr.lstrip().startswith(lines[0]), proc.stderr
     # the .partial holds step 1 and a resume finishes the job like an uninterrupted run
     assert os.path.exists(partial_path(out)) and not os.path.exists(out)
+    t0 = time.monotonic()
     proc = mpirun(["facepetsc", "simulate", world.model, "--plan", world.plan, "--out", out, "-q", "--resume",
                    *tight])
+    resumed = time.monotonic() - t0
     assert proc.returncode == 0, proc.stderr
+    # "quickly" against the same job's own pace in this run, not a wall-clock figure: the faulty job did
+    # step 1 and stopped at step 2, the resume does step 2; the fault may add the 5 s wait for the other
+    # rank and the abort, nothing near a hang (which the 60 s timeout catches)
+    assert elapsed < resumed + 5 + 5, (elapsed, resumed)
     with ResultFile(out) as a, ResultFile(world.result) as b:
         assert a.steps == b.steps == [1, 2]
         np.testing.assert_allclose(a.step(2)["displacement"], b.step(2)["displacement"], rtol=0, atol=1e-9)
