@@ -111,6 +111,7 @@ def summarise(path: str | os.PathLike) -> list[str]:
                 lines.append(f"      {_fmt_value(desc)}")
 
         h5.visititems(visit)
+        lines.extend(_external_links(h5))
         if "steps" in h5:
             names = sorted(h5["steps"].keys())
             lines.append(f"steps: {len(names)}")
@@ -126,6 +127,31 @@ def summarise(path: str | os.PathLike) -> list[str]:
                     lines.append(f"      {attrs}")
     if fmt == RESULT_FORMAT:
         lines.extend(result_summary(path))
+    return lines
+
+
+def _external_links(h5) -> list[str]:
+    """One line per external link (visititems does not follow them): where it points and, when the target
+    opens, its shape, dtype and units."""
+    lines = []
+
+    def walk(group, prefix):
+        for key in group:
+            link = group.get(key, getlink=True)
+            name = f"{prefix}{key}"
+            if isinstance(link, h5py.ExternalLink):
+                try:
+                    obj = group[key]
+                    units = obj.attrs.get("units", "?")
+                    units = units.decode() if isinstance(units, bytes) else units
+                    what = f"{obj.shape} {obj.dtype}, units {units}"
+                except (KeyError, OSError):
+                    what = "target not found"
+                lines.append(f"  /{name} -> {link.filename}:{link.path} (external link): {what}")
+            elif isinstance(link, h5py.HardLink) and isinstance(group[key], h5py.Group):
+                walk(group[key], f"{name}/")
+
+    walk(h5, "")
     return lines
 
 

@@ -64,3 +64,16 @@ def test_petsc_options_refused_by_commands_without_petsc(tmp_path):
     with pytest.raises(SystemExit) as exit_info:
         cli.main(["inspect", str(p), "-ksp_type", "cg"])
     assert exit_info.value.code == 2
+
+
+def test_inspect_lists_external_links_and_their_targets(tmp_path):
+    model = tmp_path / "model.h5"
+    with h5py.File(model, "w") as h5:
+        write_dataset(h5, "bone/vertices", np.zeros((5, 3)), units="mm", description="bone")
+    p = tmp_path / "plain.h5"
+    with h5py.File(p, "w") as h5:
+        h5["bone/vertices"] = h5py.ExternalLink(str(model), "/bone/vertices")
+        h5["bone/triangles"] = h5py.ExternalLink(str(model), "/bone/missing")
+    lines = summarise(str(p))
+    assert f"  /bone/vertices -> {model}:/bone/vertices (external link): (5, 3) float64, units mm" in lines
+    assert f"  /bone/triangles -> {model}:/bone/missing (external link): target not found" in lines
