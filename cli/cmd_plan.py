@@ -82,7 +82,8 @@ def plan_new_text(args, model) -> str:
     plan.check_moves()
     notes = ["# On this model the presets and moves become (the job resolves them again, the same way):"]
     for seg in plan.segments:
-        notes.append(f"#   {seg.name}: half-spaces " + "; ".join(
+        part = f"the {seg.part} part's bone in " if seg.part else ""
+        notes.append(f"#   {seg.name}: {part}half-spaces " + "; ".join(
             f"(p - {_vec(h.point_mm)}) . {_vec(h.unit_normal)} >= 0" for h in seg.halfspaces))
         move = f"#   {seg.name}: translation_mm = {_vec(seg.translation_mm)}"
         if seg.angle:

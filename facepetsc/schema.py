@@ -55,6 +55,8 @@ MODEL_DATASETS = {
     "bone/label": ("1", "label of the labelled voxel nearest each bone surface vertex (0: none within reach)"),
     "bone/part": ("1", "the bone part of each bone surface vertex: 0 none, 1 skull (cranium, maxilla, spine), "
                        "2 mandible, 3 other bone (hyoid, loose fragments); preprocess/bone_landmarks.py"),
+    "bone/part_voxels": ("1", "the bone part per CT voxel (z, y, x; ct_affine): that of the nearest bone voxel "
+                              "within 4 mm, 0 beyond; plan segments' `part` reads it"),
     "landmarks/bone_names": ("1", "the bone landmarks' names (docs/landmarks.md)"),
     "landmarks/bone_positions": ("mm", "each bone landmark's position (NaN: not found)"),
     "landmarks/bone_confidence": ("1", "each bone landmark's confidence in [0, 1] (0: not found)"),

@@ -72,8 +72,8 @@ def text_table(rows, frame):
 
 
 def landmark_picture(path, out, dpi=100):
-    """The model's bone landmarks labelled on its skull, profile and frontal views (outputs/plan_show.py's
-    drawing, no segment): a PNG."""
+    """The model's bone landmarks labelled (name and confidence) on its skull, profile and frontal views
+    (outputs/plan_show.py's drawing, no segment): a PNG."""
     from facepetsc.schema import read_model
 
     from .plan_show import PlanPicture, draw_plan
@@ -81,7 +81,8 @@ def landmark_picture(path, out, dpi=100):
     model = read_model(path)
     if "bone/vertices" not in model:
         raise InputError(f"{path}: the model holds no bone surface")
-    marks = {r["landmark"]: np.array([r["x"], r["y"], r["z"]]) for r in rows if "x" in r}
+    # each labelled with its name and confidence (docs/landmarks.md)
+    marks = {f"{r['landmark']} {r['confidence']:.2f}": np.array([r["x"], r["y"], r["z"]]) for r in rows if "x" in r}
     vertices = np.asarray(model["bone/vertices"], float)
     missing = [r["landmark"] for r in rows if "x" not in r]
     title = f"bone landmarks of {os.path.basename(str(path))} (clinical frame: {frame[4]})" + (

@@ -10,7 +10,10 @@ pipeline's internal millimetres; nothing here knows a plan. In order:
    skull's centre, spanning at least 40 mm across; the bone-threshold voxels
    are then given to the nearer of the two pieces (the mandible's within 10 mm
    of it), so the mandible keeps its whole cortex. Bone joined to neither (the
-   hyoid, a loose fragment) is `other`.
+   hyoid, a loose fragment) is `other`. For the plans (model.h5's part map,
+   `part_voxels`) other bone within FRAGMENT_JOIN_MM of a jaw is that jaw's
+   (thin walls and streaked teeth broken off at the threshold); the landmarks
+   are found on the parts as split.
 2. `mid_sagittal_plane`: the skull's plane of mirror symmetry, by mirror-ICP
    (its surface voxels reflected, registered back onto themselves, trimmed to the
    best 80 %; the symmetry is the reflection composed with the registration).
@@ -46,9 +49,11 @@ FACE_DEPTH_MM = 40.0          # the midline profile: bone within this of the sku
 SLAB_MM = 1.5                  # half width of the mid-sagittal slab
 BIN_MM = 1.0                   # the slab pictures' pixel
 ANS_SPINE_MM = 2.0             # the ANS: its tip at least this in front of the profile 3-8 mm above it
-FALLBACK_CONFIDENCE = 0.2      # the rule's point where the shape check failed (ANS, A/B, gonia, condylia)
+FALLBACK_CONFIDENCE = 0.2      # the rule's point where the shape check failed (ANS, A/B)
 CONDYLE_RISE_MM = 10.0         # the condyle: this far above the side's mandible 40 mm or more in front of it
 GONIAL_DEG = (100.0, 150.0)    # the condylion-gonion-menton angle of a mandible with a ramus
+FRAGMENT_JOIN_MM = 3.0         # other bone within this of a jaw's bone is that jaw's, broken at the threshold
+PART_REACH_MM = 4.0            # /bone/part_voxels: a voxel this near a part's bone takes its part
 
 # name, label, definition (the rule as found here), source of the anatomical definition
 LANDMARKS = (
@@ -82,11 +87,11 @@ LANDMARKS = (
      "pogonion and menton on the contour)", "Jacobson 1995"),
     ("menton", "Me", "the lowest mandible point in the slab within 25 mm behind the pogonion", "Downs 1948"),
     ("gonion_right", "Go R", "the right mandible point furthest along the bisector of posterior and inferior "
-     "(the angle's constructed gonion); confidence 0.2 without a condylar process (no ramus) or where the "
+     "(the angle's constructed gonion); not found without a condylar process (no ramus) or where the "
      "condylion-gonion-menton angle is outside 100-150 degrees", "Jacobson 1995"),
     ("gonion_left", "Go L", "as gonion_right, on the left", "Jacobson 1995"),
     ("condylion_right", "Co R", "the highest point of the right mandible within 20 mm of its most posterior point "
-     "(the condyle's head; the coronoid process lies further forward); confidence 0.2 unless it rises at least "
+     "(the condyle's head; the coronoid process lies further forward); not found unless it rises at least "
      "10 mm above the side's mandible 40 mm or more in front of it (a condylar process)", "Jacobson 1995"),
     ("condylion_left", "Co L", "as condylion_right, on the left", "Jacobson 1995"),
 )
@@ -222,6 +227,30 @@ def split_jaws(hu, spacing, threshold, superior, lateral_span_axis):
     info["mandible_cm3"] = float(mand.sum() * voxel_mm3 / 1000)
     info["other_cm3"] = float((parts == 3).sum() * voxel_mm3 / 1000)
     return parts, info
+
+
+def _join_fragments(parts, spacing):
+    """Bone joined to neither jaw but within FRAGMENT_JOIN_MM of one (thin walls and streaked teeth the bone
+    threshold broke off: the conchae, the septum, a root) given to the nearer jaw, in place; the number of
+    fragments joined. Bone further away (the hyoid, the vertebrae below the skull's bone) stays other."""
+    other = parts == 3
+    jaws = (parts == 1) | (parts == 2)
+    if not other.any() or not jaws.any():
+        return 0
+    lab, n = ndi.label(other, structure=np.ones((3, 3, 3), bool))
+    shell = jaws & ~ndi.binary_erosion(jaws)                           # a jaw's nearest voxel is on its surface
+    surface = _voxel_points(shell, spacing)
+    dist, idx = cKDTree(surface).query(_voxel_points(other, spacing), distance_upper_bound=FRAGMENT_JOIN_MM + 1e-6)
+    near = np.isfinite(dist)
+    frag = lab[other]
+    best = np.full(n + 1, np.inf)
+    np.minimum.at(best, frag[near], dist[near])
+    give = np.zeros(n + 1, np.uint8)
+    at = near & (dist <= best[frag])                                    # each fragment's voxel nearest a jaw
+    give[frag[at]] = parts[shell][idx[at]]
+    joined = give[lab] > 0
+    parts[joined] = give[lab][joined]
+    return int(np.count_nonzero(give))
 
 
 # ---------------------------------------------------------------- the mid-sagittal plane
@@ -710,7 +739,7 @@ def _mandible_sides(out, frame, mand, near_edge):
             if near_edge(pts[int(np.argmax(score))]):
                 found[name] = "the mandible reaches the edge of the scan"
         co, go = found[f"condylion_{side}"], found[f"gonion_{side}"]
-        weak = {}                      # name -> why the shape check failed: the point kept, said by the confidence
+        weak = {}                      # name -> why the shape check failed: not found, for that reason
         if not isinstance(co, str):
             # a condylar process: the back's top rises above the mandible further forward (the body, the teeth)
             ahead = a >= co[0] + 40.0
@@ -736,36 +765,62 @@ def _mandible_sides(out, frame, mand, near_edge):
             if isinstance(p, str):
                 out.miss(name, p)
             elif name in weak:
-                # the shape is not a ramus' (a shell's edge): the extreme kept for the presets that need a point,
-                # FALLBACK_CONFIDENCE and the reason in info["fallback"]
-                out.set(name, frame.point(*p), FALLBACK_CONFIDENCE)
-                out.info.setdefault("fallback", {})[name] = weak[name]
+                # the shape is not a ramus' (a shell's edge): its extreme is no gonion or condylion
+                out.miss(name, weak[name])
             else:
                 out.set(name, frame.point(*p), 0.7)
 
 
 # ---------------------------------------------------------------- into the model
 
-def bone_parts(result, spacing, bone_vertices):
-    """PART_NAMES index (uint8) of each bone-surface vertex: the part of its nearest bone voxel."""
-    if result.parts is None or not len(bone_vertices):
-        return np.zeros(len(bone_vertices), np.uint8)
-    mask = result.parts > 0
-    pts = _voxel_points(mask, spacing)
-    if not len(pts):
-        return np.zeros(len(bone_vertices), np.uint8)
-    _, idx = cKDTree(pts).query(np.asarray(bone_vertices, float))
-    return result.parts[mask][idx].astype(np.uint8)
+def part_voxels(parts, spacing, reach_mm=None):
+    """(z, y, x) uint8, the parts as plans read them at any point (solvers/plan.py PartMap): split_jaws' parts with
+    the fragments near a jaw joined to it (_join_fragments), then every voxel within reach_mm (PART_REACH_MM) of a
+    part's voxel given the part of its nearest one, 0 beyond; so a point on the bone surface, a spring's
+    attachment and a bone voxel's centre all get their bone's part."""
+    reach = PART_REACH_MM if reach_mm is None else float(reach_mm)
+    spacing = np.asarray(spacing, float)
+    out = np.zeros(parts.shape, np.uint8)
+    if not np.any(parts):
+        return out
+    parts = parts.copy()
+    _join_fragments(parts, spacing)
+    grow = np.ceil(reach / spacing).astype(int)
+    box = ndi.find_objects((parts > 0).astype(np.uint8))[0]
+    box = tuple(slice(max(b.start - g, 0), min(b.stop + g, n)) for b, g, n in zip(box, grow, parts.shape))
+    sub = parts[box]
+    dist, nearest = ndi.distance_transform_edt(sub == 0, sampling=spacing, return_indices=True)
+    grown = sub[tuple(nearest)]
+    grown[dist > reach] = 0
+    out[box] = grown
+    return out
+
+
+def bone_parts(part_map, spacing, bone_vertices):
+    """PART_NAMES index (uint8) of each bone-surface vertex (internal mm): the part map's (part_voxels) at the
+    voxel holding it, 0 outside the grid."""
+    v = np.asarray(bone_vertices, float).reshape(-1, 3)
+    if part_map is None or not len(v):
+        return np.zeros(len(v), np.uint8)
+    idx = np.rint(v / np.asarray(spacing, float)[::-1]).astype(np.int64)[:, ::-1]
+    ok = np.all((idx >= 0) & (idx < part_map.shape), axis=1)
+    out = np.zeros(len(v), np.uint8)
+    out[ok] = part_map[tuple(idx[ok].T)]
+    return out
 
 
 def model_entries(result, spacing, bone_vertices):
-    """(datasets, points, vectors, attrs) for model.h5, in internal mm: the landmark tables and /bone/part
-    (datasets), the frame's and the plane's points and vectors (mapped to the file's frame by the writer)."""
+    """(datasets, points, vectors, attrs) for model.h5, in internal mm: the landmark tables, /bone/part and
+    /bone/part_voxels (datasets), the frame's and the plane's points and vectors (mapped to the file's frame by
+    the writer)."""
     pos = np.array([result.positions[n] if result.found(n) else [np.nan] * 3 for n in NAMES], float)
+    part_map = part_voxels(result.parts, spacing) if result.parts is not None else None
     datasets = {"landmarks/bone_names": np.array(NAMES), "landmarks/bone_positions": pos,
                 "landmarks/bone_confidence": np.array([result.confidence[n] for n in NAMES], float),
                 "landmarks/bone_status": np.array([result.status[n] for n in NAMES]),
-                "bone/part": bone_parts(result, spacing, bone_vertices)}
+                "bone/part": bone_parts(part_map, spacing, bone_vertices)}
+    if part_map is not None:
+        datasets["bone/part_voxels"] = part_map
     f = result.frame
     points = {"clinical_origin_mm": f.origin}
     vectors = {"clinical_anterior": f.anterior, "clinical_superior": f.superior, "clinical_left": f.left}
@@ -799,13 +854,14 @@ def landmark_reference() -> str:
               "palate, a straight contour where a concavity was expected: A and B point then take the contour's "
               "point at the middle height, confidence 0.2; ANS without a spine standing 2 mm out: the most anterior "
               "point, 0.2; nasion without the nasal bones in the midline slab: the frontal bone's lower end, 0.3). 0 "
-              "and a reason: not found. Gonia and condylia on a mandible without a condylar process or a gonial "
-              "angle of 100-150 degrees: the rule's extreme, 0.2 (the presets need a point).",
+              "and a reason: not found; so are the gonia and condylia of a mandible without a condylar process or a "
+              "gonial angle of 100-150 degrees (the reason says which).",
               "",
               "Measured (tests/test_bone_landmarks.py): on a phantom (tests/skull_phantom.py) with orbits, ear "
               "canals, an anterior nasal spine, A and B point recesses, a chin, rami and condyles at known places, "
               "every landmark it has within 2 mm; on the same phantom without the spine, recesses, chin and rami "
-              "(an ellipsoid shell) ANS, A and B point, the gonia and the condylia fall back (confidence 0.2); "
+              "(an ellipsoid shell) ANS, A and B point fall back (confidence 0.2) and the gonia and condylia are not "
+              "found, with the reason; "
               "on the shipped CT (2 mm slices, dental metal) the midline order holds "
               "and each left/right pair mirrors within 5 mm; the CT turned 10 degrees about each axis "
               "(tests/test_clinical_frame.py) moves the clinical frame with it within 3.5 degrees (a 2 mm slice is "

@@ -3,7 +3,8 @@ fixed bone) is refused before any solve, for both models (solvers/job.py read_in
 
 The bodies are the model's bone voxels (/tissue/labels == bone), each in the plan's first
 segment containing its centre (Plan.segment_of, with the --labels map for `label = N`
-segments) or in the fixed bone. At every fraction the job visits (each step's, and eighths
+segments and the model's part map, /bone/part_voxels, for `part = ...` ones: the plan comes
+from load_plan with the model) or in the fixed bone. At every fraction the job visits (each step's, and eighths
 of the plan between, so a rotation cannot pass through bone between two steps), each moving
 segment's voxel centres are taken into every other body's frame (its inverse move). A
 centre inside the other body's bone voxels is penetrating; how deep is how far it has
@@ -20,9 +21,12 @@ it went into b within two voxels of those cut faces. Bone driven into bone it wa
 into teeth: occlusal contacts are not cuts) is a collision: the plan is refused when the
 deepest exceeds `tolerance_mm` (default: MIN_TOLERANCE_MM or two of the CT's largest voxels,
 the larger). Measured on the shipped head CT (1 x 1 x 2 mm voxels, tolerance 4 mm): the lower
-jaw 4 / 8 / 12 mm forward and the upper jaw 5 mm find no collision; the presets advanced
-5-6 mm and impacted 2-4 mm overlap only at their cuts; the mandible turned 10 degrees chin-up
-(the lower incisors through the upper ones): refused.
+jaw 4 / 8 / 12 mm forward and the upper jaw 5 mm find no collision; the presets, each its bone
+part's (run/plans/cthead_*: Le Fort I advance 5 impact 2, BSSO advance 6, genioplasty advance 4
+down 2, bimaxillary advance 3 pitch 3 about the condyles) overlap at their cuts by up to 7.2 mm
+and drive bone into bone by at most 2.9 mm (single loose voxels the part map leaves `other`):
+accepted; the mandible turned 10 degrees chin-up (the lower incisors through the upper ones):
+refused.
 """
 from __future__ import annotations
 

@@ -15,28 +15,32 @@ right R = -L. A segment's clinical move becomes the rigid transform the solvers 
   patient's right side, a positive yaw turns the front towards the patient's left. The rotation is
   applied first, then the translation (Segment.transform).
 
-Presets (`preset`), each a set of half-spaces in the model's coordinates (PRESETS: the rule of
-each, with the landmarks it needs; `cut_mm` and `back_mm` override the rule-of-thumb numbers):
+Presets (`preset`), each the bone of one part (the segment's `part`: the jaws as preprocess told
+them apart, model.h5 /bone/part_voxels) inside half-spaces in the model's coordinates (PRESETS: the
+rule of each, with the landmarks it needs; `cut_mm` and `back_mm` override the rule-of-thumb numbers):
 
-- lefort1: the maxilla below a plane parallel to the Frankfort horizontal cut_mm (25) above the
+- lefort1: the skull part below a plane parallel to the Frankfort horizontal cut_mm (25) above the
   upper incisal tip (the upper canine's apex lies 25-27 mm above its cusp: the cut runs above the
-  apices), above the occlusal plane (through the incisal tips' midpoint, tilted to part the upper
-  jaw's bone from the mandible's best: `occlusal_normal`), in front of a coronal plane through the
-  PNS (the pterygomaxillary junction: the pterygoid plates stay; without a PNS, back_mm (50) behind
-  the upper incisal tip), and, where the mandible's rami or coronoid processes rise above the
-  occlusal plane beside it, between sagittal planes 2 mm medial of them;
-- bsso: the tooth-bearing mandible in front of a coronal plane cut_mm (12) in front of the gonia's
-  midpoint (the split lines behind the last molars), below the occlusal plane, above the
-  mandibular plane (gonia-menton) lowered by 3 mm (the hyoid below it stays), so the rami and the
-  condyles stay;
-- genioplasty: the chin below a plane parallel to the Frankfort horizontal cut_mm (10) above the
-  menton (under the canine apices, which lie 25+ mm below the lower incisal tips), in front of a
-  coronal plane back_mm (25) behind the pogonion (canine to canine), above the mandibular plane
-  lowered by 3 mm;
+  apices), in front of a coronal plane through the PNS (the pterygomaxillary junction: the pterygoid
+  plates stay; without a PNS, back_mm (50) behind the upper incisal tip), between sagittal planes
+  LATERAL_MARGIN_MM (5) outside the upper teeth (the model's tooth vertices of the skull part in that
+  region; the zygomas stay);
+- bsso: the mandible part in front of a coronal plane cut_mm (12) in front of the gonia's midpoint
+  (the split lines behind the last molars), below the occlusal plane raised by BSSO_TOP_MM (5) (the
+  plane through the incisal tips' midpoint tilted to part the jaws' bone best: `occlusal_normal`),
+  so the rami, the coronoid processes and the condyles stay;
+- genioplasty: the mandible part below a plane parallel to the Frankfort horizontal cut_mm (10) above
+  the menton (under the canine apices, which lie 25+ mm below the lower incisal tips), in front of a
+  coronal plane back_mm (25) behind the pogonion (canine to canine);
 - bimax: not a segment's preset; `facepetsc plan new --preset bimax` writes a lefort1 and a bsso
   segment.
 
-A segment's own box, half-spaces and label narrow a preset's region further. Resolution happens
+On a model without a part map (preprocessed before it existed) the planes alone part the jaws, as
+they did: lefort1 adds the occlusal plane below and sagittal planes 2 mm medial of the mandible's
+rami where they rise above it, bsso has the occlusal plane itself on top and both bsso and
+genioplasty the mandibular plane (gonia-menton) lowered by 3 mm below (the hyoid stays).
+
+A segment's own box, half-spaces, label and part narrow a preset's region further. Resolution happens
 once, before any work (solvers/job.py read_inputs); the resolved plan (its text is the result's
 `plan` attribute) holds both what was asked and what it became (`resolved = true`, the
 half-spaces, translation_mm, rotation_deg, rotation_axis, rotation_center_mm).
@@ -53,22 +57,26 @@ from facepetsc.schema import clinical_frame
 
 log = get_logger(__name__)
 
-__all__ = ["toml_value", "PRESETS", "PIVOTS", "CLINICAL_KEYS", "landmarks_of", "preset_halfspaces", "occlusal_normal",
-           "clinical_transform", "resolve_text", "segment_report", "toml_text"]
+__all__ = ["toml_value", "PRESETS", "PRESET_PARTS", "PIVOTS", "CLINICAL_KEYS", "landmarks_of", "preset_halfspaces",
+           "occlusal_normal", "clinical_transform", "resolve_text", "segment_report", "toml_text"]
 
 # preset -> (rule, landmarks needed, default cut_mm, default back_mm)
 PRESETS = {
-    "lefort1": ("the maxilla below a Frankfort-parallel plane cut_mm above the upper incisal tip, above the "
-                "occlusal plane, in front of a coronal plane through the PNS (without one: back_mm behind the "
-                "upper incisal tip)", ("upper_incisal_tip", "lower_incisal_tip"), 25.0, 50.0),
-    "bsso": ("the tooth-bearing mandible in front of a coronal plane cut_mm in front of the gonia's midpoint, "
-             "below the occlusal plane, above the mandibular plane (gonia-menton) lowered by 3 mm",
+    "lefort1": ("the skull part below a Frankfort-parallel plane cut_mm above the upper incisal tip, in front of a "
+                "coronal plane through the PNS (without one: back_mm behind the upper incisal tip), within 5 mm "
+                "outside the upper teeth (the model's tooth vertices; none without them)",
+                ("upper_incisal_tip", "lower_incisal_tip"), 25.0, 50.0),
+    "bsso": ("the mandible part in front of a coronal plane cut_mm in front of the gonia's midpoint, below the "
+             "occlusal plane raised by 5 mm (the coronoid processes stay with the rami)",
              ("upper_incisal_tip", "lower_incisal_tip", "gonion_left", "gonion_right", "menton"), 12.0, None),
-    "genioplasty": ("the chin below a Frankfort-parallel plane cut_mm above the menton, in front of a coronal "
-                    "plane back_mm behind the pogonion, above the mandibular plane lowered by 3 mm",
+    "genioplasty": ("the mandible part below a Frankfort-parallel plane cut_mm above the menton, in front of a "
+                    "coronal plane back_mm behind the pogonion",
                     ("menton", "pogonion", "gonion_left", "gonion_right"), 10.0, 25.0),
 }
 MANDIBULAR_PLANE_DROP_MM = 3.0
+LATERAL_MARGIN_MM = 5.0        # lefort1: the sagittal planes this far outside the upper teeth
+BSSO_TOP_MM = 5.0              # bsso: the top plane this far above the occlusal plane (the lower teeth stay below)
+PRESET_PARTS = {"lefort1": "skull", "bsso": "mandible", "genioplasty": "mandible"}
 PIVOTS = ("condyles", "incisors")
 CLINICAL_KEYS = ("preset", "cut_mm", "back_mm", "advance_mm", "impact_mm", "shift_mm", "pitch_deg", "yaw_deg",
                  "roll_deg", "pivot", "pivot_mm")
@@ -126,10 +134,12 @@ def occlusal_normal(marks, frame, bone=None):
     return np.cos(t) * sup - np.sin(t) * ant
 
 
-def preset_halfspaces(preset, marks, frame, cut_mm=None, back_mm=None, bone=None):
+def preset_halfspaces(preset, marks, frame, cut_mm=None, back_mm=None, bone=None, teeth=None, by_part=False):
     """The half-spaces ({point_mm, normal} dicts) of a preset's region (the module's rules); bone: the model's
-    (bone vertices, /bone/part), which places the occlusal plane and keeps the Le Fort I segment in front of the
-    rami."""
+    (bone vertices, /bone/part), which places the occlusal plane; by_part: the segment holds only the preset's
+    part (PRESET_PARTS; the model has a part map), so the planes need not part the jaws; teeth: the skull
+    part's tooth vertices (the Le Fort I's sides), None for none. Without by_part, the planes alone part the
+    jaws (the module's last paragraph on presets)."""
     if preset not in PRESETS:
         raise InputError(f"plan: preset must be one of {sorted(PRESETS)}, got {preset!r}")
     _, needs, cut0, back0 = PRESETS[preset]
@@ -144,10 +154,19 @@ def preset_halfspaces(preset, marks, frame, cut_mm=None, back_mm=None, bone=None
         n_occ = occlusal_normal(marks, frame, bone)
     if preset == "lefort1":
         out.append(_hs(uit + cut * sup, -sup))                     # below the cut
-        out.append(_hs(occlusal, n_occ))                            # above the occlusal plane
+        if not by_part:
+            out.append(_hs(occlusal, n_occ))                        # above the occlusal plane
         back_at = marks["pns"] if "pns" in marks and back_mm is None else uit - back * ant
         out.append(_hs(back_at, ant))                               # in front of the PNS
-        if bone is not None:
+        if by_part:
+            # within LATERAL_MARGIN_MM outside the upper teeth in the segment, each side
+            t = np.zeros((0, 3)) if teeth is None else np.asarray(teeth, float).reshape(-1, 3)
+            t = t[((t - back_at) @ ant > 0) & ((t - uit) @ sup <= cut)]
+            for sign in (1.0, -1.0):
+                if len(t):
+                    edge = float(np.max(sign * (t - uit) @ left)) + LATERAL_MARGIN_MM
+                    out.append(_hs(uit + sign * edge * left, -sign * left))
+        elif bone is not None:
             # beside the mandible's rami and coronoid processes where they rise above the occlusal plane in the
             # segment: sagittal planes 2 mm medial of them, each side
             vertices = np.asarray(bone[0], float)
@@ -162,17 +181,19 @@ def preset_halfspaces(preset, marks, frame, cut_mm=None, back_mm=None, bone=None
         return out
     gonia = 0.5 * (marks["gonion_left"] + marks["gonion_right"])
     me = marks["menton"]
-    # the mandibular plane through both gonia and the menton, lowered; its normal upwards
-    n_mp = np.cross(marks["gonion_left"] - me, marks["gonion_right"] - me)
-    n_mp = n_mp if n_mp @ sup > 0 else -n_mp
-    n_mp = n_mp / np.linalg.norm(n_mp)
     if preset == "bsso":
         out.append(_hs(gonia + cut * ant, ant))                     # in front of the split
-        out.append(_hs(occlusal, -n_occ))                           # below the occlusal plane
+        top = BSSO_TOP_MM if by_part else 0.0
+        out.append(_hs(occlusal + top * n_occ, -n_occ))             # below the (raised) occlusal plane
     else:                                                           # genioplasty
         out.append(_hs(me + cut * sup, -sup))                       # below the cut
         out.append(_hs(marks["pogonion"] - back * ant, ant))        # the chin's back
-    out.append(_hs(me - MANDIBULAR_PLANE_DROP_MM * n_mp, n_mp))   # above the lowered mandibular plane
+    if not by_part:
+        # the mandibular plane through both gonia and the menton, lowered; its normal upwards
+        n_mp = np.cross(marks["gonion_left"] - me, marks["gonion_right"] - me)
+        n_mp = n_mp if n_mp @ sup > 0 else -n_mp
+        n_mp = n_mp / np.linalg.norm(n_mp)
+        out.append(_hs(me - MANDIBULAR_PLANE_DROP_MM * n_mp, n_mp))   # above the lowered mandibular plane
     return out
 
 
@@ -279,14 +300,21 @@ def resolve_text(text, model):
             preset = seg["preset"]
             bone = ((model["bone/vertices"], np.asarray(model["bone/part"])) if "bone/part" in model
                     and "bone/vertices" in model else None)
-            hs = preset_halfspaces(preset, marks, frame, seg.get("cut_mm"), seg.get("back_mm"), bone)
+            by_part = "bone/part_voxels" in model
+            teeth = None
+            if by_part and bone is not None and "bone/teeth" in model:
+                teeth = np.asarray(bone[0], float)[np.asarray(model["bone/teeth"]).astype(bool) & (bone[1] == 1)]
+            hs = preset_halfspaces(preset, marks, frame, seg.get("cut_mm"), seg.get("back_mm"), bone, teeth,
+                                   by_part)
             seg["halfspaces"] = hs + list(seg.get("halfspaces", []))
+            if by_part and preset in PRESET_PARTS:
+                seg.setdefault("part", PRESET_PARTS[preset])
         if moved:
             seg.update(clinical_transform(seg, marks, frame, where))
         seg["resolved"] = True
     log.debug("plan: presets and clinical moves resolved in the clinical frame from %s", frame[4])
     return _leading_comments(text) + "# resolved on the model (solvers/osteotomy.py): what was asked (preset, " \
-        "advance_mm, ...) and what it became (halfspaces, translation_mm, rotation_*)\n" + toml_text(data)
+        "advance_mm, ...) and what it became (part, halfspaces, translation_mm, rotation_*)\n" + toml_text(data)
 
 
 # ---------------------------------------------------------------- which bone each segment holds

@@ -69,7 +69,7 @@ from facepetsc.log import get_logger
 from .osteotomy import PIVOTS, PRESETS, resolve_text, segment_report
 
 __all__ = ["Plan", "Segment", "Region", "Halfspace", "Boundary", "Material", "MaterialMap", "Loading", "Param",
-           "Kind", "TABLES", "parse_plan", "load_plan", "resolve_plan", "LANDMARK_NAMES",
+           "Kind", "TABLES", "PARTS", "PartMap", "parse_plan", "load_plan", "resolve_plan", "LANDMARK_NAMES",
            "read_table", "plan_reference", "plan_epilog",
            "coefficient_triple", "SPRING_MODELS", "MAX_STEPS", "DEFAULT_FORCE_SCALE", "DEFAULT_TRANSVERSE_RATIO",
            "DEFAULT_RAY_SHARE", "DEFAULT_RAY_HALF_ANGLE_DEG", "DEFAULT_RAY_REACH_MM", "MAX_RAY_REACH_MM",
@@ -99,6 +99,8 @@ MAX_RAY_REACH_MM = 400.0  # a ray is marched in RAY_STEP_MM steps: memory and ti
 # some degrees; a larger number is more often a typo (80 for 8) or a mistaken frame than a plan.
 CLINICAL_TRANSLATION_MM = 20.0
 CLINICAL_ROTATION_DEG = 30.0
+# a segment's `part`: model.h5 /bone/part values 1, 2, 3 (preprocess/bone_landmarks.py PART_NAMES[1:])
+PARTS = ("skull", "mandible", "other")
 # the bone landmarks a pivot may name (preprocess/bone_landmarks.py NAMES; tests/test_plan_clinical.py keeps them equal)
 LANDMARK_NAMES = ("nasion", "orbitale_right", "orbitale_left", "porion_right", "porion_left", "ans", "pns", "a_point",
                   "upper_incisal_tip", "lower_incisal_tip", "b_point", "pogonion", "gnathion", "menton",
@@ -346,12 +348,43 @@ class Region(_Table):
         return inside
 
 
+class PartMap:
+    """The model's bone part per CT voxel (model.h5 /bone/part_voxels: 1 skull, 2 mandible, 3 other, 0 no bone
+    within reach; preprocess/bone_landmarks.py part_voxels) read at points of the model's space (the voxel
+    holding each)."""
+
+    def __init__(self, voxels, frame):
+        self.voxels = np.asarray(voxels)
+        self.frame = frame
+
+    @classmethod
+    def of_model(cls, model):
+        """The model's part map, None when it has none (written before part maps were)."""
+        if "bone/part_voxels" not in model or "spacing_mm" not in model.get("attrs", {}):
+            return None
+        from facepetsc.ct_frame import CTFrame
+        return cls(model["bone/part_voxels"], CTFrame.from_attrs(model["attrs"]))
+
+    def at(self, points):
+        """The part (PARTS index + 1, 0 none) at each point (n, 3) of the model's space."""
+        idx = self.frame.voxel_index(np.asarray(points, float).reshape(-1, 3))
+        ok = np.all((idx >= 0) & (idx < self.voxels.shape), axis=1)
+        out = np.zeros(len(idx), dtype=np.uint8)
+        out[ok] = self.voxels[tuple(idx[ok].T)]
+        return out
+
+
 @dataclass(frozen=True, eq=False)
 class Segment(Region):
     """A bone segment: a region (a box, half-spaces and/or a label, as a [[teeth]]
-    region's; a bone point belongs to the first segment containing it) and the rigid
-    move of its bone: the rotation about rotation_axis through rotation_center_mm,
-    then the translation."""
+    region's, and/or a bone part; a bone point belongs to the first segment containing
+    it) and the rigid move of its bone: the rotation about rotation_axis through
+    rotation_center_mm, then the translation."""
+    part: str | None = key(TEXT, None, "the bone part it holds, as preprocess told the jaws apart (model.h5 "
+                           "/bone/part_voxels, docs/landmarks.md): skull (cranium, maxilla, spine), mandible, or "
+                           "other (the hyoid, loose fragments), read at each point's CT voxel; with a box/halfspaces/"
+                           "label: that part's bone in them. The presets set it; needs a model with the part map",
+                           choices=PARTS)
     name: str | None = key(TEXT, None, "its name in messages and outputs", default_text="segment<N>, N its place")
     translation_mm: np.ndarray = key(VEC3, (0.0, 0.0, 0.0), "the translation, in the model's coordinates (raw; "
                                      "or advance_mm, impact_mm, shift_mm)", unit="mm")
@@ -390,9 +423,22 @@ class Segment(Region):
     resolved: bool = key(BOOLEAN, False, "written by the job: the raw keys are what the preset and the clinical "
                          "moves became on the model (solvers/osteotomy.py); not resolved again")
 
+    _part_map = None    # the model's PartMap, set by Plan.on_model for a segment naming a part
+
     @property
     def what(self):
         return f"segment {self.name!r}"
+
+    def contains(self, points, labels=None):
+        """Which points lie in the segment's region (Region.contains) and, naming a part, in that bone part
+        (the model's PartMap, which Plan.on_model gives it: refused without)."""
+        inside = super().contains(points, labels)
+        if self.part is not None:
+            if self._part_map is None:
+                raise InputError(f"plan: {self.what} names part {self.part!r}, which needs the model's bone parts "
+                                 f"(model.h5 /bone/part_voxels): the plan was read without its model")
+            inside &= self._part_map.at(points) == PARTS.index(self.part) + 1
+        return inside
 
     @property
     def angle(self):
@@ -405,7 +451,7 @@ class Segment(Region):
         return self.rotation_axis / np.linalg.norm(self.rotation_axis)
 
     def check(self, where):
-        if self.preset is None or self.resolved:
+        if self.part is None and (self.preset is None or self.resolved):
             super().check(where)
         if np.linalg.norm(self.rotation_axis) == 0:
             raise InputError(f"plan: {where}.rotation_axis must not be zero")
@@ -552,6 +598,21 @@ class Plan:
         for problem in problems:
             log.warning("plan: %s", problem)
 
+    def on_model(self, model):
+        """The plan with every segment naming a part given the model's part map (PartMap; the segments are
+        bound in place); refused when the model has none."""
+        named = [seg.name for seg in self.segments if seg.part is not None]
+        if not named:
+            return self
+        parts = PartMap.of_model(model)
+        if parts is None:
+            raise InputError(f"plan: segment(s) {', '.join(map(repr, named))} name a bone part (part = ...), but "
+                             f"the model has no /bone/part_voxels (preprocess it again with this version)")
+        for seg in self.segments:
+            if seg.part is not None:
+                object.__setattr__(seg, "_part_map", parts)
+        return self
+
     def resolve(self, path):
         """A path from the plan, relative to the plan's folder."""
         return path if os.path.isabs(path) else os.path.join(self.folder, path)
@@ -634,10 +695,11 @@ def parse_plan(text, folder="."):
 
 def resolve_plan(plan, model):
     """The plan with its presets and clinical moves resolved on the model (solvers/osteotomy.py): a new Plan
-    whose text holds what was asked and what it became; the plan itself when nothing needs the model."""
-    if not any(seg.unresolved for seg in plan.segments):
-        return plan
-    return parse_plan(resolve_text(plan.text, model), plan.folder)
+    whose text holds what was asked and what it became (the plan itself when nothing needs resolving), its
+    segments' parts read from the model's part map (Plan.on_model)."""
+    if any(seg.unresolved for seg in plan.segments):
+        plan = parse_plan(resolve_text(plan.text, model), plan.folder)
+    return plan.on_model(model)
 
 
 def load_plan(path, model=None):
@@ -741,9 +803,11 @@ def _clinical_reference():
     for name, (rule, needs, cut, back) in osteotomy.PRESETS.items():
         out.append(f"| `{name}` | {rule} | {', '.join(needs)} | {cut:g} | {'' if back is None else f'{back:g}'} |")
     out.append("| `bimax` | `plan new` only: a `lefort1` and a `bsso` segment | both's | | |")
+    out += [""] + [" ".join(p.split()) for p in presets.split("\n\n") if p.startswith("On a model without")]
     out += ["", "Each preset's placement is a rule of thumb (the numbers above, from the teeth's typical root "
             "lengths); check it on the picture `facepetsc plan show MODEL PLAN --out plan.png` and move it with "
-            "cut_mm / back_mm or narrow it with the segment's own box, halfspaces or label. Before the solve the "
+            "cut_mm / back_mm or narrow it with the segment's own box, halfspaces or label (a preset's segment names "
+            "its bone part, `part`; a `part` given replaces it). Before the solve the "
             "job logs each segment's bone volume and the bone parts it holds, and warns of a segment holding no "
             "bone or bone of more than one part (a box catching the hyoid, the other jaw).", "",
             "Each preset on the shipped CT (`run/plans/cthead_*` plans; `plan show`):", "",

@@ -15,7 +15,7 @@ HAS = ("upper_incisal_tip", "lower_incisal_tip", "menton", "orbitale_left", "orb
        "condylion_left", "condylion_right")
 LACKS = {"nasion": "no concavity", "pns": "palate"}       # the phantom's convex forehead, no palate
 # the plain ellipsoid shell (no spine, recesses, chin or rami): the rules that need a shape fall back (their point,
-# confidence at most FALLBACK_CONFIDENCE; gonia/condylia with the reason in info["fallback"])
+# confidence at most FALLBACK_CONFIDENCE) or, for the gonia and condylia, are not found with the reason
 FALLBACK = ("ans", "a_point", "b_point")
 NO_SHAPE = {"condylion_left": "no condylar process", "condylion_right": "no condylar process",
             "gonion_left": "no ramus", "gonion_right": "no ramus"}
@@ -59,20 +59,21 @@ def test_phantom_shape_rules_see_the_features(skull):
 
 
 def test_plain_ellipsoid_has_no_spine_concavity_or_ramus(skull):
-    """The featureless phantom (the ellipsoid shell): ANS, A and B point, the gonia and the condylia are the rules'
-    fallbacks (confidence at most FALLBACK_CONFIDENCE: the ANS's spine under ANS_SPINE_MM, no condylar process, so
-    no ramus for the gonion, each said in info["fallback"]) where the featured phantom's are confident; the
-    landmarks it does have are still found within 2 mm. (The fallback keeps a point: the presets need gonia.)"""
+    """The featureless phantom (the ellipsoid shell): ANS, A and B point are the rules' fallbacks (confidence at most
+    FALLBACK_CONFIDENCE: the ANS's spine under ANS_SPINE_MM) and the gonia and condylia are not found (no condylar
+    process, so no ramus for the gonion: the reason in the status) where the featured phantom's are confident; the
+    landmarks it does have are still found within 2 mm."""
     sp = SkullPhantom(features=False)
     found = bl.find_bone_landmarks(sp.volume(), sp.ph.spacing, 300.0, ANTERIOR, SUPERIOR)
     featured = skull[2]
     assert found.info["ans_spine_mm"] < bl.ANS_SPINE_MM
     for name in FALLBACK + tuple(NO_SHAPE):
+        assert featured.found(name) and featured.confidence[name] > bl.FALLBACK_CONFIDENCE, (name, featured.status)
+    for name in FALLBACK:
         assert found.found(name) and found.confidence[name] <= bl.FALLBACK_CONFIDENCE, (name, found.confidence[name])
-        assert featured.confidence[name] > bl.FALLBACK_CONFIDENCE, (name, featured.confidence[name])
     for name, why in NO_SHAPE.items():
-        assert why in found.info["fallback"][name], (name, found.info["fallback"])
-        assert name not in featured.info.get("fallback", {})
+        assert not found.found(name) and found.confidence[name] == 0, (name, found.status[name])
+        assert found.status[name].startswith("not found: ") and why in found.status[name], (name, found.status[name])
     expected = sp.expected()
     assert set(expected) == set(HAS[:7])
     for name in expected:
@@ -177,6 +178,50 @@ def test_cthead_pairs_mirror_symmetric(cthead):
     assert c["condylion_left"][1] < 5 and c["gonion_left"][1] < c["condylion_left"][1] - 30
     # the mandible is its own part; the hyoid and loose fragments are other bone
     assert 40 < cthead.info["mandible_cm3"] < 90 and cthead.info["other_cm3"] > 0.5
+
+
+def _cthead_model(found, spacing):
+    """A model dict of the shipped CT's landmarks, clinical frame, bone parts and part map, in internal mm
+    (what resolving a preset reads), and the bone voxels' (points, parts)."""
+    pts = bl._voxel_points(found.parts > 0, spacing)
+    datasets, _, _, _ = bl.model_entries(found, spacing, pts)
+    part = datasets["bone/part_voxels"][found.parts > 0]
+    f = found.frame
+    attrs = {"clinical_origin_mm": f.origin, "clinical_anterior": f.anterior, "clinical_superior": f.superior,
+             "clinical_left": f.left, "clinical_frame_source": found.frame_source,
+             "spacing_mm": np.asarray(spacing, float)}
+    return {"attrs": attrs, "bone/vertices": pts, **datasets}, pts, part
+
+
+def test_cthead_presets_hold_their_part_and_no_other(cthead):
+    """On the shipped CT (open bite, dental metal: no plane parts the jaws' teeth), each preset's segment holds
+    all the bone of its part on its side of the cuts (the docs' planes, placed here from the landmarks) and
+    none of another part: the BSSO all the mandible in front of the split within 25 mm of the midline (the
+    lower teeth, which rise above any occlusal plane that keeps the upper ones above it), the Le Fort I all the
+    skull below the cut in front of its back plane within 25 mm of the midline (the upper teeth), the
+    genioplasty all the mandible below its cut in front of its back plane."""
+    from facepetsc.solvers.plan import parse_plan, resolve_plan
+    d = np.load(CTHEAD)
+    model, pts, part = _cthead_model(cthead, d["spacing_mm"])
+    f = cthead.frame
+    a, h, lt = f.coords(pts).T
+    m = {n: f.coords(cthead.positions[n]) for n in bl.NAMES if cthead.found(n)}
+    gonia = 0.5 * (m["gonion_left"] + m["gonion_right"])
+    near_midline = np.abs(lt) <= 25.0
+    back = m["pns"][0] if "pns" in m else m["upper_incisal_tip"][0] - 50.0     # the PNS, or 50 mm behind the tip
+    rules = {"bsso": ("mandible", 2, (a > gonia[0] + 12.5) & near_midline),
+             "lefort1": ("skull", 1, (h < m["upper_incisal_tip"][1] + 24.5)
+                         & (a > back + 0.5) & near_midline),
+             "genioplasty": ("mandible", 2, (h < m["menton"][1] + 9.5) & (a > m["pogonion"][0] - 24.5))}
+    for preset, (name, value, side) in rules.items():
+        plan = resolve_plan(parse_plan(f'[[segment]]\npreset = "{preset}"\nadvance_mm = 3\n'), model)
+        seg = plan.segments[0]
+        assert seg.part == name
+        inside = seg.contains(pts)
+        want = side & (part == value)
+        assert want.sum() > 500
+        assert np.all(inside[want]), (preset, int(np.sum(want & ~inside)), "of", int(want.sum()), "left out")
+        assert not np.any(inside & (part != value)), (preset, np.bincount(part[inside]))
 
 
 def test_docs_landmarks_md_is_the_generated_reference():

@@ -63,6 +63,21 @@ translation_mm = {t}
     assert meet[0]["depth_mm"] > 4.0
 
 
+def test_a_segment_naming_a_part_moves_that_part_alone():
+    """A box over both blocks moves them together (nothing collides); the same box naming the lower block's part
+    (the model's part map: upper skull, lower mandible) moves the lower one alone, into the fixed upper one."""
+    bone, frame = two_blocks()
+    parts = np.where(bone, 1, 0).astype(np.uint8)
+    parts[11:21] = np.where(bone[11:21], 2, 0)
+    model = {"bone/part_voxels": parts, "attrs": {"spacing_mm": np.array([1.0, 1.0, 1.0])}}
+    both = "box_min_mm = [0.0, 0.0, 0.0]\nbox_max_mm = [40.0, 40.0, 40.0]\ntranslation_mm = [0.0, 0.0, -7.0]\n"
+    assert bone_collisions(bone, frame, parse_plan("[[segment]]\n" + both).on_model(model)) == []
+    lower = parse_plan('[[segment]]\npart = "mandible"\n' + both).on_model(model)
+    found = bone_collisions(bone, frame, lower)
+    assert found and found[0]["a"] == 0 and found[0]["b"] == FIXED and not found[0]["at_cut"]
+    assert 4.5 <= found[0]["depth_mm"] <= 7.0, found
+
+
 def joined_block():
     """Bone: one block (z 0..20 voxels) that a plan's box cuts at z = 10.5 mm; the first
     rows of the lower part flagged as teeth-like voxels in the second case."""

@@ -165,10 +165,12 @@ def test_preset_plan_equals_the_hand_written_plan(model_path, tmp_path, comm):
     model = read_model(model_path)
     _, ant, sup, left, _ = clinical_frame(model["attrs"])
     marks = osteotomy.landmarks_of(model)
-    uit, lit = marks["upper_incisal_tip"], marks["lower_incisal_tip"]
+    uit = marks["upper_incisal_tip"]
     assert "pns" not in marks                                          # the phantom's: the 50 mm rule applies
-    hs = [(uit + 25.0 * sup, -sup), (0.5 * (uit + lit), sup), (uit - 50.0 * ant, ant)]
-    hand = "[[segment]]\nname = \"maxilla\"\nhalfspaces = [" + ", ".join(
+    # the skull part below the cut, in front of the back plane (the phantom has no teeth: no side planes)
+    assert "bone/part_voxels" in model and not np.any(model["bone/teeth"])
+    hs = [(uit + 25.0 * sup, -sup), (uit - 50.0 * ant, ant)]
+    hand = "[[segment]]\nname = \"maxilla\"\npart = \"skull\"\nhalfspaces = [" + ", ".join(
         f"{{point_mm = {list(map(float, p))}, normal = {list(map(float, n))}}}" for p, n in hs) + "]\n" + \
         f"translation_mm = {list(map(float, 4.0 * ant + 2.0 * sup))}\n" + PHANTOM_TAIL
     preset = '# Le Fort I.\n[[segment]]\nname = "maxilla"\npreset = "lefort1"\nadvance_mm = 4\nimpact_mm = 2\n' + \
@@ -187,7 +189,7 @@ def test_preset_plan_equals_the_hand_written_plan(model_path, tmp_path, comm):
         assert np.allclose(h5.attrs["clinical_anterior"], ant)         # the result carries the clinical frame
     text = text.decode() if isinstance(text, bytes) else text
     assert text.startswith("# Le Fort I.") and "resolved = true" in text and "advance_mm = 4" in text
-    assert "translation_mm" in text and "halfspaces" in text
+    assert "translation_mm" in text and "halfspaces" in text and 'part = "skull"' in text
     import json
     with h5py.File(b) as h5:                                              # the segment's bone, in the result
         report = json.loads(h5.attrs["segment_report"])
@@ -248,3 +250,33 @@ def test_plan_new_and_show(model_path, tmp_path, capsys):
     assert "give a move" in capsys.readouterr().err
     assert cli.main(["plan", "new", model_path, "--preset", "lefort1", "--pitch", "2"]) == 2
     assert "--pivot" in capsys.readouterr().err
+
+
+def test_a_segment_holds_its_bone_part(model_path, tmp_path, comm):
+    """`part = "mandible"`: the segment holds the mandible's bone (model.h5 /bone/part_voxels) and nothing else, the
+    same bone surface /bone/part names; with a box, the part's bone in the box; the job moves it (the result's
+    bone/segment). Without the model's part map it is refused in one line, as is an unknown part."""
+    model = read_model(model_path)
+    vertices, part = np.asarray(model["bone/vertices"]), np.asarray(model["bone/part"])
+    assert np.any(part == 1) and np.any(part == 2)
+    text = '[[segment]]\nname = "jaw"\npart = "mandible"\ntranslation_mm = [0, -3, 0]\n' + PHANTOM_TAIL
+    plan = resolve_plan(parse_plan(text), model)
+    assert np.array_equal(plan.segment_of(vertices) == 0, part == 2)
+    half = vertices[part == 2, 0].mean()
+    boxed = resolve_plan(parse_plan(text.replace('part = "mandible"\n', f'part = "mandible"\nbox_min_mm = [{half}, '
+                                                 '-1e3, -1e3]\nbox_max_mm = [1e3, 1e3, 1e3]\n')), model)
+    assert np.array_equal(boxed.segment_of(vertices) == 0, (part == 2) & (vertices[:, 0] >= half))
+    with pytest.raises(InputError, match="read without its model"):
+        parse_plan(text).segment_of(vertices)
+    lacking = {k: v for k, v in model.items() if k != "bone/part_voxels"}
+    with pytest.raises(InputError, match="no /bone/part_voxels"):
+        resolve_plan(parse_plan(text), lacking)
+    with pytest.raises(InputError, match="part must be"):
+        parse_plan(text.replace('"mandible"', '"maxilla"'))
+    out = _run(model_path, tmp_path, "part", text)
+    if comm is not None and comm.rank != 0:
+        return
+    with h5py.File(out) as h5:
+        assert np.array_equal(h5["bone/segment"][()] == 0, part == 2)
+    with ResultFile(out) as r:
+        assert np.max(np.linalg.norm(r.step(r.steps[-1])["displacement"], axis=1)) > 1.0
