@@ -176,12 +176,13 @@ class VoxelElasticity:
             self.nfree = 3 * int(self.mpicomm.allreduce(int(free_own.sum())))
         else:
             nfree_own = int(free_own.sum())
-            counts = self.mpicomm.allgather(nfree_own)
+            nextra_own = self._extra_nodes_own(prescribed)
+            counts = self.mpicomm.allgather(nfree_own + nextra_own)
             first = sum(counts[:self.mpicomm.rank])
             row_own = np.full(nown, -1, dtype=np.int64)
             row_own[free_own] = first + np.arange(nfree_own)
             self.nfree = 3 * sum(counts)
-        self.nrows_local = 3 * (nown if self.layout == "grid" else int(free_own.sum()))
+        self.nrows_local = 3 * (nown if self.layout == "grid" else nfree_own + nextra_own)
         self._row_own, self._free_own = row_own, free_own
         self.row_index = self._ghost_values(row_own)                      # per ghosted node
         free_index = self._ghost_values(np.where(free_own, row_own, -1))
@@ -191,12 +192,14 @@ class VoxelElasticity:
             mat = self.da.createMatrix()
         else:
             d_nnz, o_nnz = self._stencil_counts(prescribed)
+            if self._has_extra_nodes():
+                d_nnz, o_nnz = self._attach_extra_nodes(counts, first + nfree_own, d_nnz, o_nnz)
             mat = PETSc.Mat().createAIJ(size=((self.nrows_local, self.nfree), (self.nrows_local, self.nfree)),
                                         bsize=3, nnz=(np.repeat(3 * d_nnz, 3).astype(PETSc.IntType),
                                                       np.repeat(3 * o_nnz, 3).astype(PETSc.IntType)),
                                         comm=self.comm)
         mat.setOption(PETSc.Mat.Option.SYMMETRIC, True)
-        mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+        mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, not self._has_extra_nodes())
         mu, kappa = hex8.shear_bulk(self.elem_young, self.poisson)
         used = np.flatnonzero(np.any(self.elem_rows >= 0, axis=1))       # elements touching an unknown
         for start in range(0, len(used), CHUNK):
@@ -218,7 +221,7 @@ class VoxelElasticity:
             points = self.origin + np.stack(np.meshgrid(np.arange(self.xs, self.xe), np.arange(self.ys, self.ye),
                                                         np.arange(self.zs, self.ze), indexing="ij"),
                                             axis=-1).transpose(2, 1, 0, 3).reshape(-1, 3) * self.spacing
-            coords.array[:] = points[free_own].ravel()
+            coords.array[:] = np.concatenate([points[free_own], self._extra_points_own()]).ravel()
         nullspace = PETSc.NullSpace().createRigidBody(coords)
         mat.setNearNullSpace(nullspace)
         nullspace.destroy()
@@ -232,6 +235,23 @@ class VoxelElasticity:
         self._prescribed = prescribed.copy()
         self.timings["assemble_s"] = time.perf_counter() - t0
         self.timings["elements"] = self.nelements
+
+    # extra unknowns (the nonlinear model's duplicated slit nodes, solvers/volume/hyperelastic.py): none here
+
+    def _extra_nodes_own(self, prescribed):
+        """How many extra nodes (3 unknowns each) this rank appends after its free nodes."""
+        return 0
+
+    def _has_extra_nodes(self):
+        return False
+
+    def _attach_extra_nodes(self, counts, first_extra, d_nnz, o_nnz):
+        """Renumber the elements onto the extra nodes; block counts (diagonal, off-diagonal) of all local rows."""
+        return d_nnz, o_nnz
+
+    def _extra_points_own(self):
+        """Coordinates (n, 3) of this rank's extra nodes (the rigid-body near null space)."""
+        return np.zeros((0, 3))
 
     def _ghost_values(self, owned):
         """Integer per owned node (natural order in the box) -> per ghosted local node."""
@@ -295,7 +315,8 @@ class VoxelElasticity:
         n = own[at]
         rows = (self._owned_rows()[at]).astype(PETSc.IntType)[:, None]
         blocks = self.penalty * n[:, :, None] * n[:, None, :]
-        mat.setValuesBlockedRCV(rows, rows, blocks.reshape(len(n), 9), addv=PETSc.InsertMode.ADD_VALUES)
+        if len(n):       # petsc4py divides by the count: a rank without slip nodes adds nothing
+            mat.setValuesBlockedRCV(rows, rows, blocks.reshape(len(n), 9), addv=PETSc.InsertMode.ADD_VALUES)
 
     def _owned_rows(self):
         box = self.local_index(np.stack(np.meshgrid(np.arange(self.xs, self.xe), np.arange(self.ys, self.ye),

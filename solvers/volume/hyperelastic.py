@@ -27,11 +27,24 @@ inversion is never returned: a converged state is checked (J > 0 at every Gauss 
 every element in the equations), and an increment that cannot be cut further fails naming the
 worst element's position. Elements whose nodes are all prescribed (tissue between two bones)
 are no part of the equations: those the plan inverts are counted and said.
+
+Contact (docs/volume.md). contact=True makes the slip nodes' constraint unilateral,
+frictionless: a tissue node on teeth may slide and separate but not go into the bone,
+gap = n.(u - g) >= 0 (n the bone's outward normal at the node, g the bone's displacement
+there). slit (a node mask) duplicates those nodes: the elements on their +z side (the
+larger grid index k) take the copy, those on the -z side keep the node, and the two faces
+are in contact, gap = e_z.(u_copy - u_node) >= 0 (node to node, frictionless: the pairs
+slide freely along the slit's plane). Both by a penalty on the negative gap, energy
+P/2 min(gap, 0)^2 per node, P = -facepetsc_contact_penalty (default CONTACT_PENALTY) times a
+typical diagonal entry of the stiffness (the slip penalty's scale); the active set is the
+current iterate's, inside Newton (a semi-smooth Newton: the tangent is P n n^T on nodes with
+gap < 0). The penetration it leaves is the contact force / P.
 """
 import time
 
 import numpy as np
 from petsc4py import PETSc
+from scipy import ndimage
 
 from facepetsc import hex8
 from facepetsc.errors import InputError, NumericalError
@@ -40,9 +53,13 @@ from ..log_stages import log_stage
 from .elasticity import CHUNK, DEFAULT_RTOL, VoxelElasticity
 
 __all__ = ["VoxelHyperelastic", "element_response", "gauss_rule", "deformation_gradients", "MATERIALS",
-           "SNES_RTOL", "MAX_CUTS", "InversionError", "element_strains", "green_strain"]
+           "SNES_RTOL", "MAX_CUTS", "InversionError", "element_strains", "green_strain", "CONTACT_PENALTY"]
 
 MATERIALS = ("linear", "neo-hookean")
+# contact penalty, times a typical diagonal entry (as SLIP_PENALTY): the penetration is the
+# contact force over it (tests/test_contact.py measures it falling as 1/penalty)
+CONTACT_PENALTY = 1e2
+SLIT_NORMAL = np.array([0.0, 0.0, 1.0])   # the slit's normal: from the node's side to the copy's (grid z)
 SNES_RTOL = 1e-8      # Newton: the residual norm down by this from the increment's predictor
 SNES_MAX_IT = 25
 MAX_CUTS = 6          # an increment is halved at most this often (1/64 of a step)
@@ -164,8 +181,22 @@ class VoxelHyperelastic(VoxelElasticity):
     bone's exact rigid map). `history` lists the increments of the last solve_path, each
     {fraction, reason, iterations, residuals, ksp_iterations}."""
 
-    def __init__(self, young, spacing, origin=(0.0, 0.0, 0.0), poisson=0.45, comm=None, **kwargs):
+    def __init__(self, young, spacing, origin=(0.0, 0.0, 0.0), poisson=0.45, comm=None, contact=False, slit=None,
+                 **kwargs):
         super().__init__(young, spacing, origin, poisson=poisson, comm=comm, **kwargs)
+        self.contact = bool(contact)
+        self.slit = None if slit is None else np.asarray(slit, dtype=bool)
+        if self.slit is not None and self.slit.shape != self.node_shape:
+            raise InputError(f"slit nodes: shape {self.slit.shape}, expected {self.node_shape}")
+        self.contact_penalty = PETSc.Options().getReal("facepetsc_contact_penalty", CONTACT_PENALTY)
+        if not self.contact_penalty > 0.0:
+            raise InputError(f"-facepetsc_contact_penalty must be > 0, got {self.contact_penalty:g}")
+        self.elem_field_nodes = self.elem_nodes      # elements -> their nodes in the (extended) local field
+        self.dup_nodes = np.zeros((0, 3), dtype=np.int64)   # the slit's copies: (k, j, i), all ranks' order
+        self.dup_state = np.zeros((0, 3))                  # their last converged displacement
+        self._dup_global = None
+        self._dup_own = slice(0, 0)
+        self._pairs = None
         self.grad, self.weights = gauss_rule(self.spacing)
         self.mu, self.kappa = hex8.shear_bulk(self.elem_young, self.poisson)
         self.state = np.zeros(self.node_shape + (3,))            # the last converged node displacement
@@ -179,18 +210,93 @@ class VoxelHyperelastic(VoxelElasticity):
 
     def _local_field(self, x, values_own):
         """Ghosted node displacement (nghost, 3) of the free values x (compact Vec) and the owned
-        prescribed values (natural box order)."""
+        prescribed values (natural box order); with a slit, the copies' values follow (nghost + ndup, 3)."""
         arr = self._gvec.array.reshape(-1, 3)
         arr[:] = values_own
-        arr[self._free_own] = x.array.reshape(-1, 3)
+        xa = x.array.reshape(-1, 3)
+        nf = self._nfree_own
+        arr[self._free_own] = xa[:nf]
         self.da.globalToLocal(self._gvec, self._lvec)
-        return self._lvec.array.reshape(-1, 3)
+        local = self._lvec.array.reshape(-1, 3)
+        if len(self.dup_nodes):
+            return np.concatenate([local, self._gather_dups(xa[nf:])])
+        return local
+
+    def _gather_dups(self, own):
+        """Every rank's copies' values (its own, (n, 3)) -> all of them in dup_nodes' order."""
+        return np.concatenate(self.mpicomm.allgather(np.asarray(own).reshape(-1, 3)))
 
     def _free_vector(self, u_full):
-        """Compact Vec of the free nodes' values of a full node field (nnz, nny, nnx, 3)."""
+        """Compact Vec of the free nodes' values of a full node field (nnz, nny, nnx, 3), the copies'
+        from dup_state."""
         x = self.mat.createVecRight()
-        x.array[:] = u_full[self.owned_nodes()].reshape(-1, 3)[self._free_own].ravel()
+        x.array[:] = np.concatenate([u_full[self.owned_nodes()].reshape(-1, 3)[self._free_own],
+                                     self.dup_state[self._dup_own]]).ravel()
         return x
+
+    def _split(self, x):
+        """(free nodes' values (n, 3), all copies' values (ndup, 3)) of a compact Vec (collective)."""
+        xa = x.array.reshape(-1, 3)
+        return xa[:self._nfree_own], self._gather_dups(xa[self._nfree_own:])
+
+    # ------------------------------------------------------------ the slit's copies (VoxelElasticity's hooks)
+
+    def _extra_nodes_own(self, prescribed):
+        self._nfree_own = int((~prescribed[self.owned_nodes()]).sum())
+        self._dup_global = None if self.slit is None else self.slit & ~prescribed
+        self.dup_nodes = np.zeros((0, 3), dtype=np.int64)
+        self._dup_own = slice(0, 0)
+        self._pairs = None
+        self.elem_field_nodes = self.elem_nodes
+        if self._dup_global is None:
+            return 0
+        return int(self._dup_global[self.owned_nodes()].sum())
+
+    def _has_extra_nodes(self):
+        return self._dup_global is not None and bool(self._dup_global.any())
+
+    def _attach_extra_nodes(self, counts, first_extra, d_nnz, o_nnz):
+        """The copies: numbered after each rank's free nodes (rank by rank, natural order in its box);
+        the elements on the +z side of a slit node take its copy."""
+        own = self.owned_nodes()
+        kk, jj, ii = np.nonzero(self._dup_global[own])
+        mine = np.stack([kk + self.zs, jj + self.ys, ii + self.xs], axis=1).astype(np.int64)
+        parts = self.mpicomm.allgather((mine, first_extra))
+        self.dup_nodes = np.concatenate([p[0] for p in parts]).reshape(-1, 3)
+        dup_rows = np.concatenate([p[1] + np.arange(len(p[0])) for p in parts]).astype(np.int64)
+        offset = sum(len(p[0]) for p in parts[:self.mpicomm.rank])
+        self._dup_own = slice(offset, offset + len(mine))
+        nghost = self.gxm * self.gym * self.gzm
+        ijk = self.dup_nodes[:, ::-1]                                   # x y z
+        inside = np.all((ijk >= [self.gxs, self.gys, self.gzs])
+                        & (ijk < [self.gxs + self.gxm, self.gys + self.gym, self.gzs + self.gzm]), axis=1)
+        dup_of_ghost = np.full(nghost, -1, dtype=np.int64)
+        dup_of_ghost[self.local_index(ijk[inside])] = np.flatnonzero(inside)
+        g = dup_of_ghost[self.elem_nodes]                              # (ne, 8)
+        take = (g >= 0) & (hex8.CORNERS[:, 2] == 0)[None, :]           # the element above the node in k
+        self.elem_field_nodes = np.where(take, nghost + g, self.elem_nodes).astype(PETSc.IntType)
+        self.elem_rows = np.where(take, dup_rows[np.maximum(g, 0)], self.elem_rows).astype(PETSc.IntType)
+        self.elem_free = np.where(take, dup_rows[np.maximum(g, 0)], self.elem_free).astype(PETSc.IntType)
+        # the contact pairs this rank owns: (node's compact position, copy's), global block rows, local field rows
+        box_pos = np.flatnonzero(self._dup_global[own].ravel())
+        compact = np.cumsum(self._free_own) - 1
+        self._pairs = {"node_pos": compact[box_pos], "dup_pos": self._nfree_own + np.arange(len(mine)),
+                       "node_row": self._row_own[box_pos].astype(PETSc.IntType),
+                       "dup_row": (first_extra + np.arange(len(mine))).astype(PETSc.IntType),
+                       "node_local": self.local_index(mine[:, ::-1]),
+                       "dup_local": nghost + offset + np.arange(len(mine))}
+        self.dup_state = self.state[self.dup_nodes[:, 0], self.dup_nodes[:, 1], self.dup_nodes[:, 2]].copy()
+        # preallocation: rows next to the slit may couple to a node and its copy; the copies' own rows
+        near = ndimage.binary_dilation(self._dup_global, structure=np.ones((3, 3, 3), bool))[own]
+        near = near[self._free_own.reshape(near.shape)]
+        nlocal = self.nrows_local // 3
+        d_nnz = np.concatenate([d_nnz + 9 * near, np.full(len(mine), 28)])
+        o_nnz = np.concatenate([o_nnz + 9 * near, np.full(len(mine), 27)])
+        return np.minimum(d_nnz, nlocal), np.minimum(o_nnz, self.nfree // 3 - nlocal)
+
+    def _extra_points_own(self):
+        mine = self.dup_nodes[self._dup_own]
+        return self.origin + mine[:, ::-1] * self.spacing
 
     def _used(self):
         if getattr(self, "_used_elements", None) is None:
@@ -209,9 +315,11 @@ class VoxelHyperelastic(VoxelElasticity):
         if mat is not None:
             mat.zeroEntries()
         jmin = np.inf
+        if lift is not None and len(self.dup_nodes):
+            lift = np.concatenate([lift, np.zeros((len(self.dup_nodes), 3))])   # the copies are free
         for start in range(0, len(used), CHUNK):
             part = used[start:start + CHUNK]
-            nodes = self.elem_nodes[part]
+            nodes = self.elem_field_nodes[part]
             fe, ke, j = element_response(local[nodes], self.mu[part], self.kappa[part], self.grad, self.weights,
                                          tangent=mat is not None or lift is not None)
             jmin = min(jmin, float(j.min()) if len(j) else np.inf)
@@ -223,25 +331,95 @@ class VoxelHyperelastic(VoxelElasticity):
                 rows = self.elem_rows[part]
                 mat.setValuesBlockedRCV(rows, rows, ke.reshape(len(part), -1), addv=PETSc.InsertMode.ADD_VALUES)
         if mat is not None:
-            if self.slip_normals is not None:
+            if self.slip_normals is not None and self.contact:
+                self._add_contact_tangent(mat)
+            elif self.slip_normals is not None:
                 mu, kappa = hex8.shear_bulk(self.elem_young, self.poisson)
                 self._add_slip_penalty(mat, mu, kappa)
+            if self._pairs is not None:
+                self._add_pair_tangent(mat, local)
             mat.assemble()
         if f is not None:
             f.assemble()
             f.axpy(-self._load_factor, self.load)
             if self.slip_normals is not None:
                 self._add_slip_force(f, local)
+            if self._pairs is not None:
+                self._add_pair_force(f, local)
         return self.mpicomm.allreduce(jmin, op=_min_op())
 
-    def _add_slip_force(self, f, local):
-        """The slip penalty P n (n.(u - g)) of the owned free slip nodes."""
+    def _contact_scale(self):
+        """P of the contact penalty: -facepetsc_contact_penalty x a typical diagonal entry (collective)."""
+        if getattr(self, "contact_P", None) is None:
+            mu, kappa = hex8.shear_bulk(self.elem_young, self.poisson)
+            diag = np.diag(self.k_dev).mean(), np.diag(self.k_vol).mean()
+            sums = self.mpicomm.allreduce(np.array([(mu * diag[0] + kappa * diag[1]).sum(), len(mu)]))
+            self.contact_P = self.contact_penalty * 8.0 * sums[0] / max(sums[1], 1.0)
+        return self.contact_P
+
+    def _slip_gaps(self):
+        """(normals (n, 3), gaps n.(u - g) (n,)) of the owned free nodes at the last _local_field (0 off the teeth)."""
         own = self.slip_normals[self.owned_nodes()].reshape(-1, 3)
         n = own[self._free_own]
         u = self._gvec.array.reshape(-1, 3)[self._free_own]
         g = self._slip_target_own[self._free_own]
-        force = self.penalty * np.sum(n * (u - g), axis=1)[:, None] * n
-        f.array[:] += force.ravel()
+        return n, np.sum(n * (u - g), axis=1)
+
+    def _add_slip_force(self, f, local):
+        """The slip penalty P n (n.(u - g)) of the owned free slip nodes; with contact P n min(n.(u - g), 0)."""
+        n, gap = self._slip_gaps()
+        if self.contact:
+            force = self._contact_scale() * np.minimum(gap, 0.0)[:, None] * n
+        else:
+            force = self.penalty * gap[:, None] * n
+        f.array[:3 * self._nfree_own] += force.ravel()
+
+    def _add_contact_tangent(self, mat):
+        """P n n^T on the owned free teeth nodes in contact (gap < 0: the active set of this iterate)."""
+        n, gap = self._slip_gaps()
+        at = np.flatnonzero((np.linalg.norm(n, axis=1) > 0) & (gap < 0.0))
+        rows = self._owned_rows()[np.flatnonzero(self._free_own)[at]].astype(PETSc.IntType)[:, None]
+        blocks = self._contact_scale() * n[at, :, None] * n[at, None, :]
+        if len(at):      # (petsc4py divides by the count)
+            mat.setValuesBlockedRCV(rows, rows, blocks.reshape(len(at), 9), addv=PETSc.InsertMode.ADD_VALUES)
+
+    def _pair_gaps(self, local):
+        """Gaps e_z.(u_copy - u_node) of this rank's slit pairs."""
+        p = self._pairs
+        return (local[p["dup_local"]] - local[p["node_local"]]) @ SLIT_NORMAL
+
+    def _add_pair_force(self, f, local):
+        force = self._contact_scale() * np.minimum(self._pair_gaps(local), 0.0)[:, None] * SLIT_NORMAL
+        fa = f.array.reshape(-1, 3)
+        fa[self._pairs["node_pos"]] -= force
+        fa[self._pairs["dup_pos"]] += force
+
+    def _add_pair_tangent(self, mat, local):
+        p = self._pairs
+        at = np.flatnonzero(self._pair_gaps(local) < 0.0)
+        b = self._contact_scale() * np.outer(SLIT_NORMAL, SLIT_NORMAL)
+        block = np.block([[b, -b], [-b, b]]).ravel()          # rows and columns (node, copy) x (x, y, z)
+        rows = np.stack([p["node_row"][at], p["dup_row"][at]], axis=1).astype(PETSc.IntType)
+        if len(at):
+            mat.setValuesBlockedRCV(rows, rows, np.tile(block, (len(at), 1)), addv=PETSc.InsertMode.ADD_VALUES)
+
+    def contact_state(self):
+        """Per contact node, on every rank (collective): {"teeth": (nodes (n, 3) k j i, gap (n,) mm,
+        force (n,) normal contact force, >= 0 pushing the tissue off), "slit": the same for the
+        slit's pairs}, at the last converged state; entries are None where there is no such contact."""
+        out = {"teeth": None, "slit": None}
+        u = self.state
+        if self.slip_normals is not None and self.contact:
+            nodes = np.argwhere(np.linalg.norm(self.slip_normals, axis=-1) > 0)
+            nodes = nodes[~self._prescribed[tuple(nodes.T)]]
+            n = self.slip_normals[tuple(nodes.T)]
+            gap = np.sum(n * (u[tuple(nodes.T)] - self._slip_target[tuple(nodes.T)]), axis=1)
+            out["teeth"] = (nodes, gap, -self._contact_scale() * np.minimum(gap, 0.0))
+        if len(self.dup_nodes):
+            d = self.dup_nodes
+            gap = (self.dup_state - u[d[:, 0], d[:, 1], d[:, 2]]) @ SLIT_NORMAL
+            out["slit"] = (d, gap, -self._contact_scale() * np.minimum(gap, 0.0))
+        return out
 
     def _residual(self, snes, x, f):
         local = self._local_field(x, self._values_own)
@@ -276,7 +454,7 @@ class VoxelHyperelastic(VoxelElasticity):
         jmin = np.inf
         for start in range(0, len(used), CHUNK):
             part = used[start:start + CHUNK]
-            j = np.linalg.det(deformation_gradients(local[self.elem_nodes[part]], self.grad))
+            j = np.linalg.det(deformation_gradients(local[self.elem_field_nodes[part]], self.grad))
             if j.size:
                 jmin = min(jmin, float(j.min()))
         return self.mpicomm.allreduce(jmin, op=_min_op())
@@ -364,7 +542,8 @@ class VoxelHyperelastic(VoxelElasticity):
         start = self.state.copy()
         start[prescribed] = (old if old is not None else start)[prescribed]
         if slip_values_at is not None:
-            self._slip_target_own = np.asarray(slip_values_at(f_to), float)[own].reshape(-1, 3)
+            self._slip_target = np.asarray(slip_values_at(f_to), float)
+            self._slip_target_own = self._slip_target[own].reshape(-1, 3)
         # predictor: the tangent at the converged state, K_ff du = -(r_f + K_fp dg)
         self._values_own = start[own].reshape(-1, 3)
         x = self._free_vector(start)
@@ -417,8 +596,9 @@ class VoxelHyperelastic(VoxelElasticity):
             ok = record["min_j"] > 0.0
             if ok:
                 box = self._values_own.copy()
-                box[self._free_own] = x.array.reshape(-1, 3)
+                box[self._free_own], dups = self._split(x)
                 self.state = self.gather_boxes(box)
+                self.dup_state = dups
         self._trial = x if not ok else None
         if ok:
             x.destroy()
@@ -428,22 +608,25 @@ class VoxelHyperelastic(VoxelElasticity):
 
     # ------------------------------------------------------------ inversion
 
-    def element_jacobians(self, u_full, elements=None):
-        """J at the Gauss points (ne, 8) of this rank's elements (all, or `elements`) for a full node field."""
+    def element_jacobians(self, u_full, elements=None, dups=None):
+        """J at the Gauss points (ne, 8) of this rank's elements (all, or `elements`) for a full node field
+        (and the slit's copies' values, default dup_state)."""
         ghost = u_full[self.gzs:self.gzs + self.gzm, self.gys:self.gys + self.gym,
                        self.gxs:self.gxs + self.gxm].reshape(-1, 3)
+        if len(self.dup_nodes):
+            ghost = np.concatenate([ghost, self.dup_state if dups is None else dups])
         idx = np.arange(self.nlocal_elements) if elements is None else elements
-        return np.linalg.det(deformation_gradients(ghost[self.elem_nodes[idx]], self.grad))
+        return np.linalg.det(deformation_gradients(ghost[self.elem_field_nodes[idx]], self.grad))
 
     def _where(self, elements):
         """Centre (x, y, z) mm of this rank's elements."""
         return self.origin + (self.elem_ijk[elements] + 0.5) * self.spacing
 
-    def _worst_element(self, u_full, elements=None):
+    def _worst_element(self, u_full, elements=None, dups=None):
         """(min J, centre) over all ranks of the elements (this rank's list, or all)."""
         idx = np.arange(self.nlocal_elements) if elements is None else np.asarray(elements)
         if len(idx):
-            j = self.element_jacobians(u_full, idx).min(axis=1)
+            j = self.element_jacobians(u_full, idx, dups).min(axis=1)
             k = int(np.argmin(j))
             mine = (float(j[k]), tuple(self._where(idx[k:k + 1])[0]), int(np.sum(j <= 0.0)))
         else:
@@ -474,9 +657,9 @@ class VoxelHyperelastic(VoxelElasticity):
         where = ""
         if getattr(self, "_trial", None) is not None:
             box = self._values_own.copy()
-            box[self._free_own] = self._trial.array.reshape(-1, 3)
+            box[self._free_own], dups = self._split(self._trial)
             u = self.gather_boxes(box)
-            jmin, centre, count = self._worst_element(u)
+            jmin, centre, count = self._worst_element(u, dups=dups)
             if jmin <= 0.0:
                 raise InversionError(f"element inversion: {count} element(s) with J <= 0 (J = {jmin:.3g} at x, y, "
                                      f"z = {np.array2string(centre, precision=1)} mm, grid frame) towards "
