@@ -30,7 +30,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             from facepetsc.solvers.volume.simulate import run_volume_simulation
         run_volume_simulation(args.model, args.plan, args.out, voxel_mm=args.voxel_mm, poisson=args.poisson,
                               margin_mm=args.margin_mm, teeth=args.teeth, moduli=args.moduli, cut=args.cut,
-                              quiet=False, overwrite=args.overwrite, material=args.material)
+                              quiet=False, overwrite=args.overwrite, material=args.material, lips=args.lips)
         return 0
     with log_stage("facepetsc: start-up"):
         from facepetsc.solvers.surface.simulate import run_simulation
@@ -61,8 +61,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     v.add_argument("--margin-mm", type=float, default=None,
                    help="region of interest: margin around the moving bone and free skin (default: the plan's "
                         "boundary.margin_mm)")
-    v.add_argument("--teeth", choices=("bonded", "slip"), default="bonded",
-                   help="tissue on teeth: bonded (moves with them) or slip (normal motion only)")
+    v.add_argument("--teeth", choices=("bonded", "slip", "contact"), default="bonded",
+                   help="tissue on teeth: bonded (moves with them), slip (normal motion only) or contact "
+                        "(neo-hookean: frictionless, slides and separates, no penetration; docs/volume.md)")
+    v.add_argument("--lips", choices=("fused", "slit"), default="fused",
+                   help="the closed mouth's lips: fused tissue (default) or slit (neo-hookean: cut between the lips, "
+                        "the two in frictionless contact; docs/volume.md)")
     v.add_argument("--cut", choices=("fixed", "free"), default="fixed",
                    help="the region's cut faces: fixed (default) or traction-free (bounds what the cut does)")
     v.add_argument("--moduli", choices=("table", "homogeneous"), default="table",

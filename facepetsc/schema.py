@@ -63,6 +63,19 @@ MODEL_DATASETS = {
 # Datasets holding positions and directions: written in the file's coordinate frame (root attribute
 # coordinate_frame; docs/schema.md), mapped there from preprocess's internal frame on writing.
 # basis.h5 (`facepetsc basis`): the response basis of a plan's segments (docs/schema.md)
+# the nonlinear volume model's contact nodes (`--teeth contact`, `--lips slit`), in /volume
+# (solvers/volume/simulate.py writes them when there is contact; docs/schema.md)
+CONTACT_DATASETS = {
+    "contact_node": ("1", "(n, 3) node (k, j, i) of each contact node of the voxel grid"),
+    "contact_kind": ("1", "1: tissue node on teeth (--teeth contact), 2: a node of the lip slit (--lips slit) and "
+                          "its copy"),
+    "contact_gap": ("mm", "normal gap of the last step: teeth n.(u - u_bone), n out of the bone; slit "
+                          "e_z.(u_copy - u_node); < 0 in contact (the penalty's penetration), > 0 separated"),
+    "contact_pressure": ("relative", "normal contact pressure of the last step, the penalty force over the "
+                                     "node's voxel face (voxel_mm^2), Young's modulus units; 0 where separated"),
+    "slit_displacement": ("mm", "(n_slit, 3) displacement of the slit nodes' copies (the +z side's elements, "
+                                "the lower lip), grid frame, in contact_node's order of kind 2"),
+}
 BASIS_DATASETS = {
     "mesh/uv": ("mm", "parameter coordinates of the skin vertices"),
     "mesh/triangles": ("1", "skin triangles: vertex indices, counter-clockwise in (u, v)"),

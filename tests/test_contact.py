@@ -189,3 +189,109 @@ def test_slit_block_pulled_apart_separates_and_fused_stretches():
     fused, _, _ = slit_block(move, slit=False, comm=PETSc.COMM_WORLD)
     assert abs(fused[SLIT_LEVEL, 1, 1, 2] - PRESS) < 0.1 * PRESS     # the middle plane half way
     assert np.abs(fused - u).max() > 0.1
+
+
+# ---------------------------------------------------------------- the lip slit on a voxel grid
+
+def mouth_grid():
+    """Voxels (z down, the face towards -y, 1 mm): upper and lower incisors (bone) with a gap
+    between their tips at z 5..6, lips in front of them fused across it, a tongue behind them,
+    (tissue, bone, teeth points at the bone voxels' front faces)."""
+    shape = (12, 12, 9)
+    tissue = np.zeros(shape, dtype=bool)
+    bone = np.zeros(shape, dtype=bool)
+    bone[1:5, 4:6, 2:7] = True          # upper incisors, tips at z = 5
+    bone[6:11, 4:6, 2:7] = True         # lower incisors, tips at z = 6
+    tissue[0:12, 1:4, 0:9] = True       # the lips, fused at the incisal gap's level
+    tissue[3:9, 7:11, 1:8] = True       # a tongue behind the teeth
+    k, j, i = np.nonzero(bone)
+    teeth = np.stack([i + 0.5, j * 1.0, k + 0.5], axis=1)
+    return tissue, bone, teeth
+
+
+def test_lip_slit_is_the_plane_between_the_incisal_tips_in_front_of_the_teeth():
+    from facepetsc.solvers.volume.scene import lip_slit
+    tissue, bone, teeth = mouth_grid()
+    faces, level, z = lip_slit(tissue, bone, np.zeros(3), 1.0, teeth, (0.0, -1.0, 0.0))
+    assert 5.0 <= z <= 6.0 and level in (5, 6)
+    want = np.zeros(faces.shape, dtype=bool)
+    want[1:4, 2:7] = True                  # the lips, over the teeth's width; not the tongue behind
+    assert np.array_equal(faces, want)
+    # a face whose lips are apart (air between) is no part of it: an open mouth cuts nothing
+    tissue[level - 1, 1:4] = False
+    faces, _, _ = lip_slit(tissue, bone, np.zeros(3), 1.0, teeth, (0.0, -1.0, 0.0))
+    assert not faces.any()
+
+
+def test_slit_nodes_are_duplicated_inside_its_faces_and_shared_at_its_front():
+    """The slit's nodes to cut: its faces' corners, except where tissue across the plane goes
+    on fused (the slit's front, here at the teeth's lateral ends) and prescribed nodes."""
+    from types import SimpleNamespace
+
+    from facepetsc.solvers.volume.scene import VolumeScene, lip_slit, voxels_to_nodes
+    tissue, bone, teeth = mouth_grid()
+    faces, level, _ = lip_slit(tissue, bone, np.zeros(3), 1.0, teeth, (0.0, -1.0, 0.0))
+    prescribed = voxels_to_nodes(bone)
+    scene = SimpleNamespace(young=tissue.astype(float), slit_level=level, slit_face=faces,
+                            tissue_node=voxels_to_nodes(tissue), prescribed=prescribed)
+    nodes = VolumeScene._slit_nodes(scene)
+    assert np.all(nodes.sum(axis=(1, 2))[np.arange(13) != level] == 0)
+    plane = nodes[level]
+    # x nodes 2..7 span the faces' width: the outer ones (x 2 and 7) touch fused tissue beside it
+    assert plane[1:4, 3:7].all() and not plane[:, 2].any() and not plane[:, 7].any()
+    assert not plane[4].any()              # on the teeth: prescribed
+
+
+def test_contact_and_slit_need_the_nonlinear_model(model_path, tmp_path, capsys):
+    from test_volume import PHANTOM_PLAN
+
+    from facepetsc import cli
+    plan = tmp_path / "plan.toml"
+    plan.write_text(PHANTOM_PLAN.format(t=[0.0, -8.0, 0.0]) + TEETH_REGION)
+    for args in (["--teeth", "contact"], ["--lips", "slit"]):
+        out = tmp_path / "bad.h5"
+        code = cli.main(["simulate", model_path, "--plan", str(plan), "--model", "volume", "--out", str(out)]
+                        + args)
+        assert code == 2
+        err = capsys.readouterr().err
+        if PETSc.COMM_WORLD.rank == 0:
+            assert "needs --material neo-hookean" in err and len(err.strip().splitlines()) == 1
+        assert not out.exists() and not (tmp_path / "bad.h5.partial").exists()
+
+
+TEETH_REGION = "[[teeth]]\nbox_min_mm = [0.0, 0.0, 66.0]\nbox_max_mm = [96.0, 47.5, 80.0]\n"
+
+
+def test_teeth_contact_on_the_phantom_writes_its_nodes_and_differs_from_slip(model_path, tmp_path, comm):
+    """`--teeth contact` on the phantom (its lower bone 3 mm forward, the plan's teeth region):
+    the result holds the contact nodes (gap, pressure; some pressed, some separated, the
+    penetration small), and the skin differs from the bilateral slip's, where the tissue
+    behind the teeth is pulled along."""
+    import h5py
+    from test_volume import PHANTOM_PLAN
+
+    from facepetsc import cli
+    from facepetsc.results import ResultFile
+    plan = tmp_path / "plan.toml"
+    plan.write_text(PHANTOM_PLAN.format(t=[0.0, -3.0, 0.0]) + TEETH_REGION)
+    skins = {}
+    for teeth in ("slip", "contact"):
+        out = tmp_path / f"{teeth}.h5"
+        if comm is not None:
+            out = type(tmp_path)(comm.bcast(str(out), root=0))
+        assert cli.main(["simulate", model_path, "--plan", str(plan), "--model", "volume", "--voxel-mm", "4",
+                         "--material", "neo-hookean", "--teeth", teeth, "--out", str(out),
+                         "-ksp_rtol", "1e-8"]) == 0
+        with ResultFile(str(out)) as r:
+            skins[teeth] = r.step()["displacement"]
+        with h5py.File(str(out)) as h5:
+            if teeth == "slip":
+                assert "contact_gap" not in h5["volume"]
+                continue
+            gap, pressure = h5["volume/contact_gap"][()], h5["volume/contact_pressure"][()]
+            assert np.all(h5["volume/contact_kind"][()] == 1) and len(gap) > 10
+            assert (gap < 0).sum() > 0 and (gap > 1e-3).sum() > 0
+            assert np.all(pressure[gap > 0] == 0) and np.all(pressure[gap < 0] > 0)
+            assert -gap.min() < 0.05 * 3.0
+            assert h5["steps/0001"].attrs["teeth_contact_nodes"] == (gap < 0).sum()
+    assert np.linalg.norm(skins["contact"] - skins["slip"], axis=1).max() > 0.05

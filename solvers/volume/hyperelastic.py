@@ -477,7 +477,18 @@ class VoxelHyperelastic(VoxelElasticity):
         ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
         ksp.setTolerances(rtol=DEFAULT_RTOL, max_it=NEWTON_KSP_MAX_IT)
         snes.setConvergenceHistory(length=SNES_MAX_IT + 1, reset=True)
-        snes.setFromOptions()
+        # with contact the active set changes the tangent between Newton iterations: GAMG's
+        # hierarchy reused from another active set can be indefinite (CG: DIVERGED_INDEFINITE_PC
+        # on the shipped CT), so by default it is rebuilt (-pc_gamg_reuse_interpolation overrides)
+        opts = PETSc.Options()
+        rebuild = (self.contact or self.slit is not None) and not opts.hasName("pc_gamg_reuse_interpolation")
+        if rebuild:
+            opts.setValue("pc_gamg_reuse_interpolation", "false")
+        try:
+            snes.setFromOptions()
+        finally:
+            if rebuild:
+                opts.delValue("pc_gamg_reuse_interpolation")
         snes.setLineSearchPreCheck(self._precheck)
         self.snes = snes
         self.ksp = ksp

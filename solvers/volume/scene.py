@@ -23,6 +23,11 @@ stiffness). Tissue not face-connected to an anchored element (one with a face
 on bone or on the region's faces) would float: it is dropped (counted in the
 log). With teeth = "slip", tissue nodes touching teeth voxels take only the
 normal component of the teeth's motion (penalty, solvers/volume/elasticity.py).
+With teeth = "contact" (neo-Hookean only) the same nodes are in frictionless
+contact with the teeth: they slide and separate, but do not go into the bone
+(solvers/volume/hyperelastic.py). With lips = "slit" (neo-Hookean only) the
+closed mouth's slit between the lips is cut: the nodes on it are duplicated,
+the two lips in frictionless contact (lip_slit says how the slit is found).
 
 The skin displacement at a surface vertex is the trilinear interpolation of
 the node field inside its voxel, the weights renormalised over nodes that
@@ -41,12 +46,16 @@ from .elasticity import VoxelElasticity
 from .hyperelastic import MATERIALS, VoxelHyperelastic
 
 __all__ = ["VolumeScene", "interpolate_nodes", "coarsen", "anchored_tissue", "voxels_to_nodes", "membership",
-           "LABEL_NAMES", "SOFT_CLASSES", "AIR_CLASSES"]
+           "lip_slit", "LABEL_NAMES", "SOFT_CLASSES", "AIR_CLASSES", "TEETH_CHOICES", "LIPS_CHOICES",
+           "FRONT_TEETH_MM"]
 
 LABEL_NAMES = ("outside_air", "inner_air", "dark_fat", "bright_fat", "muscle", "skin", "bone")
 SOFT_CLASSES = ("dark_fat", "bright_fat", "muscle", "skin")
 AIR_CLASSES = ("outside_air", "inner_air")
 MG_MULTIPLE = 8
+TEETH_CHOICES = ("bonded", "slip", "contact")
+LIPS_CHOICES = ("fused", "slit")
+FRONT_TEETH_MM = 10.0     # the front teeth: teeth points within this of the most anterior one
 
 
 def membership(n_ct, ct_step, lo, h, n):
@@ -133,9 +142,16 @@ class VolumeScene:
 
     def __init__(self, labels, names, frame, plan, skin, free_vertex, voxel_mm=2.0, poisson=0.45,
                  margin_mm=20.0, moduli=None, teeth="bonded", teeth_points=None, fixed_faces=True,
-                 segment_labels=None, comm=None, material="linear"):
+                 segment_labels=None, comm=None, material="linear", lips="fused", anterior=(0.0, -1.0, 0.0)):
         if material not in MATERIALS:
             raise InputError(f"--material must be one of {MATERIALS}, got {material!r}")
+        if teeth not in TEETH_CHOICES:
+            raise InputError(f"--teeth must be one of {TEETH_CHOICES}, got {teeth!r}")
+        if lips not in LIPS_CHOICES:
+            raise InputError(f"--lips must be one of {LIPS_CHOICES}, got {lips!r}")
+        for option, value in (("--teeth", teeth), ("--lips", lips)):
+            if value in ("contact", "slit") and material != "neo-hookean":
+                raise InputError(f"{option} {value} needs --material neo-hookean (contact is in the nonlinear model)")
         if not voxel_mm > 0:
             raise InputError(f"--voxel-mm must be > 0, got {voxel_mm}")
         if voxel_mm < frame.spacing.min() - 1e-9:
@@ -161,20 +177,48 @@ class VolumeScene:
         self.bridging = 0
         if material == "neo-hookean":
             self._drop_bridging_elements(plan)
-        self.teeth = teeth
+        self.teeth, self.lips = teeth, lips
         self.slip_normals = None
-        if teeth == "slip":
+        if teeth in ("slip", "contact") or lips == "slit":
             if teeth_points is None or len(teeth_points) == 0:
-                raise InputError("--teeth slip needs the teeth: the model has no /bone/teeth flags and the "
-                                 "plan no [[teeth]] region on its bone surface")
+                raise InputError(f"--teeth {teeth} / --lips {lips} needs the teeth: the model has no /bone/teeth flags "
+                                 "and the plan no [[teeth]] region on its bone surface")
+        self.contact_bonded = 0
+        if teeth in ("slip", "contact"):
             self._slip_nodes(frame.to_grid(teeth_points))
-        elif teeth != "bonded":
-            raise InputError(f"--teeth must be 'bonded' or 'slip', got {teeth!r}")
+        if teeth == "contact":
+            self._bond_floating_contact()
+        self.slit_node = self.slit_face = None
+        self.slit_level = None
+        if lips == "slit":
+            anterior_q = np.asarray(anterior, dtype=float) @ frame.rotation
+            self.slit_face, self.slit_level, self.slit_z_mm = lip_slit(self.young > 0, self.bone, self.lo, self.h,
+                                                                        frame.to_grid(teeth_points), anterior_q)
+            self.slit_node = self._slit_nodes()
         self.material = material
         self.fraction = 0.0      # the plan's fraction of the last solve (the nonlinear model goes on from it)
-        model = VoxelHyperelastic if material == "neo-hookean" else VoxelElasticity
-        self.solver = model(self.young, (self.h,) * 3, self.lo, poisson=poisson, comm=comm)
+        if material == "neo-hookean":
+            self.solver = VoxelHyperelastic(self.young, (self.h,) * 3, self.lo, poisson=poisson, comm=comm,
+                                            contact=teeth == "contact", slit=self.slit_node)
+        else:
+            self.solver = VoxelElasticity(self.young, (self.h,) * 3, self.lo, poisson=poisson, comm=comm)
         self.solver.set_loads(slip_normals=self.slip_normals)
+
+    def _slit_nodes(self):
+        """The slit's nodes to duplicate: corners of slit faces all of whose tissue-tissue faces
+        in the slit's plane are slit faces (the others, the slit's front inside the tissue, stay
+        shared), not prescribed (bone, the region's faces)."""
+        nez, ney, nex = self.young.shape
+        k = self.slit_level
+        tissue = self.young > 0
+        fused = np.zeros((ney, nex), dtype=bool)
+        if 0 < k < nez:
+            fused = tissue[k - 1] & tissue[k] & ~self.slit_face
+        face_nodes = voxels_to_nodes(self.slit_face[None])[0]          # (ny+1, nx+1) corners of slit faces
+        front = voxels_to_nodes(fused[None])[0]
+        nodes = np.zeros(self.tissue_node.shape, dtype=bool)
+        nodes[k] = face_nodes & ~front
+        return nodes & ~self.prescribed
 
     def _labels_at(self, points):
         """The label map's value at the CT voxel nearest each point (None without a map)."""
@@ -295,6 +339,31 @@ class VolumeScene:
         self.slip_normals = normals
         self.nfree_nodes = int((~self.prescribed).sum())
 
+    def _bond_floating_contact(self):
+        """Tissue held only by teeth contact nodes would float once it separates (a singular
+        tangent): a face-connected piece of tissue with no voxel face whose four nodes are all
+        prescribed keeps its teeth nodes bonded. Counted in `contact_bonded` (nodes)."""
+        p = self.prescribed
+        tissue = self.young > 0
+        anchor = np.zeros(tissue.shape, dtype=bool)
+        for axis in range(3):
+            for side in (0, 1):
+                face = np.ones(tissue.shape, dtype=bool)
+                for a in hex8.CORNERS:
+                    if a[axis] == side:
+                        face &= p[a[2]:a[2] + tissue.shape[0], a[1]:a[1] + tissue.shape[1], a[0]:a[0] + tissue.shape[2]]
+                anchor |= face
+        components, _ = ndimage.label(tissue)
+        keep = np.unique(components[anchor & tissue])
+        floating = tissue & ~np.isin(components, keep[keep > 0])
+        bonded = voxels_to_nodes(floating) & self.slip_node
+        self.contact_bonded = int(bonded.sum())
+        if self.contact_bonded:
+            self.slip_node = self.slip_node & ~bonded
+            self.slip_normals = np.where(bonded[..., None], 0.0, self.slip_normals)
+            self.prescribed = self.prescribed | bonded
+            self.nfree_nodes = int((~self.prescribed).sum())
+
     def prescribed_values(self, fraction=1.0):
         """(nnz, nny, nnx, 3) grid-frame displacement of the bone nodes at `fraction` of the plan."""
         values = np.zeros(self.tissue_node.shape + (3,))
@@ -308,7 +377,7 @@ class VolumeScene:
 
     def solve(self, fraction=1.0):
         """Node displacement (grid frame) and skin displacement (file frame) at `fraction`."""
-        slip = self.teeth == "slip"
+        slip = self.teeth in ("slip", "contact")
         if self.material == "neo-hookean":   # load increments from the last solve, the bones' exact map at each
             u = self.solver.solve_path(self.prescribed, self.prescribed_values, self.fraction, fraction,
                                        slip_values_at=self.prescribed_values if slip else None)
@@ -321,16 +390,75 @@ class VolumeScene:
             return u, self.skin_displacement(u)
 
     def skin_displacement(self, u, points=None):
-        """(nv, 3) in the file's coordinates at the skin vertices (or `points`); 0 outside the region."""
+        """(nv, 3) in the file's coordinates at the skin vertices (or `points`); 0 outside the region.
+        With a slit, points below its plane (in voxels of index k >= the slit's level) take the
+        slit nodes' copies (the lower lip's side)."""
         carries = self.tissue_node | self.bone_node
-        out, inside = interpolate_nodes(u, carries, self.lo, self.h, self.frame,
-                                        self.skin if points is None else points)
-        if points is None:
+        points = self.skin if points is None else points
+        out, inside = interpolate_nodes(u, carries, self.lo, self.h, self.frame, points)
+        copies = self.solver.dup_nodes if self.slit_node is not None else ()
+        if len(copies):
+            other = self.copy_side_field(u)
+            out_b, inside_b = interpolate_nodes(other, carries, self.lo, self.h, self.frame, points)
+            below = np.floor((self.frame.to_grid(points)[:, 2] - self.lo[2]) / self.h) >= self.slit_level
+            out = np.where(below[:, None], out_b, out)
+            inside = np.where(below, inside_b, inside)
+        if points is self.skin:
             self.skin_inside = inside
         return out
 
+    def copy_side_field(self, u):
+        """The node field the elements on the slit's +z side see: u with the slit's copies."""
+        other = u.copy()
+        d = self.solver.dup_nodes
+        other[d[:, 0], d[:, 1], d[:, 2]] = self.solver.dup_state
+        return other
+
     def destroy(self):
         self.solver.destroy()
+
+
+def lip_slit(tissue, bone, lo, h, teeth_q, anterior_q, front_mm=FRONT_TEETH_MM):
+    """The closed mouth's slit between the lips on the voxel grid: (faces (ney, nex) bool, the
+    node level k of their plane, its z in mm (grid frame)).
+
+    The front teeth are the teeth points (grid frame mm) within front_mm of the most anterior
+    one (along anterior_q, the face's direction); the slit's plane lies halfway across the
+    largest gap in z between them (between the upper and the lower incisal tips), at the node
+    level nearest it. Its faces: at that level, between two tissue voxels, in front of the
+    teeth (anterior of the front-most bone voxel of the two layers in that column) and
+    within the front teeth's lateral extent: the plane between the incisal tips extended
+    forward to the skin. None where the lips are apart (air between them at that level: an
+    open slit needs no cut). Refused (one line) where the grid's z is not the head's vertical
+    axis."""
+    a = np.asarray(anterior_q, dtype=float)
+    if abs(a[2]) > 0.3 or np.linalg.norm(a[:2]) == 0:
+        raise InputError("--lips slit: the face's anterior direction lies along the CT's slice axis; the slit is "
+                         "found on axial slices")
+    a = np.array([a[0], a[1], 0.0]) / np.linalg.norm(a[:2])
+    lateral = np.array([-a[1], a[0], 0.0])
+    s = teeth_q @ a
+    front = teeth_q[s >= s.max() - front_mm]
+    z = np.sort(front[:, 2])
+    if len(z) < 2:
+        raise InputError("--lips slit: too few front teeth points to find the slit")
+    gap = int(np.argmax(np.diff(z)))
+    z_slit = 0.5 * (z[gap] + z[gap + 1])
+    nez, ney, nex = tissue.shape
+    level = int(np.clip(np.rint((z_slit - lo[2]) / h), 1, nez - 1))
+    j, i = np.meshgrid(np.arange(ney), np.arange(nex), indexing="ij")
+    centre = np.stack([lo[0] + (i + 0.5) * h, lo[1] + (j + 0.5) * h, np.zeros_like(i, dtype=float)], axis=-1)
+    along, across = centre @ a, centre @ lateral
+    side = front @ lateral
+    faces = tissue[level - 1] & tissue[level]
+    faces &= (across >= side.min() - 0.5 * h) & (across <= side.max() + 0.5 * h)
+    near_bone = bone[max(level - 2, 0):level + 2].any(axis=0)        # the incisors above and below the slit
+    # per column of the lateral axis: in front of its front-most bone voxel (columns without bone: none)
+    lateral_index = np.rint((across - across.min()) / h).astype(np.int64)
+    bone_front = np.full(lateral_index.max() + 1, np.inf)
+    np.minimum.at(bone_front, lateral_index[near_bone], -along[near_bone])
+    faces &= -along < bone_front[lateral_index]
+    return faces, level, float(z_slit)     # no face: the lips are apart on this grid (air between them)
 
 
 def interpolate_nodes(u, carries, lo, h, frame, points):

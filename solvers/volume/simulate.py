@@ -22,7 +22,7 @@ from petsc4py import PETSc
 from facepetsc.ct_frame import CTFrame
 from facepetsc.errors import InputError
 from facepetsc.log import get_logger, status_lines
-from facepetsc.schema import open_h5
+from facepetsc.schema import CONTACT_DATASETS, open_h5, write_dataset
 
 from ..checks import check_solver_options
 from ..free_skin import surface_free_vertices
@@ -86,15 +86,34 @@ def slip_teeth_points(model, plan):
     return vertices[teeth]
 
 
-def write_volume(writer, scene, u):
-    """The voxel grid and the last step's node field u (grid frame) into the open result file."""
+def write_volume(writer, scene, u, contact=None):
+    """The voxel grid and the last step's node field u (grid frame) into the open result file;
+    contact: the model's contact_state() (its nodes into /volume/contact_*), or None."""
     strain, jbar = element_strains(u, scene.young > 0, scene.h)
+    if scene.slit_node is not None and len(scene.solver.dup_nodes):      # the slit's +z side sees the copies
+        below = np.zeros(scene.young.shape, dtype=bool)
+        below[scene.slit_level:] = True
+        strain_b, jbar_b = element_strains(scene.copy_side_field(u), (scene.young > 0) & below, scene.h)
+        strain = np.where(below[..., None], strain_b, strain)
+        jbar = np.where(below, jbar_b, jbar)
     writer.write_volume(
         {"origin_mm": scene.lo, "voxel_mm": scene.h, "rotation": scene.frame.rotation,
          "translation_mm": scene.frame.translation, "label_names": list(LABEL_NAMES)},
         {"labels": scene.label, "element": scene.young > 0, "young": scene.young, "displacement": u,
          "prescribed": scene.prescribed, "carries": scene.tissue_node | scene.bone_node,
          "green_strain": strain, "jacobian": jbar})
+    parts = [(kind, part) for kind, part in ((1, (contact or {}).get("teeth")), (2, (contact or {}).get("slit")))
+             if part is not None]
+    if parts:
+        group = writer.h5["volume"]
+        data = {"contact_node": np.concatenate([p[0] for _, p in parts]).astype(np.int32),
+                "contact_kind": np.concatenate([np.full(len(p[0]), k) for k, p in parts]).astype(np.uint8),
+                "contact_gap": np.concatenate([p[1] for _, p in parts]).astype(np.float32),
+                "contact_pressure": (np.concatenate([p[2] for _, p in parts]) / scene.h ** 2).astype(np.float32)}
+        if (contact or {}).get("slit") is not None:
+            data["slit_displacement"] = scene.solver.dup_state.astype(np.float32)
+        for name, values in data.items():
+            write_dataset(group, name, values, table=CONTACT_DATASETS)
 
 
 def newton_history(history):
@@ -107,7 +126,7 @@ def newton_history(history):
 
 def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45, margin_mm=None,
                           teeth="bonded", moduli="table", cut="fixed", quiet=True, comm=None, overwrite=False,
-                          material="linear"):
+                          material="linear", lips="fused"):
     """The batch job (collective: call it on every rank).
 
     The model is checked first, as the surface job checks it (solvers/inputs.py: one
@@ -120,7 +139,7 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
     Args:
         model_path, plan_path: model.h5 (with its label volume) and plan.toml.
         out: result.h5.
-        voxel_mm, poisson, margin_mm, teeth, moduli, cut, material: the model's options
+        voxel_mm, poisson, margin_mm, teeth, moduli, cut, material, lips: the model's options
             (`simulate --model volume --help`; margin_mm None: the plan's boundary.margin_mm).
         quiet: no status lines (else rank 0 logs them).
         comm: the PETSc or mpi4py communicator (default: PETSc.COMM_WORLD).
@@ -141,7 +160,7 @@ def run_volume_simulation(model_path, plan_path, out, voxel_mm=2.0, poisson=0.45
         collective(mpicomm, check_solver_options, mpicomm.size, "", default_pc="gamg", default_package=None)
         options = {"voxel_mm": voxel_mm, "poisson": poisson,
                    "margin_mm": plan.boundary.margin_mm if margin_mm is None else float(margin_mm),
-                   "teeth": teeth, "moduli": moduli, "cut": cut, "material": material}
+                   "teeth": teeth, "moduli": moduli, "cut": cut, "material": material, "lips": lips}
         table = collective(mpicomm, young_moduli, model, moduli)
         if cut not in ("fixed", "free"):
             raise InputError(f"--cut must be 'fixed' or 'free', got {cut!r}")
@@ -168,14 +187,15 @@ def _scene(model, labels, names, plan, options, table, pcomm, mpicomm):
     the bone surface with its segments (Plan.bone_surface)."""
     with log_stage("facepetsc: scene"):
         frame = CTFrame.from_attrs(model["attrs"])
-        slip = options["teeth"] == "slip"
-        teeth_points = collective(mpicomm, slip_teeth_points, model, plan) if slip else None
+        needs_teeth = options["teeth"] in ("slip", "contact") or options["lips"] == "slit"
+        teeth_points = collective(mpicomm, slip_teeth_points, model, plan) if needs_teeth else None
         free = surface_free_vertices(model, plan)
         scene = collective(mpicomm, VolumeScene, labels, names, frame, plan, model["skin/vertices"], free,
                            voxel_mm=options["voxel_mm"], poisson=options["poisson"], margin_mm=options["margin_mm"],
                            moduli=table, teeth=options["teeth"], teeth_points=teeth_points,
                            fixed_faces=options["cut"] == "fixed", segment_labels=model.get("labels/volume"),
-                           comm=pcomm, material=options["material"])
+                           comm=pcomm, material=options["material"], lips=options["lips"],
+                           anterior=model["attrs"].get("anterior", (0.0, -1.0, 0.0)))
         bone = plan.bone_surface(model)
     return scene, free, bone
 
@@ -188,7 +208,10 @@ def _steps(scene, model, plan, free, bone, options, table, job, say, t_start):
     say(f"simulate (volume): {scene.young.shape[::-1]} voxels of {options['voxel_mm']:g} mm from "
         f"{scene.lo.round(1)} mm, {scene.solver.nelements} tissue elements ({scene.dropped} unattached dropped), "
         f"{3 * scene.nfree_nodes} free DOFs, {mpicomm.size} rank(s), teeth {options['teeth']}, "
-        f"moduli {options['moduli']}")
+        f"moduli {options['moduli']}, lips {options['lips']}")
+    if scene.slit_node is not None:
+        say(f"simulate (volume): lip slit at z = {scene.slit_z_mm:.1f} mm (grid), node level {scene.slit_level}: "
+            f"{int(scene.slit_face.sum())} voxel faces, {int(scene.slit_node.sum())} nodes duplicated")
     initial = {"mesh/uv": model["mesh/uv"], "mesh/triangles": model["mesh/triangles"],
                "initial/skin": model["skin/vertices"], "initial/skull": model["skull/vertices"],
                "free/vertex": free.astype(np.uint8), **bone}
@@ -214,9 +237,17 @@ def _steps(scene, model, plan, free, bone, options, table, job, say, t_start):
                         snes_reason=s.reason, min_j=min(r["min_j"] for r in s.history))
             say(f"  step {k}/{steps}: {len(s.history)} load increment(s), {info['newton_iterations']} Newton "
                 f"iterations ({s.reason}), smallest J {info['min_j']:.3f}")
+            contact = s.contact_state()
+            for kind, part in contact.items():
+                if part is not None:
+                    info[f"{kind}_contact_nodes"] = int(np.sum(part[1] < 0.0))
+                    info[f"{kind}_max_penetration_mm"] = float(max(0.0, -part[1].min())) if len(part[1]) else 0.0
+                    say(f"  step {k}/{steps}: {kind} contact: {info[f'{kind}_contact_nodes']} of {len(part[1])} "
+                        f"nodes in contact, penetration up to {info[f'{kind}_max_penetration_mm']:.3g} mm")
         job.write_step(k, data, info)
     with log_stage("facepetsc: output"):
         peak_mb = mpicomm.allgather(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
-    job.finish(add=lambda writer: write_volume(writer, scene, u), ksps=(scene.solver.ksp,),
+    contact = scene.solver.contact_state() if scene.material != "linear" else None
+    job.finish(add=lambda writer: write_volume(writer, scene, u, contact), ksps=(scene.solver.ksp,),
                total_s=time.perf_counter() - t_start, peak_rss_mb=np.array(peak_mb))
     return skin
