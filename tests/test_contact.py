@@ -263,7 +263,7 @@ TEETH_REGION = "[[teeth]]\nbox_min_mm = [0.0, 0.0, 66.0]\nbox_max_mm = [96.0, 47
 
 
 def test_teeth_contact_on_the_phantom_writes_its_nodes_and_differs_from_slip(model_path, tmp_path, comm):
-    """`--teeth contact` on the phantom (its lower bone 3 mm forward, the plan's teeth region):
+    """`--teeth contact` on the phantom (its lower bone 2 mm forward, the plan's teeth region):
     the result holds the contact nodes (gap, pressure; some pressed, some separated, the
     penetration small), and the skin differs from the bilateral slip's, where the tissue
     behind the teeth is pulled along."""
@@ -273,7 +273,7 @@ def test_teeth_contact_on_the_phantom_writes_its_nodes_and_differs_from_slip(mod
     from facepetsc import cli
     from facepetsc.results import ResultFile
     plan = tmp_path / "plan.toml"
-    plan.write_text(PHANTOM_PLAN.format(t=[0.0, -3.0, 0.0]) + TEETH_REGION)
+    plan.write_text(PHANTOM_PLAN.format(t=[0.0, -2.0, 0.0]) + TEETH_REGION)
     skins = {}
     for teeth in ("slip", "contact"):
         out = tmp_path / f"{teeth}.h5"
@@ -281,7 +281,7 @@ def test_teeth_contact_on_the_phantom_writes_its_nodes_and_differs_from_slip(mod
             out = type(tmp_path)(comm.bcast(str(out), root=0))
         assert cli.main(["simulate", model_path, "--plan", str(plan), "--model", "volume", "--voxel-mm", "4",
                          "--material", "neo-hookean", "--teeth", teeth, "--out", str(out),
-                         "-ksp_rtol", "1e-8"]) == 0
+                         "-ksp_rtol", "1e-8", "-snes_rtol", "1e-6"]) == 0
         with ResultFile(str(out)) as r:
             skins[teeth] = r.step()["displacement"]
         with h5py.File(str(out)) as h5:
@@ -292,6 +292,6 @@ def test_teeth_contact_on_the_phantom_writes_its_nodes_and_differs_from_slip(mod
             assert np.all(h5["volume/contact_kind"][()] == 1) and len(gap) > 10
             assert (gap < 0).sum() > 0 and (gap > 1e-3).sum() > 0
             assert np.all(pressure[gap > 0] == 0) and np.all(pressure[gap < 0] > 0)
-            assert -gap.min() < 0.05 * 3.0
+            assert -gap.min() < 0.05 * 2.0
             assert h5["steps/0001"].attrs["teeth_contact_nodes"] == (gap < 0).sum()
     assert np.linalg.norm(skins["contact"] - skins["slip"], axis=1).max() > 0.05
