@@ -21,7 +21,7 @@ PRESS = 0.2             # mm the plate goes up into the block (5 % of its height
 @pytest.fixture(autouse=True)
 def no_solver_defaults_left():
     opts = PETSc.Options()
-    for key in ("ksp_type", "pc_type", "snes_type", "facepetsc_contact_penalty"):
+    for key in ("ksp_type", "pc_type", "pc_factor_mat_solver_type", "snes_type", "facepetsc_contact_penalty"):
         if opts.hasName(key):
             opts.delValue(key)
     yield
@@ -295,3 +295,65 @@ def test_teeth_contact_on_the_phantom_writes_its_nodes_and_differs_from_slip(mod
             assert -gap.min() < 0.05 * 2.0
             assert h5["steps/0001"].attrs["teeth_contact_nodes"] == (gap < 0).sum()
     assert np.linalg.norm(skins["contact"] - skins["slip"], axis=1).max() > 0.05
+
+
+def mouth_scene(lips, comm=None):
+    """A 1 mm label volume of a closed mouth (z down, the face towards -y): upper and lower
+    jaw bone with a 2 mm bite between them, soft tissue around and in front (the lips fused
+    across the bite), the lower jaw 2 mm forward; 2 mm voxels, teeth in contact."""
+    from facepetsc.ct_frame import CTFrame
+    from facepetsc.solvers.plan import parse_plan
+    from facepetsc.solvers.volume.scene import LABEL_NAMES, VolumeScene
+    bone, soft, air = (LABEL_NAMES.index(n) for n in ("bone", "muscle", "outside_air"))
+    labels = np.full((40, 40, 40), air, np.uint8)
+    labels[4:36, 8:34, 6:34] = soft
+    labels[6:19, 16:30, 10:30] = bone          # upper jaw, incisal tips at z = 19
+    labels[21:34, 16:30, 10:30] = bone         # lower jaw, tips at z = 21
+    labels[19:21, 16:34, 6:34] = air           # the bite, behind the lips
+    plan = parse_plan('[[segment]]\nname = "mandible"\nbox_min_mm = [0.0, 0.0, 20.0]\n'
+                      'box_max_mm = [40.0, 40.0, 40.0]\ntranslation_mm = [0.0, -2.0, 0.0]\n'
+                      '[boundary]\nmargin_mm = 2.0\n')
+    k, j, i = np.nonzero(labels == bone)
+    front = j == j.min()
+    teeth = np.stack([i[front], j[front] - 0.5, k[front]], axis=1).astype(float)
+    skin = np.array([[20.0, 8.2, 17.0], [20.0, 8.2, 23.0]])       # upper and lower lip
+    return VolumeScene(labels, LABEL_NAMES, CTFrame((1.0, 1.0, 1.0)), plan, skin, np.ones(2, bool), voxel_mm=2.0,
+                       teeth="contact", teeth_points=teeth, material="neo-hookean", lips=lips, fixed_faces=False,
+                       comm=comm)
+
+
+def test_lip_slit_frees_the_upper_lip_from_the_moving_lower_jaw(tmp_path):
+    """The synthetic closed mouth: the slit is found at the bite and cut (its nodes duplicated);
+    with it the upper lip follows the advanced lower jaw less than with fused lips (the slit
+    matters), the lower lip (below the slit, from the copies) still follows it, the lips do not
+    pass each other (gap >= -penalty tolerance) and the contact nodes go to /volume."""
+    import h5py
+
+    from facepetsc.solvers.volume.simulate import write_volume
+    skins, states = {}, {}
+    for lips in ("fused", "slit"):
+        scene = mouth_scene(lips, PETSc.COMM_WORLD)
+        with petsc_options(ksp_type="preonly", pc_type="lu", pc_factor_mat_solver_type="mumps", snes_rtol=1e-6):
+            u, skins[lips] = scene.solve(1.0)
+        states[lips] = scene.solver.contact_state()
+        if lips == "slit":
+            assert scene.slit_face.sum() > 10 and scene.slit_node.sum() > 10
+            assert len(scene.solver.dup_nodes) == scene.slit_node.sum()
+
+            class Writer:          # the result writer's part write_volume uses
+                h5 = h5py.File(tmp_path / f"r{PETSc.COMM_WORLD.rank}.h5", "w")
+
+                def write_volume(self, grid, fields):
+                    self.h5.create_group("volume")
+            writer = Writer()
+            write_volume(writer, scene, u, states[lips])
+            assert np.array_equal(np.unique(writer.h5["volume/contact_kind"][()]), [1, 2])
+            assert writer.h5["volume/slit_displacement"].shape == (len(scene.solver.dup_nodes), 3)
+            writer.h5.close()
+        scene.destroy()
+    assert states["fused"]["slit"] is None
+    nodes, gap, force = states["slit"]["slit"]
+    assert gap.min() > -1e-3 and gap.max() > 0.05          # no interpenetration; somewhere it opens
+    upper_fused, upper_slit = -skins["fused"][0, 1], -skins["slit"][0, 1]
+    assert upper_slit < upper_fused - 0.2                 # the upper lip lags the jaw more with the slit
+    assert -skins["slit"][1, 1] > 1.5                     # the lower lip goes with it
