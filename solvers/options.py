@@ -42,6 +42,9 @@ KNOBS = (
     Knob("facepetsc_spring_local_ratio", 0.15,
          "tissue model: spring vertices whose block's smallest / largest eigenvalue is below this are "
          "solved exactly, the preconditioner's second level (0: none)"),
+    Knob("facepetsc_contact_penalty", 100.0,
+         "volume model, --teeth contact / --lips slit: penalty on a negative normal gap, in units of a "
+         "typical diagonal entry (the penetration falls as 1 / this)"),
 )
 KNOB_DEFAULTS = {knob.name: knob.default for knob in KNOBS}
 

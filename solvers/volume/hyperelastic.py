@@ -50,6 +50,7 @@ from facepetsc import hex8
 from facepetsc.errors import InputError, NumericalError
 
 from ..log_stages import log_stage
+from ..options import KNOB_DEFAULTS, knob
 from .elasticity import CHUNK, DEFAULT_RTOL, VoxelElasticity
 
 __all__ = ["VoxelHyperelastic", "element_response", "gauss_rule", "deformation_gradients", "MATERIALS",
@@ -58,7 +59,7 @@ __all__ = ["VoxelHyperelastic", "element_response", "gauss_rule", "deformation_g
 MATERIALS = ("linear", "neo-hookean")
 # contact penalty, times a typical diagonal entry (as SLIP_PENALTY): the penetration is the
 # contact force over it (tests/test_contact.py measures it falling as 1/penalty)
-CONTACT_PENALTY = 1e2
+CONTACT_PENALTY = KNOB_DEFAULTS["facepetsc_contact_penalty"]
 SLIT_NORMAL = np.array([0.0, 0.0, 1.0])   # the slit's normal: from the node's side to the copy's (grid z)
 SNES_RTOL = 1e-8      # Newton: the residual norm down by this from the increment's predictor
 SNES_MAX_IT = 25
@@ -188,7 +189,7 @@ class VoxelHyperelastic(VoxelElasticity):
         self.slit = None if slit is None else np.asarray(slit, dtype=bool)
         if self.slit is not None and self.slit.shape != self.node_shape:
             raise InputError(f"slit nodes: shape {self.slit.shape}, expected {self.node_shape}")
-        self.contact_penalty = PETSc.Options().getReal("facepetsc_contact_penalty", CONTACT_PENALTY)
+        self.contact_penalty = knob("facepetsc_contact_penalty")
         if not self.contact_penalty > 0.0:
             raise InputError(f"-facepetsc_contact_penalty must be > 0, got {self.contact_penalty:g}")
         self.elem_field_nodes = self.elem_nodes      # elements -> their nodes in the (extended) local field
