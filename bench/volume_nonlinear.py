@@ -29,6 +29,7 @@ running the jobs again (the tables of a matrix run in pieces).
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 
@@ -95,6 +96,12 @@ def job_path(out, case, nu, voxel_mm, material, ranks, run=0):
 DONE = {}     # path: figures of the jobs run by this process
 
 
+def children_cpu_s():
+    """User + system CPU seconds of this process's finished children (mpirun and its ranks)."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
 def job(model, plan, path, reuse, ranks=2, **options):
     """One volume job (bench/volume.py volume_run) and its Newton figures; its wall time and the
     load average before and after in <path>.json (read back, not re-run, with `reuse`; a job this
@@ -105,7 +112,9 @@ def job(model, plan, path, reuse, ranks=2, **options):
     if reuse and os.path.exists(path) and os.path.exists(side):
         with open(side) as f:
             return json.load(f)
+    cpu0 = children_cpu_s()
     row = vb.volume_run(model, plan, path, ranks=ranks, **options)
+    row["cpu_s"] = children_cpu_s() - cpu0       # all ranks' CPU seconds: less load-dependent than wall time
     row["load_after"] = os.getloadavg()[0]
     with h5py.File(path) as h5:
         step = h5["steps/0001"].attrs
@@ -174,7 +183,8 @@ def part_compare(model, out, cases, poissons, voxel_mm, ranks, reuse):
             for material, tag in (("linear", "lin"), ("neo-hookean", "nh")):
                 path = job_path(out, name, nu, voxel_mm, material, ranks)
                 r = job(model, plan, path, reuse, ranks=ranks, voxel_mm=voxel_mm, poisson=nu, material=material)
-                row.update({f"{tag}_wall_s": r["wall_s"], f"{tag}_peak_mb_max": r["peak_mb_max"],
+                row.update({f"{tag}_wall_s": r["wall_s"], f"{tag}_cpu_s": r.get("cpu_s"),
+                            f"{tag}_peak_mb_max": r["peak_mb_max"],
                             f"{tag}_ksp_iterations": r["iterations"], f"{tag}_load": r["load"]})
                 paths[tag] = path
             row["free_dofs"] = r["free_dofs"]
@@ -193,6 +203,8 @@ def part_compare(model, out, cases, poissons, voxel_mm, ranks, reuse):
                 row[f"lm_{short}_diff_mm"] = (float(np.linalg.norm(lm["nh"][short][0] - lm["lin"][short][0]))
                                              if both else None)
             row["speed_ratio"] = row["nh_wall_s"] / row["lin_wall_s"]
+            if row["lin_cpu_s"] and row["nh_cpu_s"]:
+                row["cpu_ratio"] = row["nh_cpu_s"] / row["lin_cpu_s"]
             rows.append(row)
             refs[(name, nu)] = paths
     return rows, refs
@@ -229,7 +241,8 @@ def part_convergence(model, out, sizes, nu, ranks, reuse):
         r = job(model, plan, path, reuse, ranks=ranks, voxel_mm=h, poisson=nu, material="neo-hookean")
         paths[h] = path
         rows.append({"voxel_mm": h, "poisson": nu, "ranks": ranks, "free_dofs": r["free_dofs"],
-                     "elements": r["elements"], "wall_s": r["wall_s"], "peak_mb_max": r["peak_mb_max"],
+                     "elements": r["elements"], "wall_s": r["wall_s"], "cpu_s": r.get("cpu_s"),
+                     "peak_mb_max": r["peak_mb_max"],
                      "newton_iterations": r.get("newton_iterations"), "increments": r.get("increments"),
                      "ksp_iterations": r["iterations"], "load": r["load"]})
     skin = {h: vb.skin_of(p) for h, p in paths.items()}
@@ -267,6 +280,7 @@ def part_speed(model, out, voxel_mm, nu, ranks, repeat, scaling, reuse):
         walls = [r["wall_s"] for r in sel]
         rows.append({"material": key[0], "voxel_mm": key[1], "ranks": key[2], "runs": len(sel),
                      "wall_median_s": statistics.median(walls), "wall_min_s": min(walls), "wall_max_s": max(walls),
+                     "cpu_median_s": statistics.median(r.get("cpu_s", float("nan")) for r in sel),
                      "scene_s": statistics.median(r["scene_s"] for r in sel),
                      "peak_mb_max": max(r["peak_mb_max"] for r in sel),
                      "peak_mb_sum": max(r["peak_mb_sum"] for r in sel),
@@ -280,6 +294,7 @@ def part_speed(model, out, voxel_mm, nu, ranks, repeat, scaling, reuse):
         twin = lin.get((r["voxel_mm"], r["ranks"]))
         if r["material"] == "neo-hookean" and twin is not None:
             r["vs_linear"] = r["wall_median_s"] / twin["wall_median_s"]
+            r["cpu_vs_linear"] = r["cpu_median_s"] / twin["cpu_median_s"]
     return rows
 
 
@@ -305,7 +320,7 @@ def fmt(value):
 
 COMPARE_COLUMNS = (["case", "poisson", "diff_rms_mm", "diff_p90_mm", "diff_max_mm", "skin_rms_mm",
                     "max_green_strain", "share_above_0.1", "min_j", "increments", "newton_iterations",
-                    "nh_ksp_iterations", "lin_wall_s", "nh_wall_s", "speed_ratio", "lin_peak_mb_max",
+                    "nh_ksp_iterations", "lin_wall_s", "nh_wall_s", "speed_ratio", "cpu_ratio", "lin_peak_mb_max",
                     "nh_peak_mb_max", "lin_load"]
                    + [f"{t}_{n}_ratio" for n in LANDMARKS.values() for t in ("lin", "nh")]
                    + [f"lm_{n}_diff_mm" for n in LANDMARKS.values()])
