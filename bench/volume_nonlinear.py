@@ -32,6 +32,7 @@ import os
 import resource
 import statistics
 import subprocess
+import time
 
 import h5py
 import numpy as np
@@ -96,6 +97,17 @@ def job_path(out, case, nu, voxel_mm, material, ranks, run=0):
 DONE = {}     # path: figures of the jobs run by this process
 
 
+class JobFailed(Exception):
+    """A job that ended with an error; args[0] its figures with "failed": the error line."""
+
+
+def error_line(text):
+    """The line of a failed job's output that says why (the command's `error:` line, else its last line)."""
+    lines = [line.strip() for line in text.splitlines() if line.strip() and not set(line.strip()) <= set("-")]
+    errors = [line for line in lines if "error:" in line]
+    return errors[-1] if errors else lines[-1]
+
+
 def children_cpu_s():
     """User + system CPU seconds of this process's finished children (mpirun and its ranks)."""
     ru = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -109,11 +121,21 @@ def job(model, plan, path, reuse, ranks=2, **options):
     side = path + ".json"
     if path in DONE:
         return DONE[path]
-    if reuse and os.path.exists(path) and os.path.exists(side):
+    if reuse and os.path.exists(side):
         with open(side) as f:
-            return json.load(f)
-    cpu0 = children_cpu_s()
-    row = vb.volume_run(model, plan, path, ranks=ranks, **options)
+            row = json.load(f)
+        if "failed" in row:
+            raise JobFailed(row)
+        if os.path.exists(path):
+            return row
+    cpu0, load, t0 = children_cpu_s(), os.getloadavg()[0], time.perf_counter()
+    try:
+        row = vb.volume_run(model, plan, path, ranks=ranks, **options)
+    except RuntimeError as exc:       # the job refused the plan or failed: said in the tables, not fatal
+        row = {"failed": error_line(str(exc)), "wall_s": time.perf_counter() - t0,
+               "cpu_s": children_cpu_s() - cpu0, "load": load, "load_after": os.getloadavg()[0]}
+        atomic_write_text(side, json.dumps(row))
+        raise JobFailed(row) from None
     row["cpu_s"] = children_cpu_s() - cpu0       # all ranks' CPU seconds: less load-dependent than wall time
     row["load_after"] = os.getloadavg()[0]
     with h5py.File(path) as h5:
@@ -182,11 +204,21 @@ def part_compare(model, out, cases, poissons, voxel_mm, ranks, reuse):
             paths = {}
             for material, tag in (("linear", "lin"), ("neo-hookean", "nh")):
                 path = job_path(out, name, nu, voxel_mm, material, ranks)
-                r = job(model, plan, path, reuse, ranks=ranks, voxel_mm=voxel_mm, poisson=nu, material=material)
+                try:
+                    r = job(model, plan, path, reuse, ranks=ranks, voxel_mm=voxel_mm, poisson=nu, material=material)
+                except JobFailed as exc:
+                    f = exc.args[0]
+                    row.update({"failed": f"{material}: {f['failed']}", f"{tag}_wall_s": f["wall_s"],
+                                f"{tag}_cpu_s": f["cpu_s"], f"{tag}_load": f["load"]})
+                    break
                 row.update({f"{tag}_wall_s": r["wall_s"], f"{tag}_cpu_s": r.get("cpu_s"),
                             f"{tag}_peak_mb_max": r["peak_mb_max"],
                             f"{tag}_ksp_iterations": r["iterations"], f"{tag}_load": r["load"]})
                 paths[tag] = path
+            if "failed" in row:
+                rows.append(row)
+                print(f"# {name} nu {nu:g}: {row['failed']}", flush=True)
+                continue
             row["free_dofs"] = r["free_dofs"]
             row["newton_iterations"], row["increments"] = r.get("newton_iterations"), r.get("increments")
             d_lin, moving = skin_moving(paths["lin"])
@@ -238,24 +270,41 @@ def part_convergence(model, out, sizes, nu, ranks, reuse):
     paths, rows = {}, []
     for h in sizes:
         path = job_path(out, "mandible_8mm", nu, h, "neo-hookean", ranks)
-        r = job(model, plan, path, reuse, ranks=ranks, voxel_mm=h, poisson=nu, material="neo-hookean")
+        try:
+            r = job(model, plan, path, reuse, ranks=ranks, voxel_mm=h, poisson=nu, material="neo-hookean")
+        except JobFailed as exc:
+            f = exc.args[0]
+            rows.append({"voxel_mm": h, "poisson": nu, "ranks": ranks, "failed": f["failed"], "wall_s": f["wall_s"],
+                         "cpu_s": f["cpu_s"], "load": f["load"]})
+            continue
         paths[h] = path
         rows.append({"voxel_mm": h, "poisson": nu, "ranks": ranks, "free_dofs": r["free_dofs"],
                      "elements": r["elements"], "wall_s": r["wall_s"], "cpu_s": r.get("cpu_s"),
                      "peak_mb_max": r["peak_mb_max"],
                      "newton_iterations": r.get("newton_iterations"), "increments": r.get("increments"),
                      "ksp_iterations": r["iterations"], "load": r["load"]})
+    if not paths:
+        return rows
     skin = {h: vb.skin_of(p) for h, p in paths.items()}
-    finest = min(sizes)
+    finest = min(paths)
     free = np.logical_and.reduce([s[2] for s in skin.values()])      # free on every grid: the same vertices
-    for k, row in enumerate(rows):
+    done = [row for row in rows if "failed" not in row]
+    for k, row in enumerate(done):
         h = row["voxel_mm"]
         row.update({f"vs_finest_{key}": v for key, v in vb.difference(skin[h][1], skin[finest][1], free).items()})
-        if k + 1 < len(rows):
-            nxt = rows[k + 1]["voxel_mm"]
+        if k + 1 < len(done):
+            nxt = done[k + 1]["voxel_mm"]
             row["next_voxel_mm"] = nxt
             row.update({f"vs_next_{key}": v for key, v in vb.difference(skin[h][1], skin[nxt][1], free).items()})
     return rows
+
+
+def attempt(*args, **kwargs):
+    """job(), or the figures of a job that failed (with "failed": why)."""
+    try:
+        return job(*args, **kwargs)
+    except JobFailed as exc:
+        return exc.args[0]
 
 
 def part_speed(model, out, voxel_mm, nu, ranks, repeat, scaling, reuse):
@@ -265,15 +314,15 @@ def part_speed(model, out, voxel_mm, nu, ranks, repeat, scaling, reuse):
         for material in ("linear", "neo-hookean"):
             path = job_path(out, "mandible_8mm", nu, voxel_mm, material, ranks, k)
             runs.append({"material": material, "voxel_mm": voxel_mm, "ranks": ranks,
-                         **job(model, plan, path, reuse, ranks=ranks, voxel_mm=voxel_mm, poisson=nu,
-                               material=material)})
+                         **attempt(model, plan, path, reuse, ranks=ranks, voxel_mm=voxel_mm, poisson=nu,
+                                   material=material)})
     for h, n in scaling:
         if (h, n) == (voxel_mm, ranks):
             continue     # the interleaved runs above
         for material in ("linear", "neo-hookean"):
             path = job_path(out, "mandible_8mm", nu, h, material, n)
             runs.append({"material": material, "voxel_mm": h, "ranks": n,
-                         **job(model, plan, path, reuse, ranks=n, voxel_mm=h, poisson=nu, material=material)})
+                         **attempt(model, plan, path, reuse, ranks=n, voxel_mm=h, poisson=nu, material=material)})
     rows = []
     for key in dict.fromkeys((r["material"], r["voxel_mm"], r["ranks"]) for r in runs):
         sel = [r for r in runs if (r["material"], r["voxel_mm"], r["ranks"]) == key]
@@ -281,12 +330,11 @@ def part_speed(model, out, voxel_mm, nu, ranks, repeat, scaling, reuse):
         rows.append({"material": key[0], "voxel_mm": key[1], "ranks": key[2], "runs": len(sel),
                      "wall_median_s": statistics.median(walls), "wall_min_s": min(walls), "wall_max_s": max(walls),
                      "cpu_median_s": statistics.median(r.get("cpu_s", float("nan")) for r in sel),
-                     "scene_s": statistics.median(r["scene_s"] for r in sel),
-                     "peak_mb_max": max(r["peak_mb_max"] for r in sel),
-                     "peak_mb_sum": max(r["peak_mb_sum"] for r in sel),
-                     "free_dofs": sel[0]["free_dofs"], "dofs_per_rank": sel[0]["free_dofs"] / key[2],
+                     "scene_s": sel[0].get("scene_s"), "peak_mb_max": sel[0].get("peak_mb_max"),
+                     "peak_mb_sum": sel[0].get("peak_mb_sum"), "free_dofs": sel[0].get("free_dofs"),
                      "newton_iterations": sel[0].get("newton_iterations"), "increments": sel[0].get("increments"),
-                     "ksp_iterations": sel[0]["iterations"],
+                     "ksp_iterations": sel[0].get("iterations"),
+                     "failed": "; ".join(r["failed"] for r in sel if "failed" in r) or None,
                      "load_min": min(r["load"] for r in sel),
                      "load_max": max(r.get("load_after", r["load"]) for r in sel)})
     lin = {(r["voxel_mm"], r["ranks"]): r for r in rows if r["material"] == "linear"}
@@ -323,13 +371,14 @@ COMPARE_COLUMNS = (["case", "poisson", "diff_rms_mm", "diff_p90_mm", "diff_max_m
                     "nh_ksp_iterations", "lin_wall_s", "nh_wall_s", "speed_ratio", "cpu_ratio", "lin_peak_mb_max",
                     "nh_peak_mb_max", "lin_load"]
                    + [f"{t}_{n}_ratio" for n in LANDMARKS.values() for t in ("lin", "nh")]
-                   + [f"lm_{n}_diff_mm" for n in LANDMARKS.values()])
+                   + [f"lm_{n}_diff_mm" for n in LANDMARKS.values()] + ["failed"])
 
 
 def picture(compare, surface, convergence, speed, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    compare, convergence, speed = ([r for r in rows if not r.get("failed")] for rows in (compare, convergence, speed))
     fig, axes = plt.subplots(2, 2, figsize=(14, 9.5))
     ax = axes[0, 0]
     cases = list(dict.fromkeys(r["case"] for r in compare))
@@ -450,9 +499,8 @@ def main(argv=None):
                                args.scaling, args.reuse)
             table(speed, os.path.join(args.out, "volume_nonlinear_speed.csv"),
                   f"speed, lower jaw 8 mm, medians of {args.repeat}")
-    except (RuntimeError, subprocess.SubprocessError) as exc:     # a job failed: its command and last line
-        lines = [line for line in str(exc).splitlines() if line.strip()]
-        p.exit(2, f"{p.prog}: error: {lines[0]} {lines[-1] if len(lines) > 1 else ''}\n")
+    except (RuntimeError, subprocess.SubprocessError) as exc:     # a plan could not be written
+        p.exit(2, f"{p.prog}: error: {error_line(str(exc))}\n")
     picture(compare, surface, convergence, speed, args.png or os.path.join(args.out, "volume_nonlinear.png"))
     return 0
 
