@@ -95,6 +95,7 @@ def job_path(out, case, nu, voxel_mm, material, ranks, run=0):
 
 
 DONE = {}     # path: figures of the jobs run by this process
+TABLES_ONLY = False     # --tables-only: a job not in --out is a "not run" row, never started
 
 
 class JobFailed(Exception):
@@ -128,6 +129,8 @@ def job(model, plan, path, reuse, ranks=2, **options):
             raise JobFailed(row)
         if os.path.exists(path):
             return row
+    if TABLES_ONLY:
+        raise JobFailed({"failed": "not run", "wall_s": None, "cpu_s": None, "load": None})
     cpu0, load, t0 = children_cpu_s(), os.getloadavg()[0], time.perf_counter()
     try:
         row = vb.volume_run(model, plan, path, ranks=ranks, **options)
@@ -152,6 +155,8 @@ def surface_job(model, plan, path, reuse, ranks=2):
     if reuse and os.path.exists(path) and os.path.exists(side):
         with open(side) as f:
             return json.load(f)
+    if TABLES_ONLY:
+        raise JobFailed({"failed": "not run"})
     load = os.getloadavg()[0]
     wall = vb.sh(["facepetsc", "simulate", model, "--plan", plan, "--out", path, "--overwrite", "-q"], ranks)
     row = {"wall_s": wall, "load": load, "load_after": os.getloadavg()[0]}
@@ -250,7 +255,10 @@ def part_surface(model, out, refs, voxel_mm, ranks, reuse):
         plan = os.path.join(out, f"{name}.toml")
         path = os.path.join(out, f"{name}_surface.h5")
         if name not in jobs:
-            jobs[name] = surface_job(model, plan, path, reuse, ranks)
+            try:
+                jobs[name] = surface_job(model, plan, path, reuse, ranks)
+            except JobFailed:
+                continue
         r = jobs[name]
         _, d_s, free = vb.skin_of(path)
         d_lin, moving = skin_moving(paths["lin"])
@@ -472,12 +480,18 @@ def main(argv=None):
                    metavar="MM:RANKS", help="speed part: one job of each material per voxel size and ranks")
     p.add_argument("--repeat", type=int, default=3, help="speed part: interleaved runs of each job")
     p.add_argument("--reuse", action="store_true", help="read the jobs already in --out instead of running them")
+    p.add_argument("--tables-only", action="store_true",
+                   help="with --reuse: tables and picture of the jobs in --out only; a missing job is a 'not run' row")
     p.add_argument("--png", help="the picture (default --out/volume_nonlinear.png)")
     args = p.parse_args(argv)
     if not os.path.isdir(args.out):
         p.error(f"--out {args.out}: no such folder")
     if not os.path.isfile(args.model):
         p.error(f"--model {args.model}: no such file")
+    if args.tables_only and not args.reuse:
+        p.error("--tables-only reads the jobs in --out: give --reuse too")
+    global TABLES_ONLY
+    TABLES_ONLY = args.tables_only
     compare = surface = convergence = speed = []
     try:
         if "compare" in args.parts or "surface" in args.parts:
