@@ -386,6 +386,7 @@ def picture(compare, surface, convergence, speed, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    failed_speed = [r for r in speed if r.get("failed")]
     compare, convergence, speed = ([r for r in rows if not r.get("failed")] for rows in (compare, convergence, speed))
     fig, axes = plt.subplots(2, 2, figsize=(14, 9.5))
     ax = axes[0, 0]
@@ -416,21 +417,25 @@ def picture(compare, surface, convergence, speed, path):
         ax.bar(x - 0.2, [r["vs_lin_rms_mm"] for r in surface], 0.4, label="vs linear reference")
         ax.bar(x + 0.2, [r["vs_nh_rms_mm"] for r in surface], 0.4, label="vs neo-Hookean reference")
         ax.set_xticks(x)
-        ax.set_xticklabels(names, fontsize=7)
+        ax.set_xticklabels(names, fontsize=7, rotation=40, ha="right")
         ax.set_ylabel("surface model error, RMS over the free skin (mm)")
         ax.legend(fontsize=8)
         ax.grid(True, axis="y", alpha=0.3)
     ax.set_title("the surface model (default simulate) against both references", fontsize=10)
 
     ax = axes[1, 0]
-    if convergence:
-        h = [r["voxel_mm"] for r in convergence[:-1]]
-        for key, label in (("vs_finest_rms_mm", "RMS"), ("vs_finest_p90_mm", "p90"), ("vs_finest_max_mm", "max")):
-            ax.loglog(h, [r[key] for r in convergence[:-1]], "o-", label=label)
-        ax.set_xlabel("voxel size (mm)")
-        ax.set_ylabel(f"skin displacement against {convergence[-1]['voxel_mm']:g} mm voxels (mm)")
+    pairs = [r for r in convergence if "next_voxel_mm" in r]
+    if pairs:
+        x = np.arange(len(pairs))
+        ax.bar(x, [r["vs_next_rms_mm"] for r in pairs], 0.5, label="RMS")
+        ax.plot(x, [r["vs_next_p90_mm"] for r in pairs], "k^", label="p90")
+        ax.plot(x, [r["vs_next_max_mm"] for r in pairs], "kv", label="max")
+        ax.set_xticks(x)
+        ax.set_xticklabels([f"{r['voxel_mm']:g} vs {r['next_voxel_mm']:g} mm voxels" for r in pairs])
+        ax.set_xlim(-1, len(pairs))
+        ax.set_ylabel("skin displacement difference between grids (mm)")
         ax.legend(fontsize=8)
-        ax.grid(True, which="both", alpha=0.3)
+        ax.grid(True, axis="y", which="both", alpha=0.3)
     ax.set_title("voxel convergence, neo-Hookean, lower jaw 8 mm (free skin)", fontsize=10)
 
     ax = axes[1, 1]
@@ -439,14 +444,15 @@ def picture(compare, surface, convergence, speed, path):
             for n, colour in ((1, "C0"), (2, "C1")):
                 sel = [r for r in speed if r["material"] == material and r["ranks"] == n]
                 if sel:
-                    ax.errorbar([r["free_dofs"] for r in sel], [r["wall_median_s"] for r in sel],
-                                yerr=[[r["wall_median_s"] - r["wall_min_s"] for r in sel],
-                                      [r["wall_max_s"] - r["wall_median_s"] for r in sel]],
-                                fmt=marker, color=colour, capsize=3, label=f"{material}, {n} rank(s)")
+                    ax.plot([r["free_dofs"] for r in sel], [r["cpu_median_s"] for r in sel], marker, color=colour,
+                            label=f"{material}, {n} rank(s)")
+        for r in failed_speed:
+            if r.get("free_dofs") and r.get("cpu_median_s"):
+                ax.plot(r["free_dofs"], r["cpu_median_s"], "rx", ms=10, label=f"{r['material']}: failed (time spent)")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("free DOFs")
-        ax.set_ylabel("wall time (s; median, min-max)")
+        ax.set_ylabel("CPU seconds, all ranks (median of runs)")
         ax.legend(fontsize=8)
         ax.grid(True, which="both", alpha=0.3)
     ax.set_title("speed, lower jaw 8 mm (shared 2-core machine)", fontsize=10)
