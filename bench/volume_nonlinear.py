@@ -18,13 +18,15 @@ its own peak memory). Parts (--parts):
     source run/env.sh
     python -m facepetsc.bench.volume_nonlinear --model out/demo/cthead_model.h5 --out out/bench_nl \
         [--parts compare surface convergence speed] [--voxel-mm 2] [--poisson 0.45 0.49] \
-        [--cases mandible_4mm ...] [--conv-sizes 3 2 1.5] [--repeat 3] [--reuse]
+        [--cases mandible_4mm ...] [--conv-sizes 3 2 1.5] [--repeat 3] [--scaling 3:1 3:2] \
+        [--reuse [--tables-only]]
 
 Writes in --out: volume_nonlinear.csv (compare), volume_nonlinear_surface.csv,
 volume_nonlinear_convergence.csv, volume_nonlinear_speed.csv, volume_nonlinear.png, and
 prints each table. Each job's wall time and the load average before and after it go to a
 JSON beside its result; --reuse reads results (and those JSONs) already in --out instead of
-running the jobs again (the tables of a matrix run in pieces).
+running the jobs again (the tables of a matrix run in pieces; with --tables-only no job is
+started). A job that fails (a refused plan, a Newton failure) is a row with its error line.
 """
 import argparse
 import json
