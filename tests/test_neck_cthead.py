@@ -27,25 +27,40 @@ def capsule():
 
 
 @pytest.fixture(scope="module")
-def advanced(capsule, tmp_path_factory):
-    """The shipped 8 mm lower-jaw plan on the capsule model (surface model, all ranks):
-    (model as read back, skin before, skin after, frame)."""
-    from facepetsc.outputs.landmarks import anatomical_frame
+def capsule_file(capsule, tmp_path_factory):
+    """The capsule model written (each rank its own copy, in its own folder) and read back: (path, model)."""
     from facepetsc.schema import read_model
+    vol, model, info = capsule
+    path = str(tmp_path_factory.mktemp("capsule") / "model.h5")
+    pipeline.write_model(path, model, info)
+    return path, read_model(path)
+
+
+def surface_displacement(m):
+    """The shipped 8 mm lower-jaw plan's skin displacement (nv, 3) on model m (surface model, all
+    ranks), and the scene's free skin."""
     from facepetsc.solvers.plan import load_plan
     from facepetsc.solvers.surface.scene import Scene
-    vol, model, info = capsule
-    path = tmp_path_factory.mktemp("capsule") / "model.h5"
-    pipeline.write_model(path, model, info)
-    m = read_model(path)
     scene = Scene(m, load_plan(PLAN))
     try:
         d = [step.skin_displacement.copy() for step in scene.steps()][-1]
     finally:
         scene.close()
+    return d, scene.free_vertex.copy()
+
+
+@pytest.fixture(scope="module")
+def advanced(capsule, capsule_file):
+    """The shipped 8 mm lower-jaw plan on the capsule model (surface model, all ranks):
+    (model as read back, skin before, skin after, frame, free skin)."""
+    from facepetsc.outputs.landmarks import anatomical_frame
+    vol = capsule[0]
+    m = capsule_file[1]
+    d, free = surface_displacement(m)
     geo = vol.geometry
     frame = anatomical_frame({"anterior": geo.anterior, "superior": geo.superior})
-    return m, scene.skin0, scene.skin0 + d, frame, scene.free_vertex.copy()
+    P = np.asarray(m["skin/vertices"], float)
+    return m, P, P + d, frame, free
 
 
 def iso_distance(hu, spacing, points, thr=-400.0, z_from=140.0):
@@ -146,5 +161,46 @@ def test_capsule_submental_skin_follows_the_chin(advanced):
           f"{row['cervicomental_angle_after']:.2f} deg, submental length {row['submental_length_before']:.2f} -> "
           f"{row['submental_length_after']:.2f} mm")
     assert row["submental_length_change"] > 2.0
-    # the cervicomental angle moves (measured, not its sign: see docs/outputs.md, "Neck measures")
+    # the cervicomental angle moves; its sign against the volumetric model's in the next test
     assert abs(row["cervicomental_angle_change"]) > 1.0
+
+
+def cervical_row(m, d, frame):
+    from facepetsc.outputs import landmarks as lm
+    P = np.asarray(m["skin/vertices"], float)
+    rows, _, _ = lm.movement_rows(P, P + d, m["mesh/triangles"], frame)
+    row = next(r for r in rows if r["landmark"] == "cervical_point")
+    assert row["status"] == "ok", row["status"]
+    return row
+
+
+def test_capsule_cervicomental_angle_closes_as_in_the_volume_model(advanced, capsule_file, tmp_path, monkeypatch):
+    """The 8 mm advancement closes the cervicomental angle, as the literature reports (Deshmukh,
+    Rughwani et al., APOS Trends Orthod 2021) and the volumetric model (4 mm voxels, an independent
+    model of the same tissue) computes: the stretched submental tissue keeps its volume and draws
+    the skin at the cervical point up (solvers/surface/tissue_columns.py). The cervical point
+    moves within 0.75 mm of the volumetric model's (2 mm against 4 mm voxels move it by 0.27 mm).
+    Sensitivity: a more compressible tissue (nu 0.3) lifts C less; without the columns (nu 0, the
+    springs alone) the angle opens."""
+    from facepetsc.solvers.surface.springs import TissueSprings
+    from facepetsc.solvers.volume.simulate import run_volume_simulation
+    m, before, after, frame, _ = advanced
+    ref, _ = run_volume_simulation(capsule_file[0], PLAN, str(tmp_path / "volume.h5"), voxel_mm=4.0)
+    surf = cervical_row(m, after - before, frame)
+    vol = cervical_row(m, np.asarray(ref, float), frame)
+    gap = np.array([surf[f"d_{a}"] - vol[f"d_{a}"] for a in "xyz"])
+    print(f"\nC forward / up: surface {surf['d_anterior']:.2f} / {surf['d_superior']:.2f} mm, volume (4 mm) "
+          f"{vol['d_anterior']:.2f} / {vol['d_superior']:.2f} mm, apart {np.linalg.norm(gap):.2f} mm; angle change "
+          f"surface {surf['cervicomental_angle_change']:.2f} deg, volume {vol['cervicomental_angle_change']:.2f} deg")
+    assert vol["cervicomental_angle_change"] < -1.0
+    assert surf["cervicomental_angle_change"] < -0.5
+    assert np.linalg.norm(gap) < 0.75
+    rises = {}
+    for nu in (0.3, 0.0):
+        monkeypatch.setattr(TissueSprings, "poisson", nu)
+        rises[nu] = cervical_row(m, surface_displacement(m)[0], frame)
+    print(f"C up: nu 0.45 {surf['d_superior']:.2f}, 0.3 {rises[0.3]['d_superior']:.2f}, "
+          f"0 {rises[0.0]['d_superior']:.2f} mm; angle change without columns "
+          f"{rises[0.0]['cervicomental_angle_change']:.2f} deg")
+    assert surf["d_superior"] > rises[0.3]["d_superior"] + 0.3 > rises[0.0]["d_superior"] + 0.6
+    assert rises[0.0]["cervicomental_angle_change"] > 0.0

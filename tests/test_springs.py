@@ -22,6 +22,7 @@ from facepetsc.solvers.surface.assembly import FEMSystem
 from facepetsc.solvers.surface.scene import Scene
 from facepetsc.solvers.surface.simulate import run_simulation
 from facepetsc.solvers.surface.spring_system import BlockSpringSolver, spring_blocks, vertex_sums
+from facepetsc.solvers.surface.springs import TissueSprings
 from facepetsc.solvers.surface.tissue_rays import RAY_DIRECTIONS, cast_rays, class_tables, sphere_directions
 from facepetsc.solvers.volume.scene import LABEL_NAMES
 
@@ -307,10 +308,11 @@ def test_softer_springs_let_the_skin_lag_behind(model):
     assert np.abs(c2 - c1).max() < 0.05 * grows.max()
 
 
-def test_a_stiffer_surface_resists_and_spreads_the_move(model):
+def test_a_stiffer_surface_resists_and_spreads_the_move(model, monkeypatch):
     """alpha x 10: the skin, held at the rigid border, follows the moving bone
-    less (more lag); held by its main springs and struts alone (no rays, the
-    k_c calibrated for them) it spreads the move further over bone that stays.
+    less (more lag); held by its main springs and struts alone (no rays and no
+    tissue columns, the previous default with the k_c calibrated for it) it
+    spreads the move further over bone that stays.
     With rays part of the move reaches that skin through the tissue directly
     (test_rays_carry_the_move_through_the_tissue), and alpha x 10 lowers both
     sides alike (the ratio by 3 %)."""
@@ -323,6 +325,7 @@ def test_a_stiffer_surface_resists_and_spreads_the_move(model):
     jump = lambda d: np.linalg.norm(d[e[free, 0]] - d[e[free, 1]], axis=1).mean()  # noqa: E731
     assert jump(stiff) < 0.85 * jump(base), (jump(stiff), jump(base))
     no_rays = "ray_share = 0.0\nforce_scale = 5e-5"
+    monkeypatch.setattr(TissueSprings, "poisson", 0.0)
     _, base, _ = solve(model, plan_text(loading=no_rays))
     _, stiff, _ = solve(model, plan_text(alpha=0.1, loading=no_rays))
     still, moving = scene.free_vertex & ~scene.moving_skull, scene.free_vertex & scene.moving_skull
@@ -506,3 +509,68 @@ def test_default_prediction_against_the_volumetric_reference(model_path, model, 
     assert free.sum() > 100
     assert rms(tissue_d) < 2.0, rms(tissue_d)
     assert rms(tissue_d) < 0.75 * rms(coupled_d), (rms(tissue_d), rms(coupled_d))
+
+
+# ---------------------------------------------------------------- tissue columns (Poisson shortening)
+
+def test_areal_strain_is_zero_for_rigid_moves_and_exact_for_a_stretch():
+    """The skin's linearised areal strain (solvers/surface/tissue_columns.py): 2 e at every
+    vertex of a plane stretched by e in both directions, e along one, 0 for a translation, and
+    0 for an infinitesimal rotation of a curved skin (the phantom's)."""
+    from facepetsc.solvers.surface.tissue_columns import areal_strain_operator
+    g = np.stack(np.meshgrid(np.linspace(0, 40, 9), np.linspace(0, 30, 7), indexing="ij"), -1).reshape(-1, 2)
+    from scipy.spatial import Delaunay
+    tris = Delaunay(g).simplices
+    pts = np.c_[g, np.zeros(len(g))]
+    G = areal_strain_operator(pts, tris)
+    e = 0.03
+    np.testing.assert_allclose(G @ (e * pts * [1, 1, 0]).ravel(), 2 * e, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(G @ (e * pts * [1, 0, 0]).ravel(), e, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(G @ np.tile([0.3, -1.0, 2.0], len(pts)), 0.0, rtol=0, atol=1e-12)
+    # a normal move of the plane changes its area only to second order
+    np.testing.assert_allclose(G @ np.tile([0.0, 0.0, 1.0], len(pts)), 0.0, rtol=0, atol=1e-12)
+
+
+def test_areal_strain_of_a_rotated_curved_skin_is_zero(model):
+    from facepetsc.solvers.surface.tissue_columns import areal_strain_operator
+    P, tris = np.asarray(model["skin/vertices"], float), np.asarray(model["mesh/triangles"])
+    G = areal_strain_operator(P, tris)
+    omega = np.array([0.01, -0.02, 0.005])
+    rotation = np.cross(omega, P - P.mean(axis=0))
+    stretch = 0.01 * (P - P.mean(axis=0))               # a uniform dilation: areal strain 2 x 0.01
+    assert np.abs(G @ rotation.ravel()).max() < 1e-12
+    np.testing.assert_allclose(G @ stretch.ravel(), 0.02, rtol=1e-9)
+
+
+def test_tissue_columns_draw_the_stretched_skin_in(model, monkeypatch):
+    """The lower-jaw plan on the phantom: with the columns (nu 0.45) skin the move stretches is
+    drawn inwards against the springs alone (nu 0), by about p h eps where the springs dominate;
+    a softer Poisson ratio draws it in less; the fixed point converges in a few iterations; nu 0
+    is the springs alone exactly (no columns built)."""
+    from facepetsc.solvers.surface.tissue_columns import areal_strain_operator
+    scene, with_columns, _ = solve(model, plan_text())
+    cols = scene.springs.columns
+    assert cols is not None and 1 <= scene.springs.column_iterations < 20
+    results = {}
+    for nu in (0.3, 0.0):
+        monkeypatch.setattr(TissueSprings, "poisson", nu)
+        s, results[nu], _ = solve(model, plan_text())
+    assert s.springs.columns is None
+    n = np.asarray(model["skin/normals"], float)
+    eps = areal_strain_operator(scene.skin0, scene.tris) @ results[0.0].ravel()
+    stretched = scene.free_vertex & (eps > 0.02)
+    assert stretched.sum() > 10
+    inward = lambda d: -np.sum((d - results[0.0]) * n, axis=1)[stretched]  # noqa: E731
+    assert np.median(inward(with_columns)) > 0.05, np.median(inward(with_columns))
+    assert np.median(inward(with_columns)) > 1.2 * np.median(inward(results[0.3]))
+    # a rigid move of everything still moves the skin rigidly (test_whole_skull_translation...) and the
+    # columns never act off the free skin
+    assert np.all(with_columns[~scene.free_vertex] == 0.0)
+
+
+def test_tissue_columns_that_do_not_converge_are_reported(model, monkeypatch):
+    """A fixed point stopped before it converges is a NumericalError naming it, not an answer."""
+    from facepetsc.solvers.surface import springs as spring_models
+    monkeypatch.setattr(spring_models, "COLUMN_MAX_IT", 1)
+    with pytest.raises(NumericalError, match="tissue columns"):
+        solve(model, plan_text())

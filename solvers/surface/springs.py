@@ -22,18 +22,29 @@ from scipy.spatial import cKDTree
 
 from facepetsc import mesh as meshlib
 from facepetsc.ct_frame import CTFrame
+from facepetsc.errors import NumericalError
+from facepetsc.log import get_logger
 
 from ..checks import check_solver_options
 from ..log_stages import log_stage
 from ..mpi import collective
 from ..options import SCALAR_PREFIX
 from .spring_system import BlockSpringSolver, spring_blocks
+from .tissue_columns import TissueColumns
 from .tissue_rays import cast_rays, class_tables, scaled_stiffness
 
 __all__ = ["SpringTerms", "SpringModel", "PaperForces", "CoupledSprings", "TissueSprings", "SPRING_MODEL",
-           "MIN_SPRING_LENGTH_MM"]
+           "MIN_SPRING_LENGTH_MM", "TISSUE_POISSON", "COLUMN_TOL_MM", "COLUMN_MAX_IT"]
+
+log = get_logger(__name__)
 
 MIN_SPRING_LENGTH_MM = 1.0  # a spring to bone right under the skin: its stiffness ~ 1 / l stays bounded
+# the tissue columns' Poisson shortening (solvers/surface/tissue_columns.py): nu of the soft tissue, the
+# volumetric reference's default (--poisson); the fixed point's tolerance (largest change of a skin vertex
+# between two iterations) and its iteration limit (beyond it: a NumericalError)
+TISSUE_POISSON = 0.45
+COLUMN_TOL_MM = 1e-4
+COLUMN_MAX_IT = 50
 
 
 class SpringTerms:
@@ -166,12 +177,16 @@ class TissueSprings(SpringModel):
     system solved by CG, preconditioned by the scalar system's factor
     (solvers/surface/spring_system.py), which later steps keep from step 1.
 
-    Built once: the rays (None without them), and the springs summed per vertex
+    Built once: the rays (None without them), the springs summed per vertex
     (and per moving segment), so each step's blocks and loads take no pass over the
-    springs."""
+    springs, and the tissue columns under the free skin (solvers/surface/tissue_columns.py;
+    None when `poisson` is 0 or the model has no skin normals): the springs pull towards
+    their bone ends moved by the column's Poisson shortening, a load that depends on the
+    answer, solved by a fixed-point iteration of the block solve."""
     name = "tissue"
     options_prefix = SCALAR_PREFIX
     keeps_step_one = True
+    poisson = TISSUE_POISSON     # nu of the tissue columns (0: no columns, the springs alone)
     # the model's datasets the rays need
     RAY_DATASETS = ("tissue/labels", "tissue/names", "tissue/stiffness", "skin/normals")
 
@@ -185,6 +200,8 @@ class TissueSprings(SpringModel):
             self.class_names = [n.decode() if isinstance(n, bytes) else str(n) for n in model["tissue/names"]]
             self.class_inverse = class_tables(model["tissue/names"], model["tissue/stiffness"])[0]
         self.sums = self._spring_sums()
+        self.columns = self.tissue_columns(model)
+        self.column_iterations = 0
 
     @classmethod
     def check_solver_options(cls, size):
@@ -243,6 +260,19 @@ class TissueSprings(SpringModel):
         mine.update(collective(mpicomm, self._ray_ends, model, mine))  # each rank its own rays' ends
         parts = mpicomm.allgather(mine)
         return {key: np.concatenate([p[key] for p in parts]) for key in mine}
+
+    def tissue_columns(self, model):
+        """The free skin's TissueColumns (depth: the main spring's soft length, skin to bone;
+        none where it misses), or None (poisson 0, no skin normals, nothing free)."""
+        s = self.scene
+        if self.poisson == 0.0 or "skin/normals" not in model or not s.free_vertex.any():
+            return None
+        normals = np.asarray(model["skin/normals"], float)
+        normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        main = (s.si == s.sj) & (s.sc > 0)
+        depth = np.zeros(len(s.uv))
+        depth[s.si[main]] = s.slen[main]
+        return TissueColumns(s.skin0, s.tris, normals, depth, s.free_vertex, self.poisson)
 
     def _ray_ends(self, model, rays):
         """At each ray's bone end: the segment (-1 fixed), teeth flag and bone normal
@@ -345,7 +375,35 @@ class TissueSprings(SpringModel):
             # the loads grow with the step's fraction: the last answer, scaled, is close
             guess = system.owned_rows(d_prev * (k / (k - 1)))
         x = solver.solve(rhs, guess)
-        return x, [solver.reason], [solver.iterations]
+        iterations = solver.iterations
+        if self.columns is not None:
+            x, iterations = self._column_fixed_point(system, solver, terms.blocks[0], rhs, x, iterations)
+        return x, [solver.reason], [iterations]
+
+    def _column_fixed_point(self, system, solver, blocks, rhs, x, iterations):
+        """The tissue columns' load S_i delta_i(d) from the last answer, solved again from it,
+        until no skin vertex moves by more than COLUMN_TOL_MM (collective; every rank takes the
+        same decisions: the skin is the whole vector on every rank). Returns the answer and the
+        CG iterations of all the solves; a NumericalError after COLUMN_MAX_IT."""
+        nv = self.scene.dofmap.nv
+        skin = system.full_vector(x)[0:3 * nv:3]
+        nodal = np.zeros((self.scene.dofmap.ndof, 3))
+        change = np.inf
+        for it in range(1, COLUMN_MAX_IT + 1):
+            nodal[0:3 * nv:3] = np.einsum("nij,nj->ni", blocks, self.columns.shift(skin))
+            x = solver.solve(rhs + system.owned_rows(nodal), x)
+            iterations += solver.iterations
+            new = system.full_vector(x)[0:3 * nv:3]
+            change = float(np.abs(new - skin).max())
+            skin = new
+            if not np.isfinite(change):
+                break
+            if change <= COLUMN_TOL_MM:
+                self.column_iterations = it
+                log.debug("tissue columns: %d fixed-point iterations, last change %.1e mm", it, change)
+                return x, iterations
+        raise NumericalError(f"the tissue columns' Poisson shortening did not converge: a skin vertex still moved "
+                             f"{change:.3g} mm after {COLUMN_MAX_IT} iterations")
 
     @property
     def ksp(self):
