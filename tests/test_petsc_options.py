@@ -79,9 +79,11 @@ def test_monitor_and_view_reach_the_tissue_models_cg(model_path, tmp_path, capfd
     assert simulate(model_path, plan_file(tmp_path, steps=2), out,
                     "-ksp_monitor", "-ksp_converged_reason", "-ksp_view") == 0
     text = capfd.readouterr().out
+    # one CG solve per entry of the steps' ksp_iterations (the tissue columns' fixed point makes several)
+    solves = sum(len(json.loads(opts_step(out, "ksp_iterations", k))) for k in (1, 2))
     if RANK == 0:
         assert "KSP Residual norm" in text
-        assert text.count("Linear solve converged due to CONVERGED_RTOL") == 2   # one CG per step
+        assert solves >= 2 and text.count("Linear solve converged due to CONVERGED_RTOL") == solves
         view = text[text.index("KSP Object:"):]
         assert re.match(r"KSP Object: \d+ MPI process(es)?\n  type: cg\n", view), view[:200]
         pc = view.index("PC Object:")
@@ -109,12 +111,12 @@ def test_ksp_rtol_reaches_the_tissue_models_cg_and_the_result_records_both_solve
     assert opts["facepetsc_spring_reuse_factor"] == "true"
 
 
-def opts_step(out, key):
-    """Step 1's attribute `key` as JSON text (rank 0 reads; every rank gets it)."""
+def opts_step(out, key, step=1):
+    """A step's (default 1) attribute `key` as JSON text (rank 0 reads; every rank gets it)."""
     value = None
     if RANK == 0:
         with h5py.File(out) as h5:
-            v = h5["steps/0001"].attrs[key]
+            v = h5[f"steps/{step:04d}"].attrs[key]
             value = v if isinstance(v, str) else json.dumps(np.asarray(v).tolist())
     return PETSc.COMM_WORLD.tompi4py().bcast(value, root=0)
 

@@ -69,7 +69,8 @@ class Recorder:
         rows = _global_rows(comm, system.rstart + solver.rows)
         excess = _global_rows(comm, solver.excess.reshape(-1, 3, 3))
         self.steps.append({"P": P, "rows": rows, "excess": excess, "rhs": _global_rows(comm, rhs),
-                           "x": _global_rows(comm, x), "its": its[0]})
+                           "x": _global_rows(comm, x), "its": sum(its), "columns": self.springs.columns,
+                           "blocks": terms.blocks[0], "free_dofs": system.free_dofs})
         return x, reasons, its
 
 
@@ -81,7 +82,32 @@ def direct_block_solve(step):
     c = (3 * rows[:, None, None] + np.arange(3)[None, None, :]) * np.ones((1, 3, 1), int)
     E = sp.csr_matrix((step["excess"].ravel(), (r.ravel(), c.ravel())), shape=(3 * n, 3 * n))
     A = (sp.kron(step["P"], sp.identity(3)) + E).tocsc()
+    if step["columns"] is not None:
+        A = (A - column_load_matrix(step, n)).tocsc()
     return spsolve(A, step["rhs"].ravel()).reshape(n, 3)
+
+
+def column_load_matrix(step, n):
+    """The tissue columns' load S_i delta_i(d) (solvers/surface/tissue_columns.py) as a matrix on
+    the free DOFs (3 i + c), assembled from its parts: a load linear in the answer, which the
+    tissue model solves by a fixed point and this test directly."""
+    cols, blocks = step["columns"], step["blocks"]
+    nv = cols.nv
+    # delta (nv, 3) = N d: row 3 r + c of N is -factor_r n_rc (mean @ strain)[r]
+    ms = (cols.mean @ cols.strain).tocoo()
+    k = np.repeat(np.arange(3), len(ms.data))
+    N = sp.csr_matrix((np.tile(-cols.factor[ms.row] * ms.data, 3) * cols.normals[np.tile(ms.row, 3), k],
+                       (3 * cols.rows[np.tile(ms.row, 3)] + k, np.tile(ms.col, 3))), shape=(3 * nv, 3 * nv))
+    B = sp.block_diag(list(blocks), format="csr")
+    M = (B @ N).tocoo()                                   # vertex DOFs (3 v + c) -> loads (3 v + c)
+    free = np.full(3 * nv, -1, np.int64)                  # vertex v's value DOF 3 v -> its free row
+    fd = np.asarray(step["free_dofs"])
+    value = (fd < 3 * nv) & (fd % 3 == 0)
+    free[3 * (fd[value] // 3)] = np.flatnonzero(value)
+    fr, fc = free[3 * (M.row // 3)], free[3 * (M.col // 3)]
+    keep = (fr >= 0) & (fc >= 0)
+    return sp.csr_matrix((M.data[keep], (3 * fr[keep] + M.row[keep] % 3, 3 * fc[keep] + M.col[keep] % 3)),
+                         shape=(3 * n, 3 * n))
 
 
 def run_scene(model_path, plan_path, steps=None, options=()):

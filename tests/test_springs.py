@@ -432,7 +432,7 @@ def test_later_steps_start_from_the_last_answer_and_keep_the_factor(model):
     iterations) and reuse the first factor by default; refactoring every step
     (-facepetsc_spring_reuse_factor false) gives the same skin to the solver's tolerance."""
     _, kept, infos = solve(model, plan_text(steps=4))
-    its = [info["ksp_iterations"][0] for info in infos]
+    its = [sum(info["ksp_iterations"]) for info in infos]     # every block solve of the step
     assert max(its[1:]) < its[0], its
     with petsc_options(facepetsc_spring_reuse_factor="false", ksp_rtol=1e-9):
         _, fresh, _ = solve(model, plan_text(steps=4))
