@@ -395,7 +395,8 @@ class TissueSprings(SpringModel):
         solve (a list); a NumericalError after COLUMN_MAX_IT."""
         rtol = solver.ksp.getTolerances()[0]
         try:
-            return self._column_iterations(system, solver, blocks, rhs, guess, rtol)
+            with log_stage("facepetsc: solve"):   # the solves, their loads and residuals
+                return self._column_iterations(system, solver, blocks, rhs, guess, rtol)
         finally:
             solver.ksp.setTolerances(rtol=rtol)
 
