@@ -47,6 +47,7 @@ Example (run/plans/*.toml)::
     ray_share = 0.75           # tissue: share of a free vertex's stiffness on rays to all the bone it sees
     ray_half_angle_deg = 70    # tissue: the rays' cone about the inward skin normal
     ray_reach_mm = 120         # tissue: a ray meeting no bone within this is no spring
+    poisson = 0.45             # tissue: nu of the tissue columns (0: the springs alone)
     stiffening = 1.0           # strain stiffening of the surface between steps
     initialisation = "lsq"     # or "seed", "range"
     element = "paper"          # or "hct"
@@ -91,6 +92,9 @@ DEFAULT_TRANSVERSE_RATIO = 0.1
 # rays' cone and reach; fitted with k_c (docs/surgery.md). ray_share = 0 is the
 # model with main springs and struts alone.
 DEFAULT_RAY_SHARE = 0.75
+# tissue: nu of the tissue columns (solvers/surface/tissue_columns.py), the volumetric reference's
+# default; 0 turns the columns off (the springs alone, one block solve per step instead of a fixed point)
+DEFAULT_TISSUE_POISSON = 0.45
 DEFAULT_RAY_HALF_ANGLE_DEG = 70.0
 DEFAULT_RAY_REACH_MM = 120.0
 MAX_RAY_REACH_MM = 400.0  # a ray is marched in RAY_STEP_MM steps: memory and time grow with the reach
@@ -562,6 +566,9 @@ class Loading(_Table):
                                     "skin normal", unit="degree", within="(0, 90]")
     ray_reach_mm: float = key(NUMBER, DEFAULT_RAY_REACH_MM, "tissue: a ray meeting no bone within this is no "
                               "spring", unit="mm", within=f"(0, {MAX_RAY_REACH_MM:g}]")
+    poisson: float = key(NUMBER, DEFAULT_TISSUE_POISSON, "tissue: nu of the tissue columns, which keep their "
+                         "volume as the skin stretches (0: the springs alone, cheaper; docs/surgery.md)",
+                         within="[0, 0.5)")
 
     def __post_init__(self):
         super().__post_init__()

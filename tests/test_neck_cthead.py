@@ -36,12 +36,17 @@ def capsule_file(capsule, tmp_path_factory):
     return path, read_model(path)
 
 
-def surface_displacement(m):
+def surface_displacement(m, poisson=None):
     """The shipped 8 mm lower-jaw plan's skin displacement (nv, 3) on model m (surface model, all
-    ranks), and the scene's free skin."""
+    ranks; loading.poisson as given, else the plan's), and the scene's free skin."""
+    import dataclasses
+
     from facepetsc.solvers.plan import load_plan
     from facepetsc.solvers.surface.scene import Scene
-    scene = Scene(m, load_plan(PLAN))
+    plan = load_plan(PLAN)
+    if poisson is not None:
+        plan = dataclasses.replace(plan, loading=dataclasses.replace(plan.loading, poisson=poisson))
+    scene = Scene(m, plan)
     try:
         d = [step.skin_displacement.copy() for step in scene.steps()][-1]
     finally:
@@ -182,7 +187,6 @@ def test_capsule_cervicomental_angle_closes_as_in_the_volume_model(advanced, cap
     moves within 0.75 mm of the volumetric model's (2 mm against 4 mm voxels move it by 0.27 mm).
     Sensitivity: a more compressible tissue (nu 0.3) lifts C less; without the columns (nu 0, the
     springs alone) the angle opens."""
-    from facepetsc.solvers.surface.springs import TissueSprings
     from facepetsc.solvers.volume.simulate import run_volume_simulation
     m, before, after, frame, _ = advanced
     ref, _ = run_volume_simulation(capsule_file[0], PLAN, str(tmp_path / "volume.h5"), voxel_mm=4.0)
@@ -197,8 +201,7 @@ def test_capsule_cervicomental_angle_closes_as_in_the_volume_model(advanced, cap
     assert np.linalg.norm(gap) < 0.75
     rises = {}
     for nu in (0.3, 0.0):
-        monkeypatch.setattr(TissueSprings, "poisson", nu)
-        rises[nu] = cervical_row(m, surface_displacement(m)[0], frame)
+        rises[nu] = cervical_row(m, surface_displacement(m, poisson=nu)[0], frame)
     print(f"C up: nu 0.45 {surf['d_superior']:.2f}, 0.3 {rises[0.3]['d_superior']:.2f}, "
           f"0 {rises[0.0]['d_superior']:.2f} mm; angle change without columns "
           f"{rises[0.0]['cervicomental_angle_change']:.2f} deg")

@@ -22,7 +22,6 @@ from facepetsc.solvers.surface.assembly import FEMSystem
 from facepetsc.solvers.surface.scene import Scene
 from facepetsc.solvers.surface.simulate import run_simulation
 from facepetsc.solvers.surface.spring_system import BlockSpringSolver, spring_blocks, vertex_sums
-from facepetsc.solvers.surface.springs import TissueSprings
 from facepetsc.solvers.surface.tissue_rays import RAY_DIRECTIONS, cast_rays, class_tables, sphere_directions
 from facepetsc.solvers.volume.scene import LABEL_NAMES
 
@@ -324,8 +323,7 @@ def test_a_stiffer_surface_resists_and_spreads_the_move(model, monkeypatch):
     free = scene.free_vertex[e[:, 0]] & scene.free_vertex[e[:, 1]]
     jump = lambda d: np.linalg.norm(d[e[free, 0]] - d[e[free, 1]], axis=1).mean()  # noqa: E731
     assert jump(stiff) < 0.85 * jump(base), (jump(stiff), jump(base))
-    no_rays = "ray_share = 0.0\nforce_scale = 5e-5"
-    monkeypatch.setattr(TissueSprings, "poisson", 0.0)
+    no_rays = "ray_share = 0.0\nforce_scale = 5e-5\npoisson = 0.0"
     _, base, _ = solve(model, plan_text(loading=no_rays))
     _, stiff, _ = solve(model, plan_text(alpha=0.1, loading=no_rays))
     still, moving = scene.free_vertex & ~scene.moving_skull, scene.free_vertex & scene.moving_skull
@@ -553,8 +551,7 @@ def test_tissue_columns_draw_the_stretched_skin_in(model, monkeypatch):
     assert cols is not None and 1 <= scene.springs.column_iterations < 20
     results = {}
     for nu in (0.3, 0.0):
-        monkeypatch.setattr(TissueSprings, "poisson", nu)
-        s, results[nu], _ = solve(model, plan_text())
+        s, results[nu], _ = solve(model, plan_text(loading=f"poisson = {nu}"))
     assert s.springs.columns is None
     n = np.asarray(model["skin/normals"], float)
     eps = areal_strain_operator(scene.skin0, scene.tris) @ results[0.0].ravel()

@@ -29,6 +29,7 @@ from ..checks import check_solver_options
 from ..log_stages import log_stage
 from ..mpi import collective
 from ..options import SCALAR_PREFIX
+from ..plan import DEFAULT_TISSUE_POISSON
 from .spring_system import BlockSpringSolver, spring_blocks
 from .tissue_columns import TissueColumns
 from .tissue_rays import cast_rays, class_tables, scaled_stiffness
@@ -42,7 +43,7 @@ MIN_SPRING_LENGTH_MM = 1.0  # a spring to bone right under the skin: its stiffne
 # the tissue columns' Poisson shortening (solvers/surface/tissue_columns.py): nu of the soft tissue, the
 # volumetric reference's default (--poisson), and the fixed point's limit of solves (beyond it: a
 # NumericalError; its tolerance is COLUMN_RTOL_SHARE of the block CG's -ksp_rtol)
-TISSUE_POISSON = 0.45
+TISSUE_POISSON = DEFAULT_TISSUE_POISSON
 COLUMN_MAX_IT = 100
 COLUMN_RTOL_SHARE = 0.1
 COLUMN_DEPTH = 5          # the fixed point's Anderson mixing: its last iterates kept
@@ -190,13 +191,13 @@ class TissueSprings(SpringModel):
     name = "tissue"
     options_prefix = SCALAR_PREFIX
     keeps_step_one = True
-    poisson = TISSUE_POISSON     # nu of the tissue columns (0: no columns, the springs alone)
     # the model's datasets the rays need
     RAY_DATASETS = ("tissue/labels", "tissue/names", "tissue/stiffness", "skin/normals")
 
     def __init__(self, scene, model, mpicomm):
         super().__init__(scene, model, mpicomm)
         self.loading = scene.plan.loading
+        self.poisson = self.loading.poisson
         self.block_solver = None
         with log_stage("facepetsc: rays"):
             self.rays = self.tissue_rays(model, mpicomm)  # set-up, not part of a step's time
