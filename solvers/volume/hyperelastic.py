@@ -611,6 +611,7 @@ class VoxelHyperelastic(VoxelElasticity):
                 box[self._free_own], dups = self._split(x)
                 self.state = self.gather_boxes(box)
                 self.dup_state = dups
+        record["accepted"] = bool(ok)   # a cut increment stays in the history, marked
         self._trial = x if not ok else None
         if ok:
             x.destroy()

@@ -234,7 +234,9 @@ def _steps(scene, model, plan, free, bone, options, table, job, say, t_start):
         if scene.material != "linear":
             data["newton_history"] = newton_history(s.history)
             info.update(increments=len(s.history), newton_iterations=sum(r["iterations"] for r in s.history),
-                        snes_reason=s.reason, min_j=min(r["min_j"] for r in s.history))
+                        snes_reason=s.reason,
+                        # the answer's smallest J: over the increments kept, not those cut and retried
+                        min_j=min(r["min_j"] for r in s.history if r.get("accepted", True)))
             say(f"  step {k}/{steps}: {len(s.history)} load increment(s), {info['newton_iterations']} Newton "
                 f"iterations ({s.reason}), smallest J {info['min_j']:.3f}")
             contact = s.contact_state()
