@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from petsc4py import PETSc
 from petsc_testing import petsc_options, run_on_three_ranks
-from test_volume import boundary_nodes, hole_nodes, layered_block, node_grid, shape_nodes
+from test_volume import boundary_nodes, hole_nodes, l2_error, layered_block, node_grid, shape_nodes
 
 from facepetsc import hex8
 from facepetsc.errors import NumericalError
@@ -273,16 +273,7 @@ def mms_body_force(mu, kappa, step=1e-5):
 
 def mms_l2_error(u, n):
     """Relative L2 error of the trilinear node field u on the n^3 unit-cube grid against mms_field."""
-    h = 1.0 / n
-    offsets, weights = hex8.load_rule((h, h, h), 3)
-    values = hex8.shape_values(2 * offsets / h - 1)
-    k, j, i = np.meshgrid(np.arange(n), np.arange(n), np.arange(n), indexing="ij")
-    ijk = np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1)
-    corners = ijk[:, None, :] + hex8.CORNERS
-    uh = np.einsum("qa,eac->eqc", values, u[corners[..., 2], corners[..., 1], corners[..., 0]])
-    exact = mms_field((ijk[:, None, :] * h + offsets).reshape(-1, 3))[0].reshape(uh.shape)
-    w = weights.sum(axis=1)
-    return np.sqrt(np.einsum("q,eqc->", w, (uh - exact) ** 2) / np.einsum("q,eqc->", w, exact ** 2))
+    return l2_error(u, n, lambda p: mms_field(p)[0])
 
 
 def test_manufactured_gradient_is_the_fields_gradient():

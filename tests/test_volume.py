@@ -129,8 +129,8 @@ def mms_force(mu, lam):
     return force
 
 
-def l2_error(u, n):
-    """Relative L2 error of the trilinear field u (nodes of an n^3 unit-cube grid)."""
+def l2_error(u, n, exact_at=mms_exact):
+    """Relative L2 error of the trilinear field u (nodes of an n^3 unit-cube grid) against exact_at(points)."""
     h = 1.0 / n
     offsets, weights = hex8.load_rule((h, h, h), 3)
     values = hex8.shape_values(2 * offsets / h - 1)
@@ -138,7 +138,7 @@ def l2_error(u, n):
     ijk = np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1)
     corners = ijk[:, None, :] + hex8.CORNERS
     uh = np.einsum("qa,eac->eqc", values, u[corners[..., 2], corners[..., 1], corners[..., 0]])
-    exact = mms_exact((ijk[:, None, :] * h + offsets).reshape(-1, 3)).reshape(uh.shape)
+    exact = exact_at((ijk[:, None, :] * h + offsets).reshape(-1, 3)).reshape(uh.shape)
     w = weights.sum(axis=1)
     return np.sqrt(np.einsum("q,eqc->", w, (uh - exact) ** 2) / np.einsum("q,eqc->", w, exact ** 2))
 

@@ -341,6 +341,17 @@ class VoxelElasticity:
 
     # ------------------------------------------------------------ solve
 
+    def _prescribed_nodes(self, prescribed):
+        """(the prescribed nodes as a bool grid, whether they differ from the assembled system's: a new
+        matrix is needed, said in the log); InputError for a grid of the wrong shape."""
+        prescribed = np.asarray(prescribed, dtype=bool)
+        if prescribed.shape != self.node_shape:
+            raise InputError(f"prescribed nodes: shape {prescribed.shape}, expected {self.node_shape}")
+        changed = self.mat is None or not np.array_equal(prescribed, self._prescribed)
+        if changed:
+            self._say(f"assembling {self.nelements} hexahedra, {self.mpicomm.size} rank(s)")
+        return prescribed, changed
+
     def solve(self, prescribed, values, slip_values=None):
         """The displacement for these prescribed nodes (collective). Nodes touching no
         element must be prescribed (their rows are empty). Later solves with the same
@@ -357,11 +368,8 @@ class VoxelElasticity:
             iterations, residual and timings describe the solve.
         """
         t0 = time.perf_counter()
-        prescribed = np.asarray(prescribed, dtype=bool)
-        if prescribed.shape != self.node_shape:
-            raise InputError(f"prescribed nodes: shape {prescribed.shape}, expected {self.node_shape}")
-        if self.mat is None or not np.array_equal(prescribed, self._prescribed):
-            self._say(f"assembling {self.nelements} hexahedra, {self.mpicomm.size} rank(s)")
+        prescribed, changed = self._prescribed_nodes(prescribed)
+        if changed:
             with log_stage("facepetsc: assembly"):
                 self._build(prescribed)
         with log_stage("facepetsc: assembly"):

@@ -509,11 +509,8 @@ class VoxelHyperelastic(VoxelElasticity):
         fraction f (the others ignored). Raises InversionError or NumericalError when no
         increment, however cut, converges to a state with J > 0 everywhere."""
         t0 = time.perf_counter()
-        prescribed = np.asarray(prescribed, dtype=bool)
-        if prescribed.shape != self.node_shape:
-            raise InputError(f"prescribed nodes: shape {prescribed.shape}, expected {self.node_shape}")
-        if self.mat is None or not np.array_equal(prescribed, self._prescribed):
-            self._say(f"assembling {self.nelements} hexahedra, {self.mpicomm.size} rank(s)")
+        prescribed, changed = self._prescribed_nodes(prescribed)
+        if changed:
             with log_stage("facepetsc: assembly"):
                 if self.snes is not None:
                     self.snes.destroy()
