@@ -1,4 +1,4 @@
-"""Helpers the PETSc tests share: options set for one block, boundary DOFs, a 3-rank run."""
+"""Helpers the PETSc tests share: options set for one block, files every rank sees, boundary DOFs, a 3-rank run."""
 import contextlib
 import os
 import subprocess
@@ -19,6 +19,19 @@ def petsc_options(**values):
     finally:
         for key in values:
             opts.delValue(key)
+
+
+def shared_files(folder, names, texts=None):
+    """The paths of `names` in rank 0's `folder`, the same on every rank (a job on all ranks reads and
+    writes one file), once rank 0 has written `texts` ({name: text}) there."""
+    comm = PETSc.COMM_WORLD.tompi4py()
+    folder = comm.bcast(str(folder), root=0)
+    if comm.rank == 0:
+        for name, text in (texts or {}).items():
+            with open(os.path.join(folder, name), "w") as f:
+                f.write(text)
+    comm.barrier()
+    return [os.path.join(folder, name) for name in names]
 
 
 def boundary_dofs(dm):

@@ -8,6 +8,7 @@ import h5py
 import numpy as np
 import pytest
 from petsc4py import PETSc
+from petsc_testing import shared_files
 from test_basis import MANDIBLE, plan_text
 
 from facepetsc import cli
@@ -165,12 +166,7 @@ def test_the_members_are_drawn_from_their_ranges():
 
 def test_simulate_band_adds_the_band_to_an_ordinary_result(model_path, tmp_path):
     model_path = COMM.bcast(model_path, root=0)
-    folder = COMM.bcast(str(tmp_path), root=0)
-    plan, plain, banded = (os.path.join(folder, n) for n in ("p.toml", "plain.h5", "band.h5"))
-    if COMM.rank == 0:
-        with open(plan, "w") as f:
-            f.write(PLAN)
-    COMM.barrier()
+    plan, plain, banded = shared_files(tmp_path, ("p.toml", "plain.h5", "band.h5"), {"p.toml": PLAN})
     assert cli.main(["simulate", model_path, "--plan", plan, "--out", plain, "-q"]) == 0
     assert cli.main(["simulate", model_path, "--plan", plan, "--band", "3", "--out", banded, "-q"]) == 0
     with ResultFile(plain) as a, ResultFile(banded) as b:
@@ -190,12 +186,7 @@ def test_simulate_band_adds_the_band_to_an_ordinary_result(model_path, tmp_path)
 def test_the_report_shows_the_band_map_and_the_landmark_intervals(model_path, tmp_path):
     import re
     model_path = COMM.bcast(model_path, root=0)
-    folder = COMM.bcast(str(tmp_path), root=0)
-    plan, banded, page = (os.path.join(folder, n) for n in ("p.toml", "band.h5", "r.html"))
-    if COMM.rank == 0:
-        with open(plan, "w") as f:
-            f.write(PLAN)
-    COMM.barrier()
+    plan, banded, page = shared_files(tmp_path, ("p.toml", "band.h5", "r.html"), {"p.toml": PLAN})
     assert cli.main(["simulate", model_path, "--plan", plan, "--band", "4", "--out", banded, "-q"]) == 0
     if COMM.rank == 0:
         assert cli.main(["report", banded, "--out", page, "-q"]) == 0
@@ -209,12 +200,7 @@ def test_the_report_shows_the_band_map_and_the_landmark_intervals(model_path, tm
 def test_a_result_without_a_band_has_no_band_map(model_path, tmp_path):
     from facepetsc.outputs.render import render_band
     model_path = COMM.bcast(model_path, root=0)
-    folder = COMM.bcast(str(tmp_path), root=0)
-    plan, plain = os.path.join(folder, "p.toml"), os.path.join(folder, "plain.h5")
-    if COMM.rank == 0:
-        with open(plan, "w") as f:
-            f.write(PLAN)
-    COMM.barrier()
+    plan, plain = shared_files(tmp_path, ("p.toml", "plain.h5"), {"p.toml": PLAN})
     assert cli.main(["simulate", model_path, "--plan", plan, "--out", plain, "-q"]) == 0
     with pytest.raises(InputError, match="no /band"):
         render_band(plain, os.path.join(str(tmp_path), "b.png"))

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import synthetic_face as sf
 from petsc4py import PETSc
+from petsc_testing import shared_files
 
 from facepetsc import cli
 from facepetsc.errors import InputError
@@ -185,12 +186,7 @@ def test_plan_fit_in_the_clinical_frame_equals_the_turned_model_fit(model_path, 
 
     from facepetsc.solvers.surface.basis import read_basis
     model_path = COMM.bcast(model_path, root=0)
-    folder = COMM.bcast(str(tmp_path), root=0)
-    plan, basis = os.path.join(folder, "b.toml"), os.path.join(folder, "b.h5")
-    if COMM.rank == 0:
-        with open(plan, "w") as f:
-            f.write(BASIS_TWO)
-    COMM.barrier()
+    plan, basis = shared_files(tmp_path, ("b.toml", "b.h5"), {"b.toml": BASIS_TWO})
     assert cli.main(["basis", model_path, "--plan", plan, "--out", basis, "-q"]) == 0
     b = read_basis(basis)
     assert "clinical_anterior" in b.attrs
@@ -201,13 +197,13 @@ def test_plan_fit_in_the_clinical_frame_equals_the_turned_model_fit(model_path, 
         for key, args in (("default", ["--target", "Ls=2,-0.5,0.3"]),
                           ("clinical", ["--frame", "clinical", "--target", "Ls=2,-0.5,0.3"]),
                           ("model", ["--frame", "model", "--target", f"Ls={g[0]!r},{g[1]!r},{g[2]!r}"])):
-            out = os.path.join(folder, f"{key}.toml")
+            out = os.path.join(tmp_path, f"{key}.toml")   # rank 0: its own folder
             assert cli.main(["plan", "fit", basis, *args, "--segments", "maxilla", "--out", out, "-q"]) == 0
             outs[key] = _fit_transforms(open(out).read())["maxilla"]
         for key in ("default", "clinical"):
             np.testing.assert_allclose(outs[key], outs["model"], atol=1e-6)
         assert np.abs(outs["model"] - np.eye(4)).max() > 0.1
-        assert "clinical forward, up, left [2, -0.5, 0.3]" in open(os.path.join(folder, "clinical.toml")).read()
+        assert "clinical forward, up, left [2, -0.5, 0.3]" in open(os.path.join(tmp_path, "clinical.toml")).read()
     COMM.barrier()
 
 
@@ -215,8 +211,7 @@ def test_plan_new_advance_3_is_reported_3_mm_forward(model_path, tmp_path, capsy
     """`plan new --advance 3` on the phantom, simulated: the segment's translation and every bone landmark it
     carries are 3 mm forward and 0 up in the clinical frame; the plan text says advance 3.0 mm only."""
     model_path = COMM.bcast(model_path, root=0)
-    folder = COMM.bcast(str(tmp_path), root=0)
-    plan, result = os.path.join(folder, "p.toml"), os.path.join(folder, "r.h5")
+    plan, result = shared_files(tmp_path, ("p.toml", "r.h5"))
     if COMM.rank == 0:
         assert cli.main(["plan", "new", model_path, "--preset", "lefort1", "--advance", "3", "--out", plan,
                          "-q"]) == 0

@@ -2,12 +2,11 @@
 met by the bone move that made them (0.05 mm / 0.1 degrees), bounds and the allowed
 segments hold, and `facepetsc plan fit` writes an ordinary plan whose simulation gives
 the targets to the reported residual."""
-import os
 
 import numpy as np
 import pytest
 from petsc4py import PETSc
-from petsc_testing import petsc_options
+from petsc_testing import petsc_options, shared_files
 from scipy.spatial.transform import Rotation
 from test_basis import BASIS_TWO, MANDIBLE, MAXILLA, TIGHT_RTOL, full_dofs, plan_text
 
@@ -93,12 +92,8 @@ def test_targets_are_read_by_abbreviation_csv_name_and_vertex(tight_basis):
 
 def test_plan_fit_writes_a_plan_that_gives_the_target(model_path, tmp_path):
     model_path = COMM.bcast(model_path, root=0)
-    folder = COMM.bcast(str(tmp_path), root=0)
-    plan, basis, fitted, result = (os.path.join(folder, n) for n in ("b.toml", "b.h5", "fit.toml", "r.h5"))
-    if COMM.rank == 0:
-        with open(plan, "w") as f:
-            f.write(BASIS_TWO)
-    COMM.barrier()
+    plan, basis, fitted, result = shared_files(tmp_path, ("b.toml", "b.h5", "fit.toml", "r.h5"),
+                                               {"b.toml": BASIS_TWO})
     assert cli.main(["basis", model_path, "--plan", plan, "--out", basis, "-q"]) == 0
     if COMM.rank == 0:
         assert cli.main(["plan", "fit", basis, "--frame", "model", "--target", "Ls=0,-2,0.5", "--segments", "maxilla",

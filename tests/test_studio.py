@@ -7,6 +7,7 @@ import os
 import numpy as np
 import pytest
 from petsc4py import PETSc
+from petsc_testing import shared_files
 from test_basis import BASIS_TWO
 
 from facepetsc import cli
@@ -21,17 +22,14 @@ COMM = PETSc.COMM_WORLD.tompi4py()
 @pytest.fixture(scope="module")
 def studio(model_path, tmp_path_factory):
     model_path = COMM.bcast(model_path, root=0)
-    folder = COMM.bcast(str(tmp_path_factory.mktemp("studio")), root=0)
-    plan, basis, page = (os.path.join(folder, n) for n in ("b.toml", "b.h5", "studio.html"))
-    if COMM.rank == 0:
-        with open(plan, "w") as f:
-            f.write(BASIS_TWO)
-    COMM.barrier()
+    # mktemp on every rank; rank 0's folder is the one used
+    plan, basis, page = shared_files(tmp_path_factory.mktemp("studio"), ("b.toml", "b.h5", "studio.html"),
+                                     {"b.toml": BASIS_TWO})
     assert cli.main(["basis", model_path, "--plan", plan, "--out", basis, "-q"]) == 0
     if COMM.rank == 0:
         assert cli.main(["studio", basis, "--out", page, "-q"]) == 0
     COMM.barrier()
-    return {"basis": basis, "html": page, "folder": folder}
+    return {"basis": basis, "html": page, "folder": os.path.dirname(basis)}
 
 
 def test_the_studio_is_one_offline_file(studio):
