@@ -29,21 +29,18 @@ from ..checks import check_solver_options
 from ..log_stages import log_stage
 from ..mpi import collective
 from ..options import SCALAR_PREFIX
-from ..plan import DEFAULT_TISSUE_POISSON
 from .spring_system import BlockSpringSolver, spring_blocks
 from .tissue_columns import TissueColumns
 from .tissue_rays import cast_rays, class_tables, scaled_stiffness
 
 __all__ = ["SpringTerms", "SpringModel", "PaperForces", "CoupledSprings", "TissueSprings", "SPRING_MODEL",
-           "MIN_SPRING_LENGTH_MM", "TISSUE_POISSON", "COLUMN_MAX_IT"]
+           "MIN_SPRING_LENGTH_MM", "COLUMN_MAX_IT"]
 
 log = get_logger(__name__)
 
 MIN_SPRING_LENGTH_MM = 1.0  # a spring to bone right under the skin: its stiffness ~ 1 / l stays bounded
-# the tissue columns' Poisson shortening (solvers/surface/tissue_columns.py): nu of the soft tissue, the
-# volumetric reference's default (--poisson), and the fixed point's limit of solves (beyond it: a
-# NumericalError; its tolerance is COLUMN_RTOL_SHARE of the block CG's -ksp_rtol)
-TISSUE_POISSON = DEFAULT_TISSUE_POISSON
+# the tissue columns' fixed point (solvers/surface/tissue_columns.py; their nu is the plan's loading.poisson):
+# its limit of solves (beyond it: a NumericalError; its tolerance is COLUMN_RTOL_SHARE of the block CG's -ksp_rtol)
 COLUMN_MAX_IT = 100
 COLUMN_RTOL_SHARE = 0.1
 COLUMN_DEPTH = 5          # the fixed point's Anderson mixing: its last iterates kept
