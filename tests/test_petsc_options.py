@@ -79,13 +79,15 @@ def test_monitor_and_view_reach_the_tissue_models_cg(model_path, tmp_path, capfd
     assert simulate(model_path, plan_file(tmp_path, steps=2), out,
                     "-ksp_monitor", "-ksp_converged_reason", "-ksp_view") == 0
     text = capfd.readouterr().out
-    # one CG solve per entry of the steps' ksp_iterations (the tissue columns' fixed point makes several)
+    # one solve per entry of the steps' ksp_iterations (one per step: GMRES on the coupled system,
+    # the tissue columns' load in its operator)
     solves = sum(len(json.loads(opts_step(out, "ksp_iterations", k))) for k in (1, 2))
     if RANK == 0:
         assert "KSP Residual norm" in text
-        assert solves >= 2 and text.count("Linear solve converged due to CONVERGED_RTOL") == solves
+        assert solves == 2 and text.count("Linear solve converged due to CONVERGED_RTOL") == solves
         view = text[text.index("KSP Object:"):]
-        assert re.match(r"KSP Object: \d+ MPI process(es)?\n  type: cg\n", view), view[:200]
+        assert re.match(r"KSP Object: \d+ MPI process(es)?\n  type: gmres\n", view), view[:200]
+        assert "right preconditioning" in view[:1000] and "UNPRECONDITIONED norm" in view[:1000]
         pc = view.index("PC Object:")
         assert "type: python" in view[pc:pc + 200]
         nested = view.index("KSP Object: (scalar_)")
@@ -105,7 +107,7 @@ def test_ksp_rtol_reaches_the_tissue_models_cg_and_the_result_records_both_solve
         assert float(opts["ksp_rtol"]) == float(rtol)
         iterations[rtol] = int(np.sum(json.loads(opts_step(out, "ksp_iterations"))))
     assert iterations["1e-10"] > iterations["1e-5"], iterations
-    assert (opts["ksp_type"], opts["pc_type"]) == ("cg", "python")
+    assert (opts["ksp_type"], opts["pc_type"]) == ("gmres", "python")   # the coupled system (the columns)
     assert (opts["scalar_ksp_type"], opts["scalar_pc_type"]) == ("preonly", "cholesky")
     assert opts["scalar_pc_factor_mat_solver_type"] == "mumps" and opts["scalar_mat_mumps_icntl_7"] == "2"
     assert opts["facepetsc_spring_reuse_factor"] == "true"
@@ -147,9 +149,9 @@ def test_options_files_do_what_the_readme_says_on_every_model(model_path, tmp_pa
             assert "never used" not in err, (name, model, err)
             opts = recorded_options(out)
             assert prefix + "ksp_atol" in opts    # the solve's settings as set up, under its prefix
-            if model == "tissue":                 # the answer's CG (FGMRES around an iterative scalar solve)
+            if model == "tissue":                 # the answer's GMRES (FGMRES around an iterative scalar solve)
                 direct = given["pc_type"] == "cholesky"
-                assert (opts["ksp_type"], opts["pc_type"]) == ("cg" if direct else "fgmres", "python"), opts
+                assert (opts["ksp_type"], opts["pc_type"]) == ("gmres" if direct else "fgmres", "python"), opts
             for key in ("ksp_type", "pc_type", "pc_factor_mat_solver_type", "ksp_rtol"):
                 if key in given:
                     assert float(opts[prefix + key]) == float(given[key]) if key == "ksp_rtol" \
@@ -205,7 +207,7 @@ def test_help_lists_facepetsc_options_and_the_prefixes(model_path, tmp_path):
     text = proc.stdout
     assert "-facepetsc_spring_local_ratio <0.15>: tissue model:" in text
     assert "-facepetsc_spring_reuse_factor <true>:" in text and "-facepetsc_backward_error_tol <1e-12>:" in text
-    assert "-ksp_type <now cg" in text and "-scalar_pc_type <now cholesky" in text
+    assert "-ksp_type <now gmres" in text and "-scalar_pc_type <now cholesky" in text
     assert re.search(r"-scalar_\*\s+surface, spring model tissue \(default\): nested in that PC", text)
     proc = subprocess.run(["facepetsc", "simulate", "--help"], env=ENV, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0

@@ -90,7 +90,7 @@ def direct_block_solve(step):
 def column_load_matrix(step, n):
     """The tissue columns' load S_i delta_i(d) (solvers/surface/tissue_columns.py) as a matrix on
     the free DOFs (3 i + c), assembled from its parts: a load linear in the answer, which the
-    tissue model solves by a fixed point and this test directly."""
+    tissue model applies in its GMRES operator (tissue_columns.ColumnLoad) and this test as a matrix."""
     cols, blocks = step["columns"], step["blocks"]
     nv = cols.nv
     # delta (nv, 3) = N d: row 3 r + c of N is -factor_r n_rc (mean @ strain)[r]

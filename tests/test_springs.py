@@ -543,16 +543,20 @@ def test_areal_strain_of_a_rotated_curved_skin_is_zero(model):
 def test_tissue_columns_draw_the_stretched_skin_in(model, monkeypatch):
     """The lower-jaw plan on the phantom: with the columns (nu 0.45) skin the move stretches is
     drawn inwards against the springs alone (nu 0), by about p h eps where the springs dominate;
-    a softer Poisson ratio draws it in less; the fixed point converges in a few iterations; nu 0
-    is the springs alone exactly (no columns built)."""
+    a softer Poisson ratio draws it in less; the coupled system is one Krylov solve (GMRES, its
+    load in the operator) of a few iterations more than the springs alone; nu 0 is the springs
+    alone exactly (no columns built, CG)."""
     from facepetsc.solvers.surface.tissue_columns import areal_strain_operator
-    scene, with_columns, _ = solve(model, plan_text())
+    scene, with_columns, infos = solve(model, plan_text())
     cols = scene.springs.columns
-    assert cols is not None and 1 <= scene.springs.column_iterations < 20
+    assert cols is not None
     results = {}
     for nu in (0.3, 0.0):
-        s, results[nu], _ = solve(model, plan_text(loading=f"poisson = {nu}"))
+        s, results[nu], alone = solve(model, plan_text(loading=f"poisson = {nu}"))
     assert s.springs.columns is None
+    # one solve each; the columns cost iterations, not solves
+    assert len(infos[0]["ksp_iterations"]) == len(alone[0]["ksp_iterations"]) == 1
+    assert alone[0]["ksp_iterations"][0] <= infos[0]["ksp_iterations"][0] < 3 * alone[0]["ksp_iterations"][0] + 5
     n = np.asarray(model["skin/normals"], float)
     eps = areal_strain_operator(scene.skin0, scene.tris) @ results[0.0].ravel()
     stretched = scene.free_vertex & (eps > 0.02)
@@ -565,9 +569,29 @@ def test_tissue_columns_draw_the_stretched_skin_in(model, monkeypatch):
     assert np.all(with_columns[~scene.free_vertex] == 0.0)
 
 
-def test_tissue_columns_that_do_not_converge_are_reported(model, monkeypatch):
-    """A fixed point stopped before it converges is a NumericalError naming it, not an answer."""
-    from facepetsc.solvers.surface import springs as spring_models
-    monkeypatch.setattr(spring_models, "COLUMN_MAX_IT", 1)
-    with pytest.raises(NumericalError, match="tissue columns"):
-        solve(model, plan_text())
+def test_tissue_columns_that_do_not_converge_are_reported(model):
+    """A coupled solve stopped before it converges (-ksp_max_it 2) is a NumericalError naming the
+    system with the tissue columns, not an answer."""
+    with petsc_options(ksp_max_it=2):
+        with pytest.raises(NumericalError, match="with the tissue columns did not converge"):
+            solve(model, plan_text())
+
+
+def test_tissue_columns_equal_a_direct_solve_of_the_coupled_system(model, comm):
+    """The coupled system (P (x) I_3 + S - s_bar I - L) d = f, L the columns' load, recorded from the
+    phantom's lower-jaw step and solved by SciPy's SuperLU (the load assembled as a matrix from the
+    columns' parts, no PETSc, no Krylov): GMRES's answer within 1e-4 mm on 1 and 2 ranks, and the
+    springs alone (the same system without L) more than 0.01 mm away (the load matters)."""
+    from test_speed_invariants import Recorder, direct_block_solve
+    scene = Scene(model, parse_plan(plan_text()), comm=comm)
+    rec = Recorder(scene.springs)
+    list(scene.steps())
+    scene.close()
+    step = rec.steps[0]
+    assert step["columns"] is not None
+    exact = direct_block_solve(step)
+    alone = direct_block_solve(dict(step, columns=None))
+    assert np.abs(exact).max() > 1.0
+    err = np.abs(step["x"] - exact).max()
+    assert err < 1e-4, err
+    assert np.abs(alone - exact).max() > 0.01

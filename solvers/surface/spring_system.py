@@ -10,7 +10,8 @@ no longer decouple:
     (K (x) I_3 + S) d = f,
 
 K the scalar C1 stiffness (one matrix for x, y and z). The block system is
-solved by a PETSc KSP (CG by default) on a shell matrix: the solve that gives
+solved by a PETSc KSP (CG by default; GMRES with the tissue columns, below)
+on a shell matrix: the solve that gives
 the answer, so it takes the un-prefixed options (``-ksp_rtol 1e-9
 -ksp_monitor -ksp_view``; solvers/options.py). It is preconditioned by the
 scalar system's factorisation of P = K + s_bar,
@@ -45,6 +46,17 @@ Z their unit vectors (three components each): symmetric positive definite,
 so CG keeps its guarantees. Measured: the seed's scene 46 of 1444 spring
 vertices, 18 -> 11 iterations; the 39k face 480 of 19.7k, 18 -> 14.
 
+With the tissue columns (solvers/surface/tissue_columns.py) the springs pull
+towards bone ends moved by a shortening linear in the skin's displacement,
+a load L d: the coupled system (K (x) I_3 + S - L) d = f is unsymmetric, L
+(a ColumnLoad) is part of the shell operator, and the KSP is GMRES by default,
+preconditioned on the right by the same M (its residual is then the true
+one), restarted only after COUPLED_RESTART iterations, with the default
+-ksp_rtol COUPLED_RTOL (1e-6: at 1e-5 the skin was up to 6.4e-4 mm from a
+direct solve of the coupled system, at 1e-6 5e-5 mm; measured,
+tests/test_speed_invariants.py's systems). Every option stays PETSc's:
+-ksp_type, -ksp_gmres_restart, -ksp_rtol.
+
 Building the 3N x 3N matrix and factoring it instead costs 6-8 times the
 scalar factorisation (measured: 8.2 s against 1.3 s on the 39k-triangle face,
 0.19-0.33 s against 0.035 s on the seed's scene, one rank).
@@ -60,9 +72,13 @@ from ..log_stages import log_stage
 from ..options import knob
 
 __all__ = ["BlockSpringSolver", "LocalLevel", "spring_blocks", "vertex_sums", "local_equilibrium", "DEFAULT_RTOL",
-           "RESIDUAL_TOL"]
+           "COUPLED_RTOL", "RESIDUAL_TOL"]
 
 DEFAULT_RTOL = 1e-5
+# with the tissue columns (a coupling operator): the coupled system is less well conditioned (at the
+# same rtol 2-4 times the error in the skin, measured), so its default -ksp_rtol is a tenth
+COUPLED_RTOL = 1e-6
+COUPLED_RESTART = 200
 # the block CG's true relative residual passes at this level whatever its rtol (check_residual's at_least)
 RESIDUAL_TOL = 1e-6
 
@@ -147,8 +163,9 @@ class BlockSpringSolver:
     products with P and its factor take the three columns at once (MatMatMult,
     MatMatSolve) through dense matrices that share that memory."""
 
-    def __init__(self, system, options_prefix=""):
+    def __init__(self, system, options_prefix="", coupling=None):
         self.system = system
+        self.coupling = coupling   # the tissue columns' load (tissue_columns.ColumnLoad), or None
         n, N = system.nlocal, system.nfree
         self.mat = PETSc.Mat().createPython(((3 * n, 3 * N), (3 * n, 3 * N)), context=_Operator(self),
                                             comm=system.comm)
@@ -157,13 +174,20 @@ class BlockSpringSolver:
         if options_prefix:
             self.ksp.setOptionsPrefix(options_prefix)
         self.ksp.setOperators(self.mat)
-        # a direct scalar solve is a fixed preconditioner (CG); an iterative one is not (FGMRES)
+        # a direct scalar solve is a fixed preconditioner (CG; GMRES with the columns, whose load
+        # makes the operator unsymmetric); an iterative one is not (FGMRES)
         direct = PETSc.Options().getString(system.options_prefix + "pc_type", "cholesky") in ("cholesky", "lu")
-        self.ksp.setType("cg" if direct else "fgmres")
+        self.ksp.setType(("gmres" if coupling is not None else "cg") if direct else "fgmres")
+        if coupling is not None or not direct:
+            # preconditioned on the right: GMRES's residual is the true one; restarts only past
+            # COUPLED_RESTART (its Krylov vectors are allocated as they are needed)
+            self.ksp.setPCSide(PETSc.PC.Side.RIGHT)
+            self.ksp.setGMRESRestart(COUPLED_RESTART)
         # stop on the true residual's norm (CG has it at no cost), the one checked after the solve
         self.ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
         # CG on an SPD system does not diverge: its residual may grow for a while (dtol off)
-        self.ksp.setTolerances(rtol=DEFAULT_RTOL, atol=0.0, divtol=1e30, max_it=1000)
+        rtol = DEFAULT_RTOL if coupling is None else COUPLED_RTOL
+        self.ksp.setTolerances(rtol=rtol, atol=0.0, divtol=1e30, max_it=1000)
         pc = self.ksp.getPC()
         pc.setType("python")
         pc.setPythonContext(_Preconditioner(self))
@@ -202,6 +226,8 @@ class BlockSpringSolver:
         self.rows, vert = rows[with_springs], vert[with_springs]
         self.blocks = vertex_blocks[vert]
         self.excess = self.blocks - shift[vert][:, None, None] * np.eye(3)
+        if self.coupling is not None:
+            self.coupling.set_blocks(vertex_blocks)
         self.local = LocalLevel.build(sys_, self.rows, self.blocks, self.excess, self.local_ratio)
 
     # ------------------------------------------------------------ the two shells
@@ -220,6 +246,8 @@ class BlockSpringSolver:
             self.system.mat.matMult(self.x_dense, self.product)
         Y = self.product.getDenseArray()
         Y[self.rows] += np.einsum("nij,nj->ni", self.excess, self.x_columns[self.rows])
+        if self.coupling is not None:
+            self.coupling.subtract(self.x_columns, Y)
         y.array[:] = Y.T.ravel()
 
     def apply_preconditioner(self, x, y):
@@ -285,16 +313,22 @@ class BlockSpringSolver:
             x.array[:] = np.asarray(guess, float).T.ravel()
             # the guess's energy 1/2 x.Ax - b.x against none's (0): CG minimises it, so a
             # guess with the lower energy starts closer (its residual may well be larger:
-            # the springs' equilibrium with flat derivative DOFs)
+            # the springs' equilibrium with flat derivative DOFs); GMRES (the coupled,
+            # unsymmetric system) minimises the residual: the guess's against b's
             ax = self._product(x)
-            if not 0.5 * x.dot(ax) - b.dot(x) < 0.0:
+            if self.coupling is None:
+                worse = not 0.5 * x.dot(ax) - b.dot(x) < 0.0
+            else:
+                ax.aypx(-1.0, b)
+                worse = not ax.norm() < b.norm()
+            if worse:
                 x.set(0.0)
             ax.destroy()
             self.ksp.setInitialGuessNonzero(True)
             self.ksp.solve(b, x)
             self.iterations = self.ksp.getIterationNumber()
             self.reason = ksp_reason_name(self.ksp.getConvergedReason())
-            check_converged(self.ksp, "the block-3 spring system")
+            check_converged(self.ksp, self.what)
             r = self._product(x)
             r.aypx(-1.0, b)  # r = b - A x
             rr, bb = r.norm(), b.norm()
@@ -317,7 +351,12 @@ class BlockSpringSolver:
         (solvers/checks.py check_residual: slack x rtol, here at least RESIDUAL_TOL): CG's
         recursive residual can drift from it, and a preconditioned norm
         (-ksp_norm_type preconditioned) can hide it."""
-        check_residual(self.ksp, rr, bb, self.reason, at_least=RESIDUAL_TOL, what="the block-3 spring system")
+        check_residual(self.ksp, rr, bb, self.reason, at_least=RESIDUAL_TOL, what=self.what)
+
+    @property
+    def what(self):
+        """The system's name in a NumericalError."""
+        return "the block-3 spring system" + (" with the tissue columns" if self.coupling is not None else "")
 
     def destroy(self):
         self.local = None

@@ -22,7 +22,6 @@ from scipy.spatial import cKDTree
 
 from facepetsc import mesh as meshlib
 from facepetsc.ct_frame import CTFrame
-from facepetsc.errors import NumericalError
 from facepetsc.log import get_logger
 
 from ..checks import check_solver_options
@@ -30,24 +29,15 @@ from ..log_stages import log_stage
 from ..mpi import collective
 from ..options import SCALAR_PREFIX
 from .spring_system import BlockSpringSolver, spring_blocks
-from .tissue_columns import TissueColumns
+from .tissue_columns import ColumnLoad, TissueColumns
 from .tissue_rays import cast_rays, class_tables, scaled_stiffness
 
 __all__ = ["SpringTerms", "SpringModel", "PaperForces", "CoupledSprings", "TissueSprings", "SPRING_MODEL",
-           "MIN_SPRING_LENGTH_MM", "COLUMN_MAX_IT"]
+           "MIN_SPRING_LENGTH_MM"]
 
 log = get_logger(__name__)
 
 MIN_SPRING_LENGTH_MM = 1.0  # a spring to bone right under the skin: its stiffness ~ 1 / l stays bounded
-# the tissue columns' fixed point (solvers/surface/tissue_columns.py; their nu is the plan's loading.poisson):
-# its limit of solves (beyond it: a NumericalError; its tolerance is COLUMN_RTOL_SHARE of the block CG's -ksp_rtol)
-COLUMN_MAX_IT = 100
-COLUMN_RTOL_SHARE = 0.1
-COLUMN_DEPTH = 5          # the fixed point's Anderson mixing: its last iterates kept
-COLUMN_INEXACT = 0.1      # each of its solves to this share of the fixed point's last change
-COLUMN_START_RTOL = 0.01  # the first solve (the springs alone), a start
-COLUMN_RTOL_FLOOR = 1e-10  # its tolerance goes no lower (a tighter -ksp_rtol: 1e-8 mm on the skin, measured)
-
 
 class SpringTerms:
     """What a spring model adds to one step's system.
@@ -183,8 +173,8 @@ class TissueSprings(SpringModel):
     (and per moving segment), so each step's blocks and loads take no pass over the
     springs, and the tissue columns under the free skin (solvers/surface/tissue_columns.py;
     None when `poisson` is 0 or the model has no skin normals): the springs pull towards
-    their bone ends moved by the column's Poisson shortening, a load that depends on the
-    answer, solved by a fixed-point iteration of the block solve."""
+    their bone ends moved by the column's Poisson shortening, a load linear in the answer,
+    part of the block operator (one GMRES solve of the coupled system)."""
     name = "tissue"
     options_prefix = SCALAR_PREFIX
     keeps_step_one = True
@@ -203,7 +193,6 @@ class TissueSprings(SpringModel):
             self.class_inverse = class_tables(model["tissue/names"], model["tissue/stiffness"])[0]
         self.sums = self._spring_sums()
         self.columns = self.tissue_columns(model)
-        self.column_iterations = 0
 
     @classmethod
     def check_solver_options(cls, size):
@@ -362,113 +351,25 @@ class TissueSprings(SpringModel):
         return on_value_dofs(self.scene.dofmap, shift, load, blocks=(S, shift))
 
     def solver(self, system):
-        """The block-3 solver on the scalar system, made at its first use."""
+        """The block-3 solver on the scalar system, made at its first use (with the tissue
+        columns' load in its operator when there are columns)."""
         if self.block_solver is None:
             with log_stage("facepetsc: set-up"):
-                self.block_solver = BlockSpringSolver(system)
+                coupling = ColumnLoad(self.columns, system) if self.columns is not None else None
+                self.block_solver = BlockSpringSolver(system, coupling=coupling)
         return self.block_solver
 
     def solve(self, system, terms, rhs, k, d_prev):
-        """The block-3 CG, from the last step's answer scaled to this step's fraction."""
+        """The block-3 solve (CG; GMRES with the columns), from the last step's answer
+        scaled to this step's fraction."""
         solver = self.solver(system)
         solver.set_blocks(*terms.blocks)
         guess = None
         if k > 1:
             # the loads grow with the step's fraction: the last answer, scaled, is close
             guess = system.owned_rows(d_prev * (k / (k - 1)))
-        if self.columns is not None:   # one entry of iterations per block solve of the fixed point
-            x, iterations = self._column_fixed_point(system, solver, terms.blocks[0], rhs, guess)
-            return x, [solver.reason], iterations
         x = solver.solve(rhs, guess)
         return x, [solver.reason], [solver.iterations]
-
-    def _column_fixed_point(self, system, solver, blocks, rhs, guess):
-        """The tissue columns' load S_i delta_i(d) from the last answer, solved again from it,
-        until the load changes by no more than COLUMN_RTOL_SHARE of the block CG's rtol times the
-        right-hand side, each solve at that share of the rtol too (-ksp_rtol: the coupled system's
-        residual, b + L(x) - A x, is then within 0.2 times it). It starts from `guess` (a later
-        step: the last answer scaled, with its load) or from the solve without the load.
-        Collective (the skin is the whole vector on every rank, the norms are summed over the
-        ranks). Returns the answer and the CG iterations of each
-        solve (a list); a NumericalError after COLUMN_MAX_IT."""
-        rtol = solver.ksp.getTolerances()[0]
-        try:
-            with log_stage("facepetsc: solve"):   # the solves, their loads and residuals
-                return self._column_iterations(system, solver, blocks, rhs, guess, rtol)
-        finally:
-            solver.ksp.setTolerances(rtol=rtol)
-
-    def _column_iterations(self, system, solver, blocks, rhs, guess, rtol):
-        nv = self.scene.dofmap.nv
-        nodal = np.zeros((self.scene.dofmap.ndof, 3))
-        comm = system.mpicomm
-
-        def load_at(x):  # the columns' load (owned rows) for the answer x
-            nodal[0:3 * nv:3] = np.einsum("nij,nj->ni", blocks, self.columns.shift(system.full_vector(x)[0:3 * nv:3]))
-            return np.array(system.owned_rows(nodal))
-
-        # the coupled system is less well conditioned than the springs' alone (measured: at the same
-        # rtol 2-4 times the error in the skin): the fixed point goes to COLUMN_RTOL_SHARE of the rtol
-        tol = max(COLUMN_RTOL_SHARE * rtol, COLUMN_RTOL_FLOOR)
-        iterations = []
-        if guess is None:   # a start, from the springs alone, as rough as the first inexact solves
-            solver.ksp.setTolerances(rtol=max(tol, COLUMN_START_RTOL))
-            x = solver.solve(rhs, None)
-            iterations.append(solver.iterations)
-        else:
-            x = guess
-        lx = load_at(x)
-        d_f, d_g, last = [], [], None
-        # how far the start is from the fixed point: its residual in the coupled system
-        change, size = self._residual_norms(solver, x, rhs + lx, comm)
-        for _ in range(COLUMN_MAX_IT):
-            # each solve only as far as the fixed point has come (a tenth of its last change, at most
-            # 0.1), the last ones to its tolerance: an inexact iteration, fewer CG iterations
-            inner = min(max(tol, COLUMN_INEXACT * change / max(size, 1e-300)), 0.1)
-            solver.ksp.setTolerances(rtol=inner)
-            g = solver.solve(rhs + lx, x)
-            iterations.append(solver.iterations)
-            lg = load_at(g)
-            change, size = (float(np.sqrt(v)) for v in comm.allreduce(
-                np.array([np.sum((lg - lx) ** 2), np.sum((rhs + lg) ** 2)])))
-            if not np.isfinite(change):
-                break
-            # b + L(g) - A g: the load's change plus the solve's residual
-            if change <= tol * size and inner <= max(rtol, tol):
-                self.column_iterations = len(iterations)
-                log.debug("tissue columns: %d solves, load change %.1e of %.1e", len(iterations), change, size)
-                return g, iterations
-            # Anderson mixing of the last COLUMN_DEPTH iterates (equivalent to GMRES on this linear
-            # fixed point): x = g - dG gamma, gamma minimising |f - dF gamma|, f = g - x
-            f = (g - x).ravel()
-            if last is not None:
-                d_f.append(f - last[0])
-                d_g.append((g - last[1]).ravel())
-                del d_f[:-COLUMN_DEPTH], d_g[:-COLUMN_DEPTH]
-            last = (f, g)
-            x = g
-            if d_f:
-                F = np.stack(d_f, axis=1)
-                gram, proj = comm.allreduce(F.T @ F), comm.allreduce(F.T @ f)
-                gamma = np.linalg.lstsq(gram, proj, rcond=1e-12)[0]
-                x = g - (np.stack(d_g, axis=1) @ gamma).reshape(g.shape)
-            lx = load_at(x)
-        raise NumericalError(f"the tissue columns' Poisson shortening did not converge: its load still changed by "
-                             f"{change:.3g} (right-hand side {size:.3g}, -ksp_rtol {rtol:g}) after "
-                             f"{len(iterations)} solves")
-
-    @staticmethod
-    def _residual_norms(solver, x, b, comm):
-        """(||b - A x||, ||b||) of the block system over all ranks, x and b the owned rows (nlocal, 3)."""
-        X, Y = solver.mat.createVecs()
-        try:
-            X.array[:] = np.asarray(x, float).T.ravel()
-            solver.mat.mult(X, Y)
-            r = np.asarray(b, float).T.ravel() - Y.array
-        finally:
-            X.destroy()
-            Y.destroy()
-        return tuple(float(np.sqrt(v)) for v in comm.allreduce(np.array([np.sum(r ** 2), np.sum(np.asarray(b) ** 2)])))
 
     @property
     def ksp(self):

@@ -19,16 +19,19 @@ rotations to first order), averaged over the column's footprint, the
 area-weighted mean over the skin within h_i of the vertex: the column
 integrates the strain over its depth, and a strain pattern shorter than the
 depth reaches only part of it (without the mean the fixed point is unstable
-at the mesh's own scale, measured). The load depends on the answer, so the
-tissue model solves it by a fixed-point iteration (solvers/surface/springs.py).
+at the mesh's own scale, measured). The load is linear in the answer: the
+tissue model solves the coupled system (K (x) I_3 + S - L) d = f in one Krylov
+solve, L d = S delta(d) applied as part of the operator (ColumnLoad;
+solvers/surface/spring_system.py).
 """
 import numpy as np
 import scipy.sparse as sp
+from mpi4py import MPI
 from scipy.spatial import cKDTree
 
 from facepetsc import mesh as meshlib
 
-__all__ = ["areal_strain_operator", "footprint_mean_operator", "TissueColumns"]
+__all__ = ["areal_strain_operator", "footprint_mean_operator", "TissueColumns", "ColumnLoad"]
 
 
 def areal_strain_operator(points, triangles):
@@ -104,3 +107,70 @@ class TissueColumns:
         out = np.zeros((self.nv, 3))
         out[self.rows] = -(self.factor * (self.mean @ self.areal_strain(d)))[:, None] * self.normals
         return out
+
+
+class ColumnLoad:
+    """The columns' load L d = S_i delta_i(d) on a FEMSystem's owned free rows, for the block
+    solver's operator (collective: every apply gathers the skin's value DOFs from every rank).
+
+    Each rank keeps the columns whose vertex's value DOF it owns, and the part of the strain
+    operator their footprints read: an apply is one Allgatherv of the owned value rows (3
+    columns), two sparse products over this rank's share and a 3x3 block per column. The
+    fixed skin's DOFs are zero (the surface model's skin does not move where it is fixed).
+
+    Args:
+        columns: the TissueColumns.
+        system: the FEMSystem (its free DOF numbering and this rank's owned rows).
+    """
+
+    def __init__(self, columns, system):
+        self.mpicomm = system.mpicomm
+        nv = system.dofmap.nv
+        owned = system.free_dofs[system.rstart:system.rend]
+        value = np.flatnonzero((owned < 3 * nv) & (owned % 3 == 0))   # owned rows of value DOFs
+        self.value_rows = value
+        self.value_vertex = owned[value] // 3
+        counts = np.array(self.mpicomm.allgather(len(value)), np.int64)
+        self.counts3, self.offsets3 = 3 * counts, 3 * np.concatenate([[0], np.cumsum(counts)[:-1]])
+        self.all_vertex = np.concatenate(self.mpicomm.allgather(self.value_vertex))
+        self.nv = nv
+        # this rank's columns: those whose vertex's value DOF it owns (others are fixed or elsewhere)
+        row_of_vertex = np.full(nv, -1, np.int64)
+        row_of_vertex[self.value_vertex] = value
+        at = row_of_vertex[columns.rows]
+        mine = np.flatnonzero(at >= 0)
+        self.rows = at[mine]                           # owned rows the load goes to
+        self.vertex = columns.rows[mine]
+        self.factor = columns.factor[mine]
+        self.normals = columns.normals[mine]
+        mean = columns.mean[mine].tocsc()
+        support = np.flatnonzero(np.diff(mean.indptr) > 0)   # the vertices their footprints read
+        self.mean = mean[:, support].tocsr()
+        self.strain = columns.strain[support].tocsr()
+        self.blocks = np.zeros((len(mine), 3, 3))
+        self.skin = np.zeros((nv, 3))
+        self.sendbuf = np.zeros((len(value), 3))
+        self.recvbuf = np.zeros((len(self.all_vertex), 3))
+
+    def set_blocks(self, vertex_blocks):
+        """vertex_blocks (nv, 3, 3): this step's summed spring tangents S_i."""
+        self.blocks = np.ascontiguousarray(vertex_blocks[self.vertex])
+
+    def skin_displacement(self, x_columns):
+        """(nv, 3) the skin's displacement from the owned rows (nlocal, 3), on every rank."""
+        self.sendbuf[...] = x_columns[self.value_rows]
+        if self.mpicomm.size > 1:
+            self.mpicomm.Allgatherv(self.sendbuf, [self.recvbuf, self.counts3, self.offsets3, MPI.DOUBLE])
+        else:
+            self.recvbuf[...] = self.sendbuf
+        self.skin[self.all_vertex] = self.recvbuf
+        return self.skin
+
+    def subtract(self, x_columns, y_columns):
+        """y -= L x on the owned rows, x and y (nlocal, 3)."""
+        d = self.skin_displacement(x_columns)
+        if not len(self.rows):
+            return
+        mean_strain = self.mean @ (self.strain @ d.ravel())
+        delta = -(self.factor * mean_strain)[:, None] * self.normals
+        y_columns[self.rows] -= np.einsum("nij,nj->ni", self.blocks, delta)
