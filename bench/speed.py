@@ -15,7 +15,8 @@ biharmonic solve `igl.harmonic(V, F, b, bc, k=2)` on a 38.4k-triangle grid
 
 Rows (scenes as in bench/springs.py): the tissue step against the coupled step
 on the seed's scene (the shipped CT at the default mesh, lower-jaw plan, one
-rank) and on the whole 39k face (margin 1000 mm, two ranks; its later steps
+rank), each also against the springs alone (`poisson = 0`: no tissue columns,
+what the columns cost), and on the whole 39k face (margin 1000 mm, two ranks; its later steps
 from a 4-step job); the scalar C1 system at 40k triangles (`bench system`, two
 ranks) against libigl; the whole `simulate` job of the seed's scene (one rank,
 wall clock of the process); `preprocess` of the shipped CT (wall clock, the
@@ -49,11 +50,17 @@ ROWS = (
     ("seed_tissue_s", "tissue step, seed scene (1 rank)", "s"),
     ("seed_coupled_s", "coupled step, seed scene (1 rank)", "s"),
     ("seed_ratio", "tissue / coupled step, seed scene", "x"),
-    ("seed_its", "tissue CG iterations, seed scene", ""),
+    ("seed_its", "tissue Krylov iterations (all of the step's solves), seed scene", ""),
+    ("seed_alone_s", "tissue step, springs alone (poisson = 0), seed scene", "s"),
+    ("seed_alone_its", "its iterations, springs alone, seed scene", ""),
+    ("seed_columns_ratio", "tissue step / springs alone, seed scene (the columns' cost)", "x"),
     ("face_tissue_s", "tissue step 1, whole 39k face (2 ranks)", "s"),
     ("face_coupled_s", "coupled step, whole 39k face (2 ranks)", "s"),
     ("face_ratio", "tissue / coupled step, whole 39k face", "x"),
-    ("face_its", "tissue CG iterations, whole 39k face", ""),
+    ("face_its", "tissue Krylov iterations (all of the step's solves), whole 39k face", ""),
+    ("face_alone_s", "tissue step 1, springs alone (poisson = 0), whole 39k face", "s"),
+    ("face_alone_its", "its iterations, springs alone, whole 39k face", ""),
+    ("face_columns_ratio", "tissue step / springs alone, whole 39k face (the columns' cost)", "x"),
     ("face_later_s", "tissue later steps (4-step job), whole 39k face", "s"),
     ("face_later_ratio", "later / first tissue step, whole 39k face", "x"),
     ("system_s", "scalar C1 system 40k triangles, assemble + factor + 3 solves (2 ranks)", "s"),
@@ -123,9 +130,11 @@ def step_seconds(attrs):
 
 
 def iterations(attrs):
+    """The step's Krylov iterations over all of its solves (a baseline's tissue-columns fixed point
+    made several, one entry each)."""
     its = attrs["ksp_iterations"]
     its = json.loads(its) if isinstance(its, (str, bytes)) else its
-    return int(max(its))
+    return int(sum(its))
 
 
 def plan_variant(out, name, **loading):
@@ -189,8 +198,10 @@ def one_round(tree, out, paths, plans, parts, vals):
         res = {}
         for name, model, plan, ranks in (("seed_tissue", paths["seed"], plans["seed_tissue"], 1),
                                          ("seed_coupled", paths["seed"], plans["seed_coupled"], 1),
+                                         ("seed_alone", paths["seed"], plans["seed_alone"], 1),
                                          ("face_tissue", paths["face39k"], plans["face_tissue"], 2),
                                          ("face_coupled", paths["face39k"], plans["face_coupled"], 2),
+                                         ("face_alone", paths["face39k"], plans["face_alone"], 2),
                                          ("face_stepped", paths["face39k"], plans["face_stepped"], 2)):
             res[name] = os.path.join(work, f"{name}.h5")
             simulate(model, plan, res[name], ranks)
@@ -200,6 +211,10 @@ def one_round(tree, out, paths, plans, parts, vals):
             put(f"{scene}_coupled_s", step_seconds(coupled))
             put(f"{scene}_ratio", step_seconds(tissue) / step_seconds(coupled))
             put(f"{scene}_its", iterations(tissue))
+            alone = step_attrs(res[f"{scene}_alone"])[0]
+            put(f"{scene}_alone_s", step_seconds(alone))
+            put(f"{scene}_alone_its", iterations(alone))
+            put(f"{scene}_columns_ratio", step_seconds(tissue) / step_seconds(alone))
         stepped = step_attrs(res["face_stepped"])
         later = statistics.median(step_seconds(a) for a in stepped[1:])
         put("face_later_s", later)
@@ -343,8 +358,10 @@ def run_speed(args: argparse.Namespace) -> int:
     paths = models(out, new)
     plans = {"seed_tissue": os.path.join(HERE, PLAN),
              "seed_coupled": plan_variant(out, "seed_coupled", spring_model="coupled"),
+             "seed_alone": plan_variant(out, "seed_alone", poisson=0.0),
              "face_tissue": plan_variant(out, "face_tissue", margin_mm=1000.0),
              "face_coupled": plan_variant(out, "face_coupled", margin_mm=1000.0, spring_model="coupled"),
+             "face_alone": plan_variant(out, "face_alone", margin_mm=1000.0, poisson=0.0),
              "face_stepped": plan_variant(out, "face_stepped", margin_mm=1000.0, steps=4)}
     vals = {t.name: {} for t in trees}
     t0 = time.perf_counter()
