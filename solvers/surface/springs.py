@@ -7,7 +7,8 @@ with the same methods:
   load as a per-vertex force or as nodal loads, the tissue model's blocks);
 - `solve(system, terms, rhs, k, d_prev)`: the step's solve by the solver the
   model needs (the scalar system's direct solve of three right-hand sides; the
-  tissue model's block-3 CG, solvers/surface/spring_system.py), and
+  tissue model's block-3 CG, GMRES with its tissue columns,
+  solvers/surface/spring_system.py), and
   `displacement(d_prev, delta)`: the displacement after the step from its
   solution (the paper model's is an increment);
 - `options_prefix` and `check_solver_options(size)`: the scalar system's options
@@ -166,7 +167,7 @@ class CoupledSprings(SpringModel):
 class TissueSprings(SpringModel):
     """Axial + transverse springs through the soft tissue, sliding on teeth, and rays
     to all the bone a free vertex sees (solvers/surface/tissue_rays.py): a block-3
-    system solved by CG, preconditioned by the scalar system's factor
+    system solved by CG (GMRES with the tissue columns), preconditioned by the scalar system's factor
     (solvers/surface/spring_system.py), which later steps keep from step 1.
 
     Built once: the rays (None without them), the springs summed per vertex
@@ -196,7 +197,8 @@ class TissueSprings(SpringModel):
 
     @classmethod
     def check_solver_options(cls, size):
-        """The matrix-free CG that gives the answer, then its nested scalar solve."""
+        """The matrix-free Krylov solve that gives the answer (CG, GMRES with the tissue
+        columns), then its nested scalar solve."""
         check_solver_options(size, "", default_pc="python", default_package=None, matrix_free=True)
         super().check_solver_options(size)
 
