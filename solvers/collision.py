@@ -72,8 +72,14 @@ def tooth_voxels(model, frame, shape):
     idx = frame.voxel_index(np.asarray(model["bone/vertices"], dtype=float)[teeth])
     idx = idx[np.all((idx >= 0) & (idx < shape), axis=1)]
     out = np.zeros(shape, dtype=bool)
+    if not len(idx):
+        return out
+    # grown within the teeth's box and one voxel round it (the same voxels as over the whole grid)
+    lo, hi = np.maximum(idx.min(axis=0) - 1, 0), np.minimum(idx.max(axis=0) + 2, shape)
+    box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
     out[tuple(idx.T)] = True
-    return ndimage.binary_dilation(out, structure=np.ones((3, 3, 3), dtype=bool))
+    out[box] = ndimage.binary_dilation(out[box], structure=np.ones((3, 3, 3), dtype=bool))
+    return out
 
 
 def _fractions(plan):
@@ -99,13 +105,13 @@ def bone_collisions(bone, frame, plan, segment_labels=None, fractions=None, teet
         return []
     fractions = _fractions(plan) if fractions is None else fractions
     others = sorted(set(body.tolist()))
-    depth_maps = {}
+    body_masks = {}        # each body's voxels in its box grown by one voxel: 'inside b?'
     for b in others:
         at = kji[body == b]
         lo, hi = at.min(axis=0) - 1, at.max(axis=0) + 2
         mask = np.zeros(tuple(hi - lo), dtype=bool)
         mask[tuple((at - lo).T)] = True
-        depth_maps[b] = (lo, ndimage.distance_transform_edt(mask, sampling=spacing[::-1]))
+        body_masks[b] = (lo, mask)
     grid = np.full(bone.shape, -2, dtype=np.int64)      # body of every bone voxel, -2 no bone
     grid[tuple(kji.T)] = body
     found = []
@@ -115,8 +121,8 @@ def bone_collisions(bone, frame, plan, segment_labels=None, fractions=None, teet
         for b in others:
             if b == a:
                 continue
-            lo, depth = depth_maps[b]
-            box = tuple(slice(int(l), int(l) + n) for l, n in zip(lo, depth.shape))
+            lo, inside_b = body_masks[b]
+            box = tuple(slice(int(l), int(l) + n) for l, n in zip(lo, inside_b.shape))
             to_cut = False          # the distance to the cut faces: made at the pair's first overlap only
             entered = np.full(len(pa), np.nan)          # the first fraction each point is inside b
             best = {True: None, False: None}
@@ -124,10 +130,10 @@ def bone_collisions(bone, frame, plan, segment_labels=None, fractions=None, teet
                 moved = plan.segments[a].transform(pa, f)
                 back = moved if b == FIXED else _inverse_transform(plan.segments[b], moved, f)
                 idx = frame.voxel_index(back) - lo
-                ok = np.all((idx >= 0) & (idx < depth.shape), axis=1)
+                ok = np.all((idx >= 0) & (idx < inside_b.shape), axis=1)
                 inside = np.zeros(len(pa), dtype=bool)
                 ii = idx[ok]
-                inside[ok] = depth[ii[:, 0], ii[:, 1], ii[:, 2]] > 0.0
+                inside[ok] = inside_b[ii[:, 0], ii[:, 1], ii[:, 2]]
                 entered[~inside] = np.nan                   # out again (rounding at a sliding contact): reset
                 entered[inside & np.isnan(entered)] = f
                 if not inside.any():
@@ -164,7 +170,7 @@ def _cut_distance(grid, box, a, b, teeth, spacing):
 
 
 def _padded(volume, box, fill=-2):
-    """volume[box] for a box that may reach one voxel past the grid (the depth maps' margin)."""
+    """volume[box] for a box that may reach one voxel past the grid (the body masks' margin)."""
     out = np.full(tuple(s.stop - s.start for s in box), fill, dtype=volume.dtype)
     src = tuple(slice(max(s.start, 0), min(s.stop, n)) for s, n in zip(box, volume.shape))
     dst = tuple(slice(c.start - s.start, c.stop - s.start) for c, s in zip(src, box))
