@@ -286,7 +286,7 @@ def check_solver_options(size: int, prefix: str = "", default_pc: str = "cholesk
 
     prefix: the solve's options prefix; default_pc, default_package: what the code
     sets when the options say nothing (None: PETSc picks); matrix_free: the solve's
-    operator is a shell (the tissue model's block-3 CG), only PC python or none."""
+    operator is a shell (the tissue model's block-3 Krylov solve), only PC python or none."""
     opts = PETSc.Options().getAll()   # read, not queried: nothing counts as used
     for key, cls in (("ksp_type", PETSc.KSP.Type), ("pc_type", PETSc.PC.Type),
                      ("pc_factor_mat_solver_type", PETSc.Mat.SolverType)):
@@ -296,7 +296,7 @@ def check_solver_options(size: int, prefix: str = "", default_pc: str = "cholesk
                              f"(e.g. {', '.join(sorted(_type_names(cls))[:8])} ...)")
     pc = opts.get(prefix + "pc_type", default_pc)
     if matrix_free and pc not in ("python", "none"):
-        raise InputError(f"-{prefix}pc_type {pc} reaches the tissue model's CG, whose operator is matrix-free: "
+        raise InputError(f"-{prefix}pc_type {pc} reaches the tissue model's Krylov solve, whose operator is matrix-free: "
                          f"its preconditioner is the scalar solve, -{prefix}{SCALAR_PREFIX}pc_type {pc} (an options "
                          f"file: -prefix_push {prefix}{SCALAR_PREFIX} -options_file FILE -prefix_pop)")
     if size > 1:
