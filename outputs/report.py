@@ -150,7 +150,7 @@ def _table(table_id, header, rows, text_cols=(0,), wrap_cols=()):
 # What the figures are worth: the surface model's distance from the volumetric reference on
 # the shipped CT's plans (docs/surgery.md, "Calibration against the volumetric reference",
 # the calibrated default; the reference's own spread: docs/surgery.md, "What it says").
-ACCURACY = {"lower_mm": 0.85, "upper_mm": 0.56, "reference_spread": "0.2-0.6 mm"}
+ACCURACY = {"lower_mm": 0.75, "upper_mm": 0.50, "reference_spread": "0.2-0.6 mm"}
 
 
 def accuracy_text(model_kind, spring_model):

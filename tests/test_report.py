@@ -296,7 +296,7 @@ def test_report_says_what_the_figures_are(case, tmp_path):
 
     from facepetsc.outputs.report import ACCURACY
     docs = open(os.path.join(os.path.dirname(__file__), "..", "docs", "surgery.md")).read()
-    row = re.search(r"\| 0\.75, 5e-4, 0\.1 with the tissue columns, ν 0\.45 \(\*\*default\*\*[^|]*\) \| "
+    row = re.search(r"\| 0\.75, 5e-4, 0\.1 with the tissue columns, ν 0\.45 \(\*\*default\*\*, capsule chart[^|]*\) \| "
                     r"\*\*([0-9.]+) mm\*\* \| \*\*([0-9.]+) mm\*\* \|", docs)
     assert row, "docs/surgery.md: the calibration table's default row moved; update outputs/report.py ACCURACY"
     assert (float(row.group(1)), float(row.group(2))) == (ACCURACY["lower_mm"], ACCURACY["upper_mm"])
