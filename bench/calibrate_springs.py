@@ -167,6 +167,18 @@ def run_calibrate(args: argparse.Namespace) -> int:
         w.writeheader()
         w.writerows(rows)
     print(f"# wrote {path}")
+    png = os.path.join(args.out, "calibrate_springs.png")
+    plot(rows, chosen, args.voxel_mm, png)
+    print(f"# wrote {png}")
+    return 0
+
+
+OFF_SCALE_MM = 3.0   # the picture's RMS axis ends here; larger values are marked at its top with their figure
+
+
+def plot(rows, chosen, voxel_mm, png):
+    """RMS against k_c per ray_share at the chosen tau, one panel per plan (dashed: the shipped
+    default k_c; dotted: the rule's pick if it differs); values beyond OFF_SCALE_MM at the top, labelled."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -176,19 +188,24 @@ def run_calibrate(args: argparse.Namespace) -> int:
         for share in RAY_SHARES:
             sel = [r for r in rows if r["plan"] == tag and r["ray_share"] == share
                    and r["transverse_ratio"] == chosen["transverse_ratio"]]
-            ax.semilogx([r["force_scale"] for r in sel], [r["rms_mm"] for r in sel], "o-", label=f"ray_share {share:g}")
+            kc = np.array([r["force_scale"] for r in sel])
+            err = np.array([r["rms_mm"] for r in sel])
+            line, = ax.semilogx(kc, np.minimum(err, OFF_SCALE_MM), "o-", label=f"ray_share {share:g}")
+            for k, e in zip(kc, err):
+                if e > OFF_SCALE_MM:
+                    ax.annotate(f"{e:.1f}", (k, OFF_SCALE_MM), textcoords="offset points", xytext=(-4, -12),
+                                ha="right", fontsize=7, color=line.get_color())
         ax.axvline(DEFAULT_FORCE_SCALE["tissue"], color="0.4", lw=0.8, ls="--")   # the shipped default
         if chosen["force_scale"] != DEFAULT_FORCE_SCALE["tissue"]:
             ax.axvline(chosen["force_scale"], color="0.6", lw=0.8, ls=":")         # the rule's pick
         ax.axhline(1.0, color="0.8", lw=0.8)
+        ax.set_ylim(0.0, OFF_SCALE_MM * 1.02)
         ax.set_title(f"{tag} ({'fit' if tag == FIT else 'check'})", fontsize=9)
         ax.set_xlabel("force_scale k_c")
         ax.grid(alpha=0.3)
-    axes[0].set_ylabel(f"RMS surface - volume ({args.voxel_mm:g} mm), free skin [mm]\n"
-                       f"(tau = {chosen['transverse_ratio']:g})")
+    axes[0].set_ylabel(f"RMS surface - volume ({voxel_mm:g} mm), free skin [mm]\n"
+                       f"(tau = {chosen['transverse_ratio']:g}; larger than {OFF_SCALE_MM:g}: at the top)")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    png = os.path.join(args.out, "calibrate_springs.png")
     fig.savefig(png, dpi=110)
-    print(f"# wrote {png}")
-    return 0
+    plt.close(fig)

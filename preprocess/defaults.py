@@ -86,7 +86,8 @@ PARAMETERS: dict[str, Parameter] = {
     "canny": Parameter((40, 120), "Canny low,high thresholds on the 8-bit soft-tissue window", text=True),
     "chart": Parameter("capsule", "the skin's (u, v) chart: 'capsule' (the cylinder's rays down to the chin, then "
                                   "rays fanning down under the chin and the front of the neck: docs/preprocess.md) "
-                                  "or 'cylinder' (rays about the axis, chin to forehead)", type=str,
+                                  "or 'cylinder' (rays about the axis, chin to forehead); with --z-range the "
+                                  "cylinder's rows over that range, no fan", type=str,
                        choices=("capsule", "cylinder")),
     "neck_rise_mm": Parameter(25.0, "capsule chart: the rays start to turn this far above the chin's end"),
     "neck_pivot_back_mm": Parameter(20.0, "capsule chart: the fan's pivot lies this far behind the axis (away from "

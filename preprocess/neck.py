@@ -24,6 +24,20 @@ log = get_logger(__name__)
 CHARTS = ("cylinder", "capsule")
 
 
+def fan_wanted(p, face_range) -> bool:
+    """Whether the fan's rows are added: the capsule chart, and a face range found automatically.
+    --z-range names the slices to mesh, and the skin ends there: the cylinder's rows over that
+    range, whatever the chart (the fan starts from the automatic chin end)."""
+    if p["chart"] not in CHARTS:
+        raise InputError(f"--chart must be one of {list(CHARTS)}, got {p['chart']!r}")
+    if p["chart"] == "cylinder":
+        return False
+    if face_range is None:
+        log.info("neck: --z-range gives the slices to mesh, so the skin ends there: cylinder rows only, no fan")
+        return False
+    return True
+
+
 def capsule_rows(hu, sp, mask, ranges, face, p):
     """(the face's maps with the fan's rows appended, the rows' v (mm), the chart, a report dict).
 

@@ -142,7 +142,7 @@ def run_pipeline(source: Volume | str | os.PathLike, params: dict[str, Any]) -> 
     face = despiked_face(hu, sp, vol.geometry, ranges, face_theta, p)
     lap("despike")
     z_rows, chart, neck_report = ranges.z_all[face.rows], None, None
-    if p["chart"] != "cylinder":   # the capsule chart: the rows under the chin (preprocess/neck.py)
+    if neck.fan_wanted(p, face.face_range):   # the capsule chart: the rows under the chin (preprocess/neck.py)
         face, z_rows, chart, neck_report = neck.capsule_rows(hu, sp, mask, ranges, face, p)
         lap("neck")
     mesh = skin_mesh(face.skin_r, z_rows, ranges, p, chart)

@@ -19,7 +19,7 @@ def neck(tmp_path_factory):
     ph = Phantom(shape=SHAPE, neck=True)
     ct = tmp_path_factory.mktemp("neck") / "ct.npz"
     write_phantom(ct, ph)
-    cyl = pipeline.run_pipeline(str(ct), default_params(triangles=1500))
+    cyl = pipeline.run_pipeline(str(ct), default_params(chart="cylinder", triangles=1500))
     cap = pipeline.run_pipeline(str(ct), default_params(chart="capsule", triangles=1500))
     return ph, ct, cyl, cap
 

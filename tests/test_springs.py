@@ -1,6 +1,8 @@
 """Springs that decide the face: series stiffness through soft tissue only, the
 tissue model's block-3 springs (axial + transverse, sliding on teeth), and the
 invariants and sensitivities the prediction must show (issue 10)."""
+import os
+
 import h5py
 import numpy as np
 import pytest
@@ -273,6 +275,18 @@ def model(model_path):
     return read_model(model_path)
 
 
+@pytest.fixture(scope="module")
+def cylinder_model(phantom_ct):
+    """The session phantom on the cylinder chart (the default before issue 25), 1500 triangles:
+    each rank its own copy, beside its own phantom."""
+    from facepetsc import cli
+    path = os.path.join(os.path.dirname(phantom_ct), "model_cylinder.h5")
+    if not os.path.exists(path):
+        assert cli.main(["preprocess", phantom_ct, "--out", path, "--triangles", "1500", "--chart", "cylinder",
+                         "-q"]) == 0
+    return read_model(path)
+
+
 def solve(model, text, comm=None):
     """All steps in memory: (scene, skin displacement (nv, 3) after the last step, infos)."""
     scene = Scene(model, parse_plan(text), comm=comm)
@@ -307,14 +321,19 @@ def test_softer_springs_let_the_skin_lag_behind(model):
     assert np.abs(c2 - c1).max() < 0.05 * grows.max()
 
 
-def test_a_stiffer_surface_resists_and_spreads_the_move(model, monkeypatch):
+def test_a_stiffer_surface_resists_and_spreads_the_move(model, cylinder_model, monkeypatch):
     """alpha x 10: the skin, held at the rigid border, follows the moving bone
     less (more lag); held by its main springs and struts alone (no rays and no
     tissue columns, the previous default with the k_c calibrated for it) it
     spreads the move further over bone that stays.
     With rays part of the move reaches that skin through the tissue directly
     (test_rays_carry_the_move_through_the_tissue), and alpha x 10 lowers both
-    sides alike (the ratio by 3 %)."""
+    sides alike (the ratio by 3 %).
+    The spread is measured on the cylinder chart's model, the configuration it was
+    written for: the capsule chart also meshes the underside of this phantom's
+    head, which has no neck, beside the scan's end, and that still skin lags
+    under alpha x 10 instead (spread ratio 0.95: 1.05 above the fan's rows,
+    0.88 on them)."""
     scene, base, _ = solve(model, plan_text())
     _, stiff, _ = solve(model, plan_text(alpha=0.1))
     assert np.median(lag(scene, stiff)) > np.median(lag(scene, base)) + 0.5
@@ -324,8 +343,8 @@ def test_a_stiffer_surface_resists_and_spreads_the_move(model, monkeypatch):
     jump = lambda d: np.linalg.norm(d[e[free, 0]] - d[e[free, 1]], axis=1).mean()  # noqa: E731
     assert jump(stiff) < 0.85 * jump(base), (jump(stiff), jump(base))
     no_rays = "ray_share = 0.0\nforce_scale = 5e-5\npoisson = 0.0"
-    _, base, _ = solve(model, plan_text(loading=no_rays))
-    _, stiff, _ = solve(model, plan_text(alpha=0.1, loading=no_rays))
+    scene, base, _ = solve(cylinder_model, plan_text(loading=no_rays))
+    _, stiff, _ = solve(cylinder_model, plan_text(alpha=0.1, loading=no_rays))
     still, moving = scene.free_vertex & ~scene.moving_skull, scene.free_vertex & scene.moving_skull
     assert still.sum() > 20
     spread = lambda d: np.linalg.norm(d[still], axis=1).mean() / np.linalg.norm(d[moving], axis=1).mean()  # noqa: E731
