@@ -296,9 +296,9 @@ def check_solver_options(size: int, prefix: str = "", default_pc: str = "cholesk
                              f"(e.g. {', '.join(sorted(_type_names(cls))[:8])} ...)")
     pc = opts.get(prefix + "pc_type", default_pc)
     if matrix_free and pc not in ("python", "none"):
-        raise InputError(f"-{prefix}pc_type {pc} reaches the tissue model's Krylov solve, whose operator is matrix-free: "
-                         f"its preconditioner is the scalar solve, -{prefix}{SCALAR_PREFIX}pc_type {pc} (an options "
-                         f"file: -prefix_push {prefix}{SCALAR_PREFIX} -options_file FILE -prefix_pop)")
+        raise InputError(f"-{prefix}pc_type {pc} reaches the tissue model's Krylov solve, whose operator is "
+                         f"matrix-free: its preconditioner is the scalar solve, -{prefix}{SCALAR_PREFIX}pc_type {pc} "
+                         f"(an options file: -prefix_push {prefix}{SCALAR_PREFIX} -options_file FILE -prefix_pop)")
     if size > 1:
         package = opts.get(prefix + "pc_factor_mat_solver_type", default_package)
         if pc in ("cholesky", "lu") and package in SEQUENTIAL_SOLVERS:

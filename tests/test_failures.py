@@ -282,8 +282,8 @@ CASES = {
     "scalar-ksp-type-nonsense": lambda w: (sim(w, None, None, None, "-scalar_ksp_type", "nonsense"),
                                            r"-scalar_ksp_type nonsense: not a PETSc KSP type"),
     "ksp-factor-of-the-tissue-cg": lambda w: (sim(w, None, None, None, "-pc_type", "cholesky"),
-                                              r"-pc_type cholesky reaches the tissue model's Krylov solve, whose operator is "
-                                              r"matrix-free: its preconditioner is the scalar solve, "
+                                              r"-pc_type cholesky reaches the tissue model's Krylov solve, whose "
+                                              r"operator is matrix-free: its preconditioner is the scalar solve, "
                                               r"-scalar_pc_type cholesky"),
     "max-steps-negative": lambda w: (sim(w, None, None, None, "--max-steps", "-1"), r"--max-steps: must be >= 1"),
     "max-steps-text": lambda w: (sim(w, None, None, None, "--max-steps", "two"), r"--max-steps"),
