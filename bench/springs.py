@@ -22,6 +22,7 @@ import time
 import h5py
 import numpy as np
 
+from facepetsc.errors import NumericalError
 from facepetsc.mesh import edges
 from facepetsc.outputs.landmarks import result_landmarks
 from facepetsc.preprocess import bone as bonelib
@@ -129,7 +130,11 @@ def part_plausibility(out):
                 open(plan, "w").write(text)
             else:
                 plan = plan_file(out, tag, slug, **loading)
-            res = simulate(model, plan, os.path.join(out, f"plaus_{tag}_{slug}.h5"))
+            try:
+                res = simulate(model, plan, os.path.join(out, f"plaus_{tag}_{slug}.h5"))
+            except NumericalError as exc:     # e.g. the tissue columns feeding back at stiff springs: a row
+                rows.append({"plan": tag, "case": name, "refused": str(exc)})
+                continue
             r = read_last_step(res)
             d = r["steps"][-1]["displacement"]
             if base is None:

@@ -93,7 +93,7 @@ DEFAULT_TRANSVERSE_RATIO = 0.1
 # model with main springs and struts alone.
 DEFAULT_RAY_SHARE = 0.75
 # tissue: nu of the tissue columns (solvers/surface/tissue_columns.py), the volumetric reference's
-# default; 0 turns the columns off (the springs alone, one block solve per step instead of a fixed point)
+# default; 0 turns the columns off (the springs alone: a block CG instead of GMRES on the coupled system)
 DEFAULT_TISSUE_POISSON = 0.45
 DEFAULT_RAY_HALF_ANGLE_DEG = 70.0
 DEFAULT_RAY_REACH_MM = 120.0

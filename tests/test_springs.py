@@ -614,3 +614,24 @@ def test_tissue_columns_equal_a_direct_solve_of_the_coupled_system(model, comm):
     err = np.abs(step["x"] - exact).max()
     assert err < 1e-4, err
     assert np.abs(alone - exact).max() > 0.01
+
+
+def test_tissue_columns_that_feed_back_on_themselves_are_reported(model, monkeypatch):
+    """Columns whose Poisson shortening is made 40 times stronger (their factor p h) feed back on
+    themselves: GMRES still solves the system (its residual passes), but the columns' load then
+    supplies more than COLUMN_ENERGY_LIMIT of the energy the springs and the skin store, and the
+    amplified answer is a NumericalError, not a prediction (on the shipped CT a 5 mm plan at 10x the
+    default k_c gave 155 mm before the check). The real factor passes on the same plan."""
+    from facepetsc.solvers.surface.springs import TissueSprings
+    real = TissueSprings.tissue_columns
+
+    def stronger(self, model_):
+        cols = real(self, model_)
+        cols.factor = 40.0 * cols.factor
+        return cols
+
+    _, disp, _ = solve(model, plan_text())
+    assert np.linalg.norm(disp, axis=1).max() < 9.0       # an 8 mm plan: no amplified mode
+    monkeypatch.setattr(TissueSprings, "tissue_columns", stronger)
+    with pytest.raises(NumericalError, match="feeds back on itself"):
+        solve(model, plan_text())

@@ -67,12 +67,14 @@ from mpi4py import MPI
 from petsc4py import PETSc
 from scipy.sparse.linalg import splu
 
+from facepetsc.errors import NumericalError
+
 from ..checks import check_converged, check_residual, ksp_reason_name
 from ..log_stages import log_stage
 from ..options import knob
 
 __all__ = ["BlockSpringSolver", "LocalLevel", "spring_blocks", "vertex_sums", "local_equilibrium", "DEFAULT_RTOL",
-           "COUPLED_RTOL", "RESIDUAL_TOL"]
+           "COUPLED_RTOL", "RESIDUAL_TOL", "COLUMN_ENERGY_LIMIT"]
 
 DEFAULT_RTOL = 1e-5
 # with the tissue columns (a coupling operator): the coupled system is less well conditioned (at the
@@ -81,6 +83,12 @@ COUPLED_RTOL = 1e-6
 COUPLED_RESTART = 200
 # the block CG's true relative residual passes at this level whatever its rtol (check_residual's at_least)
 RESIDUAL_TOL = 1e-6
+# the share of the energy the springs and the skin store, x.(P (x) I + S - s_bar I) x, that the tissue
+# columns' load supplies, x.L x, beyond which the columns' Poisson shortening feeds back on itself: the
+# coupled system is still solvable but near singular, its answer an amplified mode, not a prediction.
+# Measured on the shipped CT (7k triangles): |share| <= 0.022 over k_c 1e-4..5e-3 on both shipped plans;
+# 0.17 where a 5 mm plan gave a 17 mm skin move, 0.96 where it gave 155 mm (k_c 5e-3, ray_share 0.75 / 0.5)
+COLUMN_ENERGY_LIMIT = 0.1
 
 
 def spring_blocks(direction, stiffness, transverse_ratio, sliding=None, normal=None):
@@ -330,15 +338,37 @@ class BlockSpringSolver:
             self.reason = ksp_reason_name(self.ksp.getConvergedReason())
             check_converged(self.ksp, self.what)
             r = self._product(x)
+            stored = x.dot(r)                  # x.A x
             r.aypx(-1.0, b)  # r = b - A x
             rr, bb = r.norm(), b.norm()
             r.destroy()
+            if self.coupling is not None:      # x.L x = x.(A without L) x - x.A x
+                coupling, self.coupling = self.coupling, None
+                try:
+                    springs = self._product(x)
+                finally:
+                    self.coupling = coupling
+                elastic = x.dot(springs)
+                springs.destroy()
+                stored = (elastic - stored, elastic)
             out = np.array(self.as_columns(x.array), copy=True)
         finally:
             b.destroy()
             x.destroy()
         self._check_residual(rr, bb)
+        if self.coupling is not None:
+            self._check_column_feedback(*stored)
         return out
+
+    def _check_column_feedback(self, column_work, elastic):
+        """NumericalError when the columns' load supplies more than COLUMN_ENERGY_LIMIT of the energy
+        the springs and the skin store on the answer (both summed over the ranks by the Vec dots)."""
+        share = column_work / elastic if elastic > 0.0 else 0.0
+        if share > COLUMN_ENERGY_LIMIT:
+            raise NumericalError(f"{self.what}: the columns' Poisson shortening feeds back on itself (their load "
+                                 f"supplies {share:.0%} of the energy the springs and the skin store, more than "
+                                 f"{COLUMN_ENERGY_LIMIT:.0%}): the answer would be an amplified mode, not a "
+                                 f"prediction; lower loading.poisson or the springs' stiffness (force_scale)")
 
     def _product(self, x):
         """A x, a new Vec."""
