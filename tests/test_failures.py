@@ -656,12 +656,14 @@ MPIRUN_ENV = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT
                   OMPI_MCA_rmaps_base_oversubscribe="1", PYTHONDONTWRITEBYTECODE="1")
 # a step of the simulation that fails (or is interrupted) on one rank
 FAULT = textwrap.dedent("""
-    import os, signal, sys
+    import os, signal, sys, time
     from mpi4py import MPI
     from facepetsc.solvers.surface import scene
     step = scene.Scene.run_step
     def run_step(self, k, *args):
         if k == 2 and MPI.COMM_WORLD.rank == int(os.environ["FAULT_RANK"]):
+            with open(os.environ["FAULT_STAMP"], "w") as f:   # when the fault happens (a system-wide clock)
+                f.write(repr(time.monotonic()))
             if os.environ["FAULT"] == "sigint":
                 os.kill(os.getpid(), signal.SIGINT)
             raise RuntimeError("injected fault")
@@ -684,11 +686,11 @@ def test_a_fault_on_one_rank_ends_the_two_rank_job(world, tmp_path, fault):
     script = tmp_path / "fault.py"
     script.write_text(FAULT)
     out = str(tmp_path / "r.h5")
-    t0 = time.monotonic()
+    stamp = tmp_path / "fault_at"
     tight = ["-ksp_rtol", str(TIGHT_RTOL)]
     proc = mpirun([sys.executable, str(script), "simulate", world.model, "--plan", world.plan, "--out", out, "-q",
-                   *tight], timeout=60, FAULT=fault, FAULT_RANK="1")
-    elapsed = time.monotonic() - t0
+                   *tight], timeout=60, FAULT=fault, FAULT_RANK="1", FAULT_STAMP=str(stamp))
+    after_fault = time.monotonic() - float(stamp.read_text())
     assert proc.returncode != 0
     lines = [line for line in proc.stderr.splitlines() if line.startswith("facepetsc simulate:")]
     what = ("interrupted" if fault == "sigint"
@@ -698,15 +700,13 @@ def test_a_fault_on_one_rank_ends_the_two_rank_job(world, tmp_path, fault):
     assert proc.stderr.lstrip().startswith(lines[0]), proc.stderr
     # the .partial holds step 1 and a resume finishes the job like an uninterrupted run
     assert os.path.exists(partial_path(out)) and not os.path.exists(out)
-    t0 = time.monotonic()
+    # "quickly": from the fault on rank 1 to the end of the whole job (CLOCK_MONOTONIC is one clock for
+    # every process of the machine), however long step 1 took before it: the 5 s the other rank is
+    # waited for, the abort and OpenMPI's teardown, nothing near a hang (which the 60 s timeout catches)
+    assert 0.0 < after_fault < 5 + 5, after_fault
     proc = mpirun(["facepetsc", "simulate", world.model, "--plan", world.plan, "--out", out, "-q", "--resume",
                    *tight])
-    resumed = time.monotonic() - t0
     assert proc.returncode == 0, proc.stderr
-    # "quickly" against the same job's own pace in this run, not a wall-clock figure: the faulty job did
-    # step 1 and stopped at step 2, the resume does step 2; the fault may add the 5 s wait for the other
-    # rank and the abort, nothing near a hang (which the 60 s timeout catches)
-    assert elapsed < resumed + 5 + 5, (elapsed, resumed)
     with ResultFile(out) as a, ResultFile(world.result) as b:
         assert a.steps == b.steps == [1, 2]
         np.testing.assert_allclose(a.step(2)["displacement"], b.step(2)["displacement"], rtol=0, atol=1e-9)
