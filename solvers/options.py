@@ -45,6 +45,19 @@ KNOBS = (
     Knob("facepetsc_contact_penalty", 100.0,
          "volume model, --teeth contact / --lips slit: penalty on a negative normal gap, in units of a "
          "typical diagonal entry (the penetration falls as 1 / this)"),
+    Knob("facepetsc_bridge_shear", 1.0,
+         "volume model, --material neo-hookean: tissue in a layer between two bones that move against each "
+         "other is left out where their relative move exceeds this times the layer's thickness (0: only "
+         "the elements with nodes on both bones)"),
+    Knob("facepetsc_newton_retry", "minres",
+         "volume model, --material neo-hookean: a load increment whose Newton linear solve fails (an indefinite "
+         "tangent) is retried before it is halved: minres (MINRES on the tangent, preconditioned with GAMG on its "
+         "positive semi-definite element-wise projection), projected (modified Newton: CG on the projection), "
+         "none"),
+    Knob("facepetsc_newton_predictor", "linear",
+         "volume model, --material neo-hookean: each load increment's first guess: linear (the tangent at the last "
+         "converged state solved for the bones' increment) or secant (extrapolated from the last two converged "
+         "increments; the linear one where that would invert an element)"),
 )
 KNOB_DEFAULTS = {knob.name: knob.default for knob in KNOBS}
 
@@ -81,6 +94,8 @@ def knob(name: str):
     from petsc4py import PETSc
     default = KNOB_DEFAULTS[name]
     opts = PETSc.Options()
+    if isinstance(default, str):
+        return opts.getString(name, default)
     if isinstance(default, bool):
         return opts.getBool(name, default)
     if isinstance(default, int):
@@ -96,6 +111,8 @@ def knobs_in_effect() -> dict[str, str]:
 
 
 def _text(value) -> str:
+    if isinstance(value, str):
+        return value
     return str(value).lower() if isinstance(value, bool) else f"{value:g}"
 
 

@@ -54,7 +54,8 @@ from ..options import KNOB_DEFAULTS, knob
 from .elasticity import CHUNK, DEFAULT_RTOL, VoxelElasticity
 
 __all__ = ["VoxelHyperelastic", "element_response", "gauss_rule", "deformation_gradients", "MATERIALS",
-           "SNES_RTOL", "MAX_CUTS", "InversionError", "element_strains", "green_strain", "CONTACT_PENALTY"]
+           "SNES_RTOL", "MAX_CUTS", "InversionError", "element_strains", "green_strain", "CONTACT_PENALTY",
+           "NEWTON_RETRIES", "project_psd"]
 
 MATERIALS = ("linear", "neo-hookean")
 # contact penalty, times a typical diagonal entry (as SLIP_PENALTY): the penetration is the
@@ -66,6 +67,16 @@ SNES_MAX_IT = 25
 MAX_CUTS = 6          # an increment is halved at most this often (1/64 of a step)
 MAX_INCREMENT_VOXELS = 1.0   # the first increments move no prescribed node more than this many voxels
 NEWTON_KSP_MAX_IT = 1000     # the inner KSP's default limit (an indefinite tangent fails fast, the increment is cut)
+
+
+NEWTON_RETRIES = ("minres", "projected", "none")   # -facepetsc_newton_retry
+NEWTON_PREDICTORS = ("linear", "secant")            # -facepetsc_newton_predictor
+
+
+def project_psd(ke):
+    """The element tangents' positive semi-definite parts (ne, 24, 24): negative eigenvalues set to 0."""
+    w, v = np.linalg.eigh(ke)
+    return np.matmul(v * np.maximum(w, 0.0)[:, None, :], v.transpose(0, 2, 1))
 
 
 class InversionError(NumericalError):
@@ -189,6 +200,16 @@ class VoxelHyperelastic(VoxelElasticity):
         self.slit = None if slit is None else np.asarray(slit, dtype=bool)
         if self.slit is not None and self.slit.shape != self.node_shape:
             raise InputError(f"slit nodes: shape {self.slit.shape}, expected {self.node_shape}")
+        self.newton_retry = knob("facepetsc_newton_retry")
+        if self.newton_retry not in NEWTON_RETRIES:
+            raise InputError(f"-facepetsc_newton_retry must be one of {', '.join(NEWTON_RETRIES)}, "
+                             f"got {self.newton_retry!r}")
+        self.predictor = knob("facepetsc_newton_predictor")
+        if self.predictor not in NEWTON_PREDICTORS:
+            raise InputError(f"-facepetsc_newton_predictor must be one of {', '.join(NEWTON_PREDICTORS)}, "
+                             f"got {self.predictor!r}")
+        self._tangent = "exact"     # the Jacobian SNES gets: exact, or a retry's (minres, projected)
+        self.pmat = None            # minres: the projected tangent, GAMG's matrix
         self.contact_penalty = knob("facepetsc_contact_penalty")
         if not self.contact_penalty > 0.0:
             raise InputError(f"-facepetsc_contact_penalty must be > 0, got {self.contact_penalty:g}")
@@ -306,9 +327,10 @@ class VoxelHyperelastic(VoxelElasticity):
 
     # ------------------------------------------------------------ residual and tangent
 
-    def _assemble(self, local, f=None, mat=None, lift=None):
+    def _assemble(self, local, f=None, mat=None, lift=None, project=False):
         """Internal forces at the ghosted field `local` into f (free rows, minus the load, plus the
-        slip penalty's force) and the tangent into mat; lift (nghost, 3): f += K_fp lift too.
+        slip penalty's force) and the tangent into mat; lift (nghost, 3): f += K_fp lift too;
+        project: the element tangents' positive semi-definite parts (project_psd) instead.
         Returns the smallest J at a Gauss point over all ranks (collective)."""
         used = self._used()
         if f is not None:
@@ -324,6 +346,8 @@ class VoxelHyperelastic(VoxelElasticity):
             fe, ke, j = element_response(local[nodes], self.mu[part], self.kappa[part], self.grad, self.weights,
                                          tangent=mat is not None or lift is not None)
             jmin = min(jmin, float(j.min()) if len(j) else np.inf)
+            if project and ke is not None and len(ke):
+                ke = project_psd(ke)
             if lift is not None:
                 fe = fe + np.matmul(ke, lift[nodes].reshape(-1, 24, 1))[..., 0]
             if f is not None:
@@ -431,7 +455,11 @@ class VoxelHyperelastic(VoxelElasticity):
 
     def _jacobian(self, snes, x, a, p):
         local = self._local_field(x, self._values_own)
-        self._assemble(local, mat=p)
+        if self._tangent == "minres":          # MINRES on the tangent, GAMG on its projection
+            self._assemble(local, mat=a)
+            self._assemble(local, mat=p, project=True)
+            return
+        self._assemble(local, mat=p, project=self._tangent == "projected")
         if a != p:
             a.assemble()
 
@@ -493,6 +521,7 @@ class VoxelHyperelastic(VoxelElasticity):
         snes.setLineSearchPreCheck(self._precheck)
         self.snes = snes
         self.ksp = ksp
+        self._ksp_type, self._ksp_norm = ksp.getType(), ksp.getNormType()
         return snes
 
     def solve(self, prescribed, values, slip_values=None):
@@ -515,8 +544,12 @@ class VoxelHyperelastic(VoxelElasticity):
                 if self.snes is not None:
                     self.snes.destroy()
                     self.snes = None
+                if self.pmat is not None:
+                    self.pmat.destroy()
+                    self.pmat = None
                 self._build(prescribed)
                 self._used_elements = None
+                self._previous = None
                 self._check_prescribed_elements(prescribed, values_at, f1)
         snes = self.snes or self._create_snes()
         self.history = []
@@ -529,6 +562,12 @@ class VoxelHyperelastic(VoxelElasticity):
             target = min(done + step, f1)
             ok, record = self._increment(snes, prescribed, values_at, slip_values_at, done, target)
             self.history.append(record)
+            if not ok and record["reason"] == "DIVERGED_LINEAR_SOLVE" and self.newton_retry != "none":
+                self._say(f"Newton's linear solve failed towards fraction {target:.4g} (indefinite tangent): "
+                          f"increment retried with -facepetsc_newton_retry {self.newton_retry}")
+                ok, record = self._increment(snes, prescribed, values_at, slip_values_at, done, target,
+                                             tangent=self.newton_retry)
+                self.history.append(record)
             if ok:
                 done = target
                 continue
@@ -543,8 +582,21 @@ class VoxelHyperelastic(VoxelElasticity):
         self.timings["solve_total_s"] = time.perf_counter() - t0
         return self.state.copy()
 
-    def _increment(self, snes, prescribed, values_at, slip_values_at, f_from, f_to):
-        """One load increment f_from -> f_to from self.state: (converged?, record)."""
+    def _increment(self, snes, prescribed, values_at, slip_values_at, f_from, f_to, tangent="exact"):
+        """One load increment f_from -> f_to from self.state: (converged?, record). tangent: exact
+        (Newton, CG), or a retry's: minres (MINRES on the tangent, GAMG on its projection) or
+        projected (CG on the projection); a retry's predictor uses the projection."""
+        self._tangent = tangent
+        try:
+            return self._increment_with(snes, prescribed, values_at, slip_values_at, f_from, f_to, tangent)
+        finally:
+            if tangent != "exact":
+                self._tangent = "exact"
+                snes.setJacobian(self._jacobian, self.mat, self.mat)
+                self.ksp.setType(self._ksp_type)
+                self.ksp.setNormType(self._ksp_norm)
+
+    def _increment_with(self, snes, prescribed, values_at, slip_values_at, f_from, f_to, tangent):
         own = self.owned_nodes()
         old = np.where(prescribed[..., None], values_at(f_from), 0.0) if f_from != 0.0 or self.state.any() else None
         new = np.where(prescribed[..., None], values_at(f_to), 0.0)
@@ -553,34 +605,34 @@ class VoxelHyperelastic(VoxelElasticity):
         if slip_values_at is not None:
             self._slip_target = np.asarray(slip_values_at(f_to), float)
             self._slip_target_own = self._slip_target[own].reshape(-1, 3)
-        # predictor: the tangent at the converged state, K_ff du = -(r_f + K_fp dg)
-        self._values_own = start[own].reshape(-1, 3)
-        x = self._free_vector(start)
-        dg = np.where(prescribed[..., None], new - start, 0.0)
-        ghost = dg[self.gzs:self.gzs + self.gzm, self.gys:self.gys + self.gym,
-                   self.gxs:self.gxs + self.gxm].reshape(-1, 3)
-        rhs = self.rvec.duplicate()
         self._load_factor = f_to
-        t1 = time.perf_counter()
-        with log_stage("facepetsc: assembly"):
-            local = self._local_field(x, self._values_own)
-            self._assemble(local, f=rhs, mat=self.mat, lift=ghost)
-        self.timings["assemble_s"] = time.perf_counter() - t1
         ksp = self.ksp
-        ksp.setOperators(self.mat)
-        du = x.duplicate()
-        t1 = time.perf_counter()
-        with log_stage("facepetsc: PC set-up"):
-            ksp.setUp()
-        self.timings["pc_setup_s"] += time.perf_counter() - t1
-        t1 = time.perf_counter()
-        with log_stage("facepetsc: solve"):
-            ksp.solve(rhs, du)
-            predictor_its = ksp.getIterationNumber()
-            x.axpy(-1.0, du)
+        x, predicted_jmin, predictor = None, -np.inf, "linear"
+        guess = self._extrapolated(f_from, f_to) if self.predictor == "secant" and tangent == "exact" else None
+        if guess is not None:       # the secant through the last two converged states, at the new bone positions
+            guess[prescribed] = new[prescribed]
+            self._values_own = new[own].reshape(-1, 3)
+            x = self._free_vector(guess)
+            predicted_jmin = self._jmin(self._local_field(x, self._values_own))
+            predictor, predictor_its = "secant", 0
+            if not predicted_jmin > 0.0:        # it would invert an element: the linear predictor instead
+                x.destroy()
+                x, predictor = None, "linear"
+        if x is None:
+            x, predictor_its = self._linear_predictor(prescribed, start, new, tangent)
             self._values_own = new[own].reshape(-1, 3)
             predicted_jmin = self._jmin(self._local_field(x, self._values_own))
+        t1 = time.perf_counter()
+        with log_stage("facepetsc: solve"):
             snes.setConvergenceHistory(length=SNES_MAX_IT + 1, reset=True)
+            if tangent == "minres":
+                if self.pmat is None:
+                    self.pmat = self.mat.duplicate()
+                    self.pmat.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+                    self.pmat.setNearNullSpace(self.mat.getNearNullSpace())
+                snes.setJacobian(self._jacobian, self.mat, self.pmat)
+                ksp.setType("minres")
+                ksp.setNormType(PETSc.KSP.NormType.PRECONDITIONED)
             if predicted_jmin > 0.0:
                 try:
                     snes.solve(None, x)
@@ -596,7 +648,7 @@ class VoxelHyperelastic(VoxelElasticity):
             reason_name, iterations = "PREDICTOR_INVERTS", 0
         record = {"fraction": float(f_to), "reason": reason_name, "iterations": iterations,
                   "residuals": [float(r) for r in residuals], "ksp_iterations": int(predictor_its + np.sum(ksp_its)),
-                  "min_j": float(predicted_jmin)}
+                  "min_j": float(predicted_jmin), "tangent": tangent, "predictor": predictor}
         self.iterations += record["ksp_iterations"]
         ok = reason > 0
         if ok:
@@ -606,15 +658,55 @@ class VoxelHyperelastic(VoxelElasticity):
             if ok:
                 box = self._values_own.copy()
                 box[self._free_own], dups = self._split(x)
+                self._previous = (float(f_from), self.state)
                 self.state = self.gather_boxes(box)
                 self.dup_state = dups
         record["accepted"] = bool(ok)   # a cut increment stays in the history, marked
         self._trial = x if not ok else None
         if ok:
             x.destroy()
+        return ok, record
+
+    def _linear_predictor(self, prescribed, start, new, tangent):
+        """The tangent at the converged state `start` solved for the increment of the prescribed
+        values, K_ff du = -(r_f + K_fp dg): (the free values' Vec, KSP iterations)."""
+        own = self.owned_nodes()
+        self._values_own = start[own].reshape(-1, 3)
+        x = self._free_vector(start)
+        dg = np.where(prescribed[..., None], new - start, 0.0)
+        ghost = dg[self.gzs:self.gzs + self.gzm, self.gys:self.gys + self.gym,
+                   self.gxs:self.gxs + self.gxm].reshape(-1, 3)
+        rhs = self.rvec.duplicate()
+        t1 = time.perf_counter()
+        with log_stage("facepetsc: assembly"):
+            local = self._local_field(x, self._values_own)
+            self._assemble(local, f=rhs, mat=self.mat, lift=ghost, project=tangent != "exact")
+        self.timings["assemble_s"] = time.perf_counter() - t1
+        ksp = self.ksp
+        ksp.setOperators(self.mat)
+        du = x.duplicate()
+        t1 = time.perf_counter()
+        with log_stage("facepetsc: PC set-up"):
+            ksp.setUp()
+        self.timings["pc_setup_s"] += time.perf_counter() - t1
+        t1 = time.perf_counter()
+        with log_stage("facepetsc: solve"):
+            ksp.solve(rhs, du)
+            x.axpy(-1.0, du)
+        self.timings["ksp_solve_s"] += time.perf_counter() - t1
+        its = ksp.getIterationNumber()
         rhs.destroy()
         du.destroy()
-        return ok, record
+        return x, its
+
+    def _extrapolated(self, f_from, f_to):
+        """The node field at f_to on the secant through the last two converged states (None
+        before there are two on this path)."""
+        previous = getattr(self, "_previous", None)
+        if previous is None or not f_from - previous[0] > 0.0:
+            return None
+        ratio = (f_to - f_from) / (f_from - previous[0])
+        return self.state + ratio * (self.state - previous[1])
 
     # ------------------------------------------------------------ inversion
 
@@ -679,7 +771,7 @@ class VoxelHyperelastic(VoxelElasticity):
                              f"the load increment ({record['reason']}{where})")
 
     def destroy(self):
-        for obj in (self.snes, self._gvec, self._lvec, getattr(self, "rvec", None)):
+        for obj in (self.snes, self._gvec, self._lvec, getattr(self, "rvec", None), self.pmat):
             if obj is not None:
                 obj.destroy()
         self.snes = None

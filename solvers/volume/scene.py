@@ -42,6 +42,7 @@ from facepetsc import hex8
 from facepetsc.errors import InputError
 
 from ..log_stages import log_stage
+from ..options import knob
 from .elasticity import VoxelElasticity
 from .hyperelastic import MATERIALS, VoxelHyperelastic
 
@@ -174,7 +175,7 @@ class VolumeScene:
         if not kept.any():
             raise InputError("the region of interest holds no soft tissue attached to bone")
         self._boundary_conditions(plan)
-        self.bridging = 0
+        self.bridging = self.thin_layer = 0
         if material == "neo-hookean":
             self._drop_bridging_elements(plan)
         self.teeth, self.lips = teeth, lips
@@ -274,6 +275,7 @@ class VolumeScene:
         centres = self.lo + (np.stack([i, j, k], axis=1) + 0.5) * self.h
         seg = np.full(self.young.shape, -1, dtype=np.int64)
         seg[k, j, i] = self._segment_of(self.frame.from_grid(centres))
+        self.voxel_body = np.where(self.bone, seg, -2)      # bone voxels: segment, -1 fixed; -2 no bone
         self.bone_node = voxels_to_nodes(self.bone)
         self.node_segment = voxels_to_nodes(seg + 1, np.maximum) - 1     # -1 fixed bone (or no bone)
         self.tissue_node = voxels_to_nodes(self.young > 0)
@@ -297,12 +299,50 @@ class VolumeScene:
             hi = np.maximum(hi, s)
         return (self.young > 0) & (hi > -2) & (lo < hi)
 
+    def thin_layer_elements(self, max_shear=None):
+        """Tissue voxels in a layer between two bone bodies (segments, the fixed bone) that the
+        plan shears by more than max_shear (-facepetsc_bridge_shear): layer thickness
+        t = d_a + d_b - h (d_b the distance from the voxel's centre to the nearest voxel centre
+        of body b; a one-voxel layer has t = h), the voxel between the two (the directions to
+        their nearest voxels more than 120 degrees apart), and the bodies' relative move at the
+        voxel at the plan's end |u_a - u_b| > max_shear t."""
+        gamma = knob("facepetsc_bridge_shear") if max_shear is None else float(max_shear)
+        layer = np.zeros(self.young.shape, dtype=bool)
+        bodies = [b for b in np.unique(self.voxel_body) if b > -2]
+        tissue = self.young > 0
+        if gamma <= 0.0 or len(bodies) < 2 or not tissue.any():
+            return layer
+        kt = np.argwhere(tissue)                                           # (n, 3) k j i
+        centres = self.lo + (kt[:, ::-1] + 0.5) * self.h                   # grid frame, x y z
+        points = self.frame.from_grid(centres)
+        near, move = {}, {}
+        for b in bodies:
+            dist, idx = ndimage.distance_transform_edt(self.voxel_body != b, sampling=self.h, return_indices=True)
+            near[b] = (dist[tuple(kt.T)], (idx[:, kt[:, 0], kt[:, 1], kt[:, 2]].T - kt) * self.h)  # (n,), (n, 3) k j i
+            move[b] = (np.zeros_like(points) if b < 0 else self.plan.segments[b].transform(points, 1.0) - points)
+        hit = np.zeros(len(kt), dtype=bool)
+        for ia, a in enumerate(bodies):
+            for b in bodies[ia + 1:]:
+                (da, va), (db, vb) = near[a], near[b]
+                thickness = da + db - self.h
+                apart = np.sum(va * vb, axis=1) < -0.5 * da * db
+                sheared = np.linalg.norm(move[a] - move[b], axis=1) > gamma * thickness
+                hit |= apart & sheared
+        layer[tuple(kt[hit].T)] = True
+        return layer
+
     def _drop_bridging_elements(self, plan):
         """The nonlinear model leaves out the tissue elements that bridge two bones moving
         relative to each other (bridging_elements): a voxel of tissue cannot follow both
         through a move larger than itself (at the occlusal plane and the cuts the plan
-        inverts them), and the bones are separate bodies there. Counted in `bridging`."""
+        inverts them), and the bones are separate bodies there; and the tissue of a thin
+        layer between two such bones that the plan would shear beyond -facepetsc_bridge_shear
+        (thin_layer_elements: the tissue between the upper and the lower teeth at 2 and 3 mm
+        voxels). Counted in `bridging` (both) and `thin_layer` (the second alone)."""
+        thin = self.thin_layer_elements()
         bridging = self.bridging_elements()
+        self.thin_layer = int((thin & ~bridging).sum())
+        bridging |= thin
         self.bridging = int(bridging.sum())
         if self.bridging:
             tissue = (self.young > 0) & ~bridging

@@ -209,6 +209,9 @@ def _steps(scene, model, plan, free, bone, options, table, job, say, t_start):
         f"{scene.lo.round(1)} mm, {scene.solver.nelements} tissue elements ({scene.dropped} unattached dropped), "
         f"{3 * scene.nfree_nodes} free DOFs, {mpicomm.size} rank(s), teeth {options['teeth']}, "
         f"moduli {options['moduli']}, lips {options['lips']}")
+    if scene.bridging:
+        say(f"simulate (volume): {scene.bridging} tissue elements between bones that move against each other left "
+            f"out ({scene.thin_layer} of them in thin layers the plan shears > -facepetsc_bridge_shear)")
     if scene.slit_node is not None:
         say(f"simulate (volume): lip slit at z = {scene.slit_z_mm:.1f} mm (grid), node level {scene.slit_level}: "
             f"{int(scene.slit_face.sum())} voxel faces, {int(scene.slit_node.sum())} nodes duplicated")
