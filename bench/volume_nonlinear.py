@@ -13,16 +13,21 @@ its own peak memory). Parts (--parts):
   between the grids at the model's free skin vertices (the same points for every grid);
 - speed: the 8 mm plan at --speed-mm, linear and neo-Hookean interleaved --repeat times on
   --ranks ranks (medians, min, max), and one job of each material per --scaling MM:RANKS
-  (the 1 mm cluster estimate in docs/volume_benchmark.md comes from these rows).
+  (the 1 mm cluster estimate in docs/volume_benchmark.md comes from these rows);
+- newton: the neo-Hookean job of each --newton-cases plan at --newton-mm with each option set of
+  NEWTON_VARIANTS (--newton-variants: the thin-layer rule and the MINRES retry off, as last
+  session's model, -snes_lag_preconditioner 2, the secant predictor, ...): increments, retries,
+  Newton and KSP iterations, CPU seconds against the linear job's, the skin against the default's.
 
     source run/env.sh
     python -m facepetsc.bench.volume_nonlinear --model out/demo/cthead_model.h5 --out out/bench_nl \
         [--parts compare surface convergence speed] [--voxel-mm 2] [--poisson 0.45 0.49] \
         [--cases mandible_4mm ...] [--conv-sizes 3 2 1.5] [--repeat 3] [--scaling 3:1 3:2] \
-        [--reuse [--tables-only]]
+        [--parts newton --newton-mm 4 --newton-cases mandible_8mm] [--reuse [--tables-only]]
 
 Writes in --out: volume_nonlinear.csv (compare), volume_nonlinear_surface.csv,
-volume_nonlinear_convergence.csv, volume_nonlinear_speed.csv, volume_nonlinear.png, and
+volume_nonlinear_convergence.csv, volume_nonlinear_speed.csv, volume_nonlinear_newton.csv,
+volume_nonlinear.png, and
 prints each table. Each job's wall time and the load average before and after it go to a
 JSON beside its result; --reuse reads results (and those JSONs) already in --out instead of
 running the jobs again (the tables of a matrix run in pieces; with --tables-only no job is
@@ -70,7 +75,17 @@ DEFAULT_CASES = ["mandible_4mm", "mandible_8mm", "mandible_12mm", "maxilla_5mm",
 LANDMARKS = {"subnasale": "Sn", "labrale_superius": "Ls", "labrale_inferius": "Li", "soft_b_point": "B'",
              "soft_pogonion": "Pog'"}
 MOVING_MM = 0.5          # the skin compared: free and moved more than this by the linear model
-PARTS = ("compare", "surface", "convergence", "speed")
+PARTS = ("compare", "surface", "convergence", "speed", "newton")
+# the newton part: the neo-Hookean job with these PETSc options (docs/volume.md), against the default
+NEWTON_VARIANTS = {
+    "default": [],
+    "before": ["-facepetsc_bridge_shear", "0", "-facepetsc_newton_retry", "none"],   # last session's model
+    "no_retry": ["-facepetsc_newton_retry", "none"],
+    "no_thin_layers": ["-facepetsc_bridge_shear", "0"],
+    "lag_pc_2": ["-snes_lag_preconditioner", "2"],
+    "secant": ["-facepetsc_newton_predictor", "secant"],
+    "secant_lag_pc_2": ["-facepetsc_newton_predictor", "secant", "-snes_lag_preconditioner", "2"],
+}
 
 
 def case_plan(name, model, out):
@@ -146,7 +161,8 @@ def job(model, plan, path, reuse, ranks=2, **options):
     with h5py.File(path) as h5:
         step = h5["steps/0001"].attrs
         if "newton_iterations" in step:
-            row.update({"newton_iterations": int(step["newton_iterations"]), "increments": int(step["increments"])})
+            row.update({"newton_iterations": int(step["newton_iterations"]), "increments": int(step["increments"]),
+                        "newton_retries": int(step.get("newton_retries", 0))})
     atomic_write_text(side, json.dumps(row))
     DONE[path] = row
     return row
@@ -356,6 +372,38 @@ def part_speed(model, out, voxel_mm, nu, ranks, repeat, scaling, reuse):
     return rows
 
 
+def part_newton(model, out, cases, variants, voxel_mm, nu, ranks, reuse):
+    """Each case's neo-Hookean job with each NEWTON_VARIANTS option set: increments, retries,
+    Newton and KSP iterations, CPU seconds against the linear job's (run in the same window)
+    and the skin against the default variant's."""
+    rows = []
+    for name in cases:
+        plan = case_plan(name, model, out)
+        lin = attempt(model, plan, job_path(out, name, nu, voxel_mm, "linear", ranks), reuse, ranks=ranks,
+                      voxel_mm=voxel_mm, poisson=nu, material="linear")
+        ref = job_path(out, name, nu, voxel_mm, "neo-hookean", ranks)
+        for variant in variants:
+            path = ref if variant == "default" else ref.replace(".h5", f"_{variant}.h5")
+            r = attempt(model, plan, path, reuse, ranks=ranks, voxel_mm=voxel_mm, poisson=nu, material="neo-hookean",
+                        petsc=tuple(NEWTON_VARIANTS[variant]))
+            row = {"case": name, "variant": variant, "options": " ".join(NEWTON_VARIANTS[variant]) or "(defaults)",
+                   "voxel_mm": voxel_mm, "poisson": nu, "ranks": ranks, "increments": r.get("increments"),
+                   "newton_retries": r.get("newton_retries"), "newton_iterations": r.get("newton_iterations"),
+                   "ksp_iterations": r.get("iterations"), "cpu_s": r.get("cpu_s"), "wall_s": r.get("wall_s"),
+                   "lin_cpu_s": lin.get("cpu_s"), "load": r.get("load"), "failed": r.get("failed")}
+            if row["cpu_s"] and row["lin_cpu_s"]:
+                row["cpu_vs_linear"] = row["cpu_s"] / row["lin_cpu_s"]
+            if "failed" not in r and os.path.exists(ref) and not (DONE.get(ref) or {}).get("failed"):
+                _, d_ref, free = vb.skin_of(ref)
+                _, d, _ = vb.skin_of(path)
+                if "failed" not in lin:
+                    _, moving = skin_moving(job_path(out, name, nu, voxel_mm, "linear", ranks))
+                    free = moving
+                row.update({f"vs_default_{k}": v for k, v in vb.difference(d, d_ref, free).items()})
+            rows.append(row)
+    return rows
+
+
 def table(rows, path, title, columns=None):
     """Rows (dicts) to a CSV at `path` and a `|` table of `columns` (default all) on stdout."""
     if not rows:
@@ -487,6 +535,10 @@ def main(argv=None):
     p.add_argument("--scaling", type=grid_ranks, nargs="*", default=[(3.0, 1), (3.0, 2), (2.0, 1)],
                    metavar="MM:RANKS", help="speed part: one job of each material per voxel size and ranks")
     p.add_argument("--repeat", type=int, default=3, help="speed part: interleaved runs of each job")
+    p.add_argument("--newton-mm", type=float, default=4.0, help="newton part's voxel size")
+    p.add_argument("--newton-cases", nargs="+", default=["mandible_8mm"], choices=list(CASES))
+    p.add_argument("--newton-variants", nargs="+", default=list(NEWTON_VARIANTS), choices=list(NEWTON_VARIANTS),
+                   help="newton part: option sets (NEWTON_VARIANTS) of the neo-Hookean job")
     p.add_argument("--reuse", action="store_true", help="read the jobs already in --out instead of running them")
     p.add_argument("--tables-only", action="store_true",
                    help="with --reuse: tables and picture of the jobs in --out only; a missing job is a 'not run' row")
@@ -500,7 +552,7 @@ def main(argv=None):
         p.error("--tables-only reads the jobs in --out: give --reuse too")
     global TABLES_ONLY
     TABLES_ONLY = args.tables_only
-    compare = surface = convergence = speed = []
+    compare = surface = convergence = speed = newton = []
     try:
         if "compare" in args.parts or "surface" in args.parts:
             compare, refs = part_compare(args.model, args.out, args.cases, args.poisson, args.voxel_mm, args.ranks,
@@ -521,6 +573,11 @@ def main(argv=None):
                                args.scaling, args.reuse)
             table(speed, os.path.join(args.out, "volume_nonlinear_speed.csv"),
                   f"speed, lower jaw 8 mm, medians of {args.repeat}")
+        if "newton" in args.parts:
+            newton = part_newton(args.model, args.out, args.newton_cases, args.newton_variants, args.newton_mm,
+                                 args.conv_poisson, args.ranks, args.reuse)
+            table(newton, os.path.join(args.out, "volume_nonlinear_newton.csv"),
+                  f"Newton options, {args.newton_mm:g} mm voxels, {args.ranks} rank(s)")
     except (RuntimeError, subprocess.SubprocessError) as exc:     # a plan could not be written
         p.exit(2, f"{p.prog}: error: {error_line(str(exc))}\n")
     picture(compare, surface, convergence, speed, args.png or os.path.join(args.out, "volume_nonlinear.png"))

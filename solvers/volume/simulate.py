@@ -238,10 +238,12 @@ def _steps(scene, model, plan, free, bone, options, table, job, say, t_start):
             data["newton_history"] = newton_history(s.history)
             info.update(increments=len(s.history), newton_iterations=sum(r["iterations"] for r in s.history),
                         snes_reason=s.reason,
+                        newton_retries=sum(r.get("tangent", "exact") != "exact" for r in s.history),
                         # the answer's smallest J: over the increments kept, not those cut and retried
                         min_j=min(r["min_j"] for r in s.history if r.get("accepted", True)))
-            say(f"  step {k}/{steps}: {len(s.history)} load increment(s), {info['newton_iterations']} Newton "
-                f"iterations ({s.reason}), smallest J {info['min_j']:.3f}")
+            say(f"  step {k}/{steps}: {len(s.history)} load increment(s) ({info['newton_retries']} retried with "
+                f"-facepetsc_newton_retry), {info['newton_iterations']} Newton iterations ({s.reason}), smallest J "
+                f"{info['min_j']:.3f}")
             contact = s.contact_state()
             for kind, part in contact.items():
                 if part is not None:
