@@ -58,6 +58,9 @@ KNOBS = (
          "volume model, --material neo-hookean: each load increment's first guess: linear (the tangent at the last "
          "converged state solved for the bones' increment) or secant (extrapolated from the last two converged "
          "increments; the linear one where that would invert an element)"),
+    Knob("facepetsc_increment_voxels", 1.0,
+         "volume model, --material neo-hookean: a plan step's load increments move no prescribed node more than this "
+         "many voxels (before any is cut)"),
 )
 KNOB_DEFAULTS = {knob.name: knob.default for knob in KNOBS}
 

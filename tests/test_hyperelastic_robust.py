@@ -16,7 +16,7 @@ COLUMN = (12, 2, 2)      # voxels along z, y, x: a slender column, clamped at bo
 def no_solver_defaults_left():
     opts = PETSc.Options()
     for key in ("ksp_type", "pc_type", "pc_factor_mat_solver_type", "snes_type", "facepetsc_newton_retry",
-                "facepetsc_bridge_shear"):
+                "facepetsc_bridge_shear", "facepetsc_increment_voxels", "facepetsc_newton_predictor"):
         if opts.hasName(key):
             opts.delValue(key)
     yield
@@ -82,6 +82,31 @@ def test_an_indefinite_tangent_is_retried_with_minres_instead_of_halving_the_inc
     scale = np.abs(u_lu).max()
     assert np.abs(u_retry - u_lu).max() < 1e-6 * scale
     assert np.abs(u_none - u_lu).max() < 1e-6 * scale
+
+
+def test_increment_size_option_sets_the_number_of_load_increments():
+    """-facepetsc_increment_voxels: a 0.36 mm shortening is one increment at the default (one
+    voxel, 1 mm), three at 0.15 voxels; the same converged column either way (a hyperelastic
+    answer does not depend on the path to it); 0 is refused."""
+    from facepetsc.errors import InputError
+    u_one, h_one = compressed_column(0.03)
+    u_three, h_three = compressed_column(0.03, facepetsc_increment_voxels=0.15)
+    assert [r["fraction"] for r in h_one if r["accepted"]] == [1.0]
+    assert np.allclose([r["fraction"] for r in h_three if r["accepted"]], [1 / 3, 2 / 3, 1.0])
+    assert np.abs(u_three - u_one).max() < 1e-6 * np.abs(u_one).max()
+    with pytest.raises(InputError, match="facepetsc_increment_voxels"):
+        compressed_column(0.03, facepetsc_increment_voxels=0.0)
+
+
+def test_secant_predictor_starts_the_later_increments_and_gives_the_same_answer():
+    """-facepetsc_newton_predictor secant: the first increment starts from the linear predictor
+    (no two converged states yet), the later ones from the secant; the same column."""
+    u_lin, h_lin = compressed_column(0.03, facepetsc_increment_voxels=0.15)
+    u_sec, h_sec = compressed_column(0.03, facepetsc_increment_voxels=0.15, facepetsc_newton_predictor="secant")
+    assert [r["predictor"] for r in h_lin] == ["linear"] * 3
+    assert [r["predictor"] for r in h_sec] == ["linear", "secant", "secant"]
+    assert all(r["accepted"] for r in h_sec)
+    assert np.abs(u_sec - u_lin).max() < 1e-6 * np.abs(u_lin).max()
 
 
 def test_an_unknown_retry_is_refused():

@@ -65,7 +65,8 @@ SLIT_NORMAL = np.array([0.0, 0.0, 1.0])   # the slit's normal: from the node's s
 SNES_RTOL = 1e-8      # Newton: the residual norm down by this from the increment's predictor
 SNES_MAX_IT = 25
 MAX_CUTS = 6          # an increment is halved at most this often (1/64 of a step)
-MAX_INCREMENT_VOXELS = 1.0   # the first increments move no prescribed node more than this many voxels
+# the first increments move no prescribed node more than this many voxels (-facepetsc_increment_voxels)
+MAX_INCREMENT_VOXELS = KNOB_DEFAULTS["facepetsc_increment_voxels"]
 NEWTON_KSP_MAX_IT = 1000     # the inner KSP's default limit (an indefinite tangent fails fast, the increment is cut)
 
 
@@ -556,7 +557,10 @@ class VoxelHyperelastic(VoxelElasticity):
         self.timings.update(pc_setup_s=0.0, ksp_solve_s=0.0)
         move = np.abs(np.where(prescribed[..., None], values_at(f1) - values_at(f0), 0.0)).max()
         done, cuts = f0, 0
-        step = (f1 - f0) / max(1, int(np.ceil(move / (MAX_INCREMENT_VOXELS * self.spacing.min()) - 1e-9)))
+        voxels = knob("facepetsc_increment_voxels")
+        if not voxels > 0.0:
+            raise InputError(f"-facepetsc_increment_voxels must be > 0, got {voxels:g}")
+        step = (f1 - f0) / max(1, int(np.ceil(move / (voxels * self.spacing.min()) - 1e-9)))
         self.iterations = 0
         while done < f1 - 1e-12 * max(abs(f1), 1.0):
             target = min(done + step, f1)
