@@ -54,6 +54,9 @@ KNOBS = (
          "tangent) is retried before it is halved: minres (MINRES on the tangent, preconditioned with GAMG on its "
          "positive semi-definite element-wise projection), projected (modified Newton: CG on the projection), "
          "none"),
+    Knob("facepetsc_newton_retry_after", 2,
+         "volume model, --material neo-hookean: that retry is taken once a plan step's increments have been halved "
+         "this many times (before: a failed increment is halved, cheaper where a smaller one converges)"),
     Knob("facepetsc_newton_predictor", "linear",
          "volume model, --material neo-hookean: each load increment's first guess: linear (the tangent at the last "
          "converged state solved for the bones' increment) or secant (extrapolated from the last two converged "

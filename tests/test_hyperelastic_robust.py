@@ -16,7 +16,8 @@ COLUMN = (12, 2, 2)      # voxels along z, y, x: a slender column, clamped at bo
 def no_solver_defaults_left():
     opts = PETSc.Options()
     for key in ("ksp_type", "pc_type", "pc_factor_mat_solver_type", "snes_type", "facepetsc_newton_retry",
-                "facepetsc_bridge_shear", "facepetsc_increment_voxels", "facepetsc_newton_predictor"):
+                "facepetsc_bridge_shear", "facepetsc_increment_voxels", "facepetsc_newton_predictor",
+                "facepetsc_newton_retry_after"):
         if opts.hasName(key):
             opts.delValue(key)
     yield
@@ -58,18 +59,19 @@ def compressed_column(press, **options):
 
 def test_an_indefinite_tangent_is_retried_with_minres_instead_of_halving_the_increment():
     """A column shortened by 8 % in one increment: CG meets an indefinite tangent in Newton's
-    first iteration (DIVERGED_LINEAR_SOLVE). With the default retry (MINRES on the tangent,
-    GAMG on its positive semi-definite projection) the same increment converges and the history
-    says so (a record with tangent 'minres', accepted, at the full fraction: no cut); with
-    -facepetsc_newton_retry none the increment is halved instead. Both answers equal the same
-    equations solved with a direct linear solver (which an indefinite tangent does not stop)."""
+    first iteration (DIVERGED_LINEAR_SOLVE). With the retry taken at once
+    (-facepetsc_newton_retry_after 0; MINRES on the tangent, GAMG on its positive semi-definite
+    projection) the same increment converges and the history says so (a record with tangent
+    'minres', accepted, at the full fraction: no cut); with -facepetsc_newton_retry none, and by
+    default (the retry after two cuts), the increment is halved instead. Every answer equals the
+    same equations solved with a direct linear solver (which an indefinite tangent does not stop)."""
     direct = {"ksp_type": "preonly", "pc_type": "lu"}
     if PETSc.COMM_WORLD.size > 1:
         direct["pc_factor_mat_solver_type"] = "mumps"
     u_lu, h_lu = compressed_column(0.08, **direct)
     assert all(r["accepted"] for r in h_lu)
     assert np.abs(u_lu[..., :2]).max() > 0.01              # the imperfection bends it: not a 1-D problem
-    u_retry, h_retry = compressed_column(0.08)
+    u_retry, h_retry = compressed_column(0.08, facepetsc_newton_retry_after=0)
     first = h_retry[0]
     assert first["reason"] == "DIVERGED_LINEAR_SOLVE" and first["tangent"] == "exact" and not first["accepted"]
     retried = [r for r in h_retry if r["tangent"] == "minres"]
@@ -79,9 +81,12 @@ def test_an_indefinite_tangent_is_retried_with_minres_instead_of_halving_the_inc
     u_none, h_none = compressed_column(0.08, facepetsc_newton_retry="none")
     assert not any(r["tangent"] != "exact" for r in h_none)
     assert h_none[0]["reason"] == "DIVERGED_LINEAR_SOLVE" and h_none[1]["fraction"] == 0.5 * h_none[0]["fraction"]
+    # the default: halve first, the retry only after 2 cuts (here the halved increments converge)
+    u_default, h_default = compressed_column(0.08)
+    assert [r["fraction"] for r in h_default] == [r["fraction"] for r in h_none]
     scale = np.abs(u_lu).max()
-    assert np.abs(u_retry - u_lu).max() < 1e-6 * scale
-    assert np.abs(u_none - u_lu).max() < 1e-6 * scale
+    for u in (u_retry, u_none, u_default):
+        assert np.abs(u - u_lu).max() < 1e-6 * scale
 
 
 def test_increment_size_option_sets_the_number_of_load_increments():

@@ -205,6 +205,9 @@ class VoxelHyperelastic(VoxelElasticity):
         if self.newton_retry not in NEWTON_RETRIES:
             raise InputError(f"-facepetsc_newton_retry must be one of {', '.join(NEWTON_RETRIES)}, "
                              f"got {self.newton_retry!r}")
+        self.retry_after = knob("facepetsc_newton_retry_after")
+        if self.retry_after < 0:
+            raise InputError(f"-facepetsc_newton_retry_after must be >= 0, got {self.retry_after}")
         self.predictor = knob("facepetsc_newton_predictor")
         if self.predictor not in NEWTON_PREDICTORS:
             raise InputError(f"-facepetsc_newton_predictor must be one of {', '.join(NEWTON_PREDICTORS)}, "
@@ -566,7 +569,8 @@ class VoxelHyperelastic(VoxelElasticity):
             target = min(done + step, f1)
             ok, record = self._increment(snes, prescribed, values_at, slip_values_at, done, target)
             self.history.append(record)
-            if not ok and record["reason"] == "DIVERGED_LINEAR_SOLVE" and self.newton_retry != "none":
+            if (not ok and record["reason"] == "DIVERGED_LINEAR_SOLVE" and self.newton_retry != "none"
+                    and cuts >= self.retry_after):
                 self._say(f"Newton's linear solve failed towards fraction {target:.4g} (indefinite tangent): "
                           f"increment retried with -facepetsc_newton_retry {self.newton_retry}")
                 ok, record = self._increment(snes, prescribed, values_at, slip_values_at, done, target,
