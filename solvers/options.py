@@ -45,7 +45,7 @@ KNOBS = (
     Knob("facepetsc_contact_penalty", 100.0,
          "volume model, --teeth contact / --lips slit: penalty on a negative normal gap, in units of a "
          "typical diagonal entry (the penetration falls as 1 / this)"),
-    Knob("facepetsc_bridge_shear", 1.0,
+    Knob("facepetsc_bridge_shear", 1.5,
          "volume model, --material neo-hookean: tissue in a layer between two bones that move against each "
          "other is left out where their relative move exceeds this times the layer's thickness (0: only "
          "the elements with nodes on both bones)"),

@@ -155,10 +155,10 @@ def layer_voxels(scene, layer_mm=4.0):
 
 def test_a_thin_layer_between_bones_sliding_past_each_other_is_left_out():
     """The 4 mm layer (two voxels, no element with nodes on both plates) sheared by an 8 mm
-    slide (relative move / thickness 2 > 1, the default): every voxel of it is left out, and
+    slide (relative move / thickness 2 > 1.5, the default): every voxel of it is left out, and
     nothing else (the tissue above and below, and the lip in front, which is not between the
-    plates); a 3 mm slide (0.75) or -facepetsc_bridge_shear 2.5 keeps it; a 6 mm layer goes at
-    an 8 mm slide (1.33) but not with -facepetsc_bridge_shear 1.5."""
+    plates); a 3 mm slide (0.75) or -facepetsc_bridge_shear 2.5 keeps it; a 6 mm layer (1.33)
+    goes with -facepetsc_bridge_shear 1 but not at the default."""
     for lip in (False, True):
         scene = sandwich_scene(8.0, lip=lip)
         in_layer = layer_voxels(scene)[:, None, None] & np.ones(scene.young.shape, bool)
@@ -172,12 +172,12 @@ def test_a_thin_layer_between_bones_sliding_past_each_other_is_left_out():
         if lip:       # the lip at the layer's height is still there
             assert np.any(tissue & layer_voxels(scene)[:, None, None])
         scene.destroy()
-    for kwargs in ({"slide": 3.0}, {"slide": 8.0, "shear": 2.5}, {"slide": 8.0, "layer_mm": 6.0, "shear": 1.5}):
+    for kwargs in ({"slide": 3.0}, {"slide": 8.0, "shear": 2.5}, {"slide": 8.0, "layer_mm": 6.0}):
         scene = sandwich_scene(**kwargs)
         assert scene.bridging == scene.thin_layer == 0
         assert np.all(scene.young[layer_voxels(scene, kwargs.get("layer_mm", 4.0))] > 0)
         scene.destroy()
-    scene = sandwich_scene(8.0, layer_mm=6.0)
+    scene = sandwich_scene(8.0, layer_mm=6.0, shear=1.0)
     assert scene.thin_layer == int(layer_voxels(scene, 6.0).sum() * scene.young.shape[1] * scene.young.shape[2])
     scene.destroy()
 
