@@ -209,6 +209,9 @@ def _steps(scene, model, plan, free, bone, options, table, job, say, t_start):
         f"{scene.lo.round(1)} mm, {scene.solver.nelements} tissue elements ({scene.dropped} unattached dropped), "
         f"{3 * scene.nfree_nodes} free DOFs, {mpicomm.size} rank(s), teeth {options['teeth']}, "
         f"moduli {options['moduli']}, lips {options['lips']}")
+    if scene.bridging:
+        say(f"simulate (volume): {scene.bridging} tissue elements between bones that move against each other left "
+            f"out ({scene.thin_layer} of them in thin layers the plan shears > -facepetsc_bridge_shear)")
     if scene.slit_node is not None:
         say(f"simulate (volume): lip slit at z = {scene.slit_z_mm:.1f} mm (grid), node level {scene.slit_level}: "
             f"{int(scene.slit_face.sum())} voxel faces, {int(scene.slit_node.sum())} nodes duplicated")
@@ -235,10 +238,12 @@ def _steps(scene, model, plan, free, bone, options, table, job, say, t_start):
             data["newton_history"] = newton_history(s.history)
             info.update(increments=len(s.history), newton_iterations=sum(r["iterations"] for r in s.history),
                         snes_reason=s.reason,
+                        newton_retries=sum(r.get("tangent", "exact") != "exact" for r in s.history),
                         # the answer's smallest J: over the increments kept, not those cut and retried
                         min_j=min(r["min_j"] for r in s.history if r.get("accepted", True)))
-            say(f"  step {k}/{steps}: {len(s.history)} load increment(s), {info['newton_iterations']} Newton "
-                f"iterations ({s.reason}), smallest J {info['min_j']:.3f}")
+            say(f"  step {k}/{steps}: {len(s.history)} load increment(s) ({info['newton_retries']} retried with "
+                f"-facepetsc_newton_retry), {info['newton_iterations']} Newton iterations ({s.reason}), smallest J "
+                f"{info['min_j']:.3f}")
             contact = s.contact_state()
             for kind, part in contact.items():
                 if part is not None:
