@@ -72,7 +72,8 @@ SCALAR_PREFIX = "scalar_"
 # (models, prefix, the solve it reaches): `facepetsc simulate --help`, -help and the README
 SOLVER_PREFIXES = (
     ("surface, spring model tissue (default)", "",
-     "the block-3 CG on (K (x) I3 + S) d = f, the solve that gives the answer "
+     "the block-3 Krylov solve of (K (x) I3 + S - L) d = f, the solve that gives the answer (GMRES with "
+     "the tissue columns' load L, CG without) "
      "(-ksp_type, -ksp_rtol, -ksp_monitor, ...; its PC is facepetsc's own: -pc_type python, or none)"),
     ("surface, spring model tissue (default)", SCALAR_PREFIX,
      "nested in that PC: the scalar solve of K + trace(S)/3 for x, y and z (MUMPS Cholesky by default; "
@@ -175,7 +176,7 @@ def _hint(name: str) -> str:
     if name in RENAMED:
         return f"now -{RENAMED[name]}"
     if name.startswith("spring_"):
-        return f"the tissue model's CG is un-prefixed now: -{name[len('spring_'):]}"
+        return f"the tissue model's block solve is un-prefixed now: -{name[len('spring_'):]}"
     if name.startswith(("pc_factor_", "mat_mumps_", "mat_superlu", "sub_")):
         return f"on the tissue model the scalar solve takes -{SCALAR_PREFIX}{name}"
     prefix = SCALAR_PREFIX if name.startswith(SCALAR_PREFIX) else ""

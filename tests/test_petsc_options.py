@@ -184,7 +184,7 @@ def test_an_option_never_used_is_named_in_one_warning_line(model_path, tmp_path,
         assert len(err) == 1, err
         assert err[0].startswith("facepetsc simulate: warning: PETSc option(s) never used: ")
         assert "-ksp_tpye cg (did you mean -ksp_type?)" in err[0]
-        assert "-spring_ksp_rtol 1e-3 (the tissue model's CG is un-prefixed now: -ksp_rtol)" in err[0]
+        assert "-spring_ksp_rtol 1e-3 (the tissue model's block solve is un-prefixed now: -ksp_rtol)" in err[0]
         assert "-ksp_rtol 1e-6" not in err[0] and "local_ratio" not in err[0]
         assert err[0].endswith("(-options_left 0 silences this)")
     else:
