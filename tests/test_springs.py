@@ -621,7 +621,7 @@ def test_tissue_columns_that_feed_back_on_themselves_are_reported(model, monkeyp
     themselves: GMRES still solves the system (its residual passes), but the columns' load then
     supplies more than COLUMN_ENERGY_LIMIT of the energy the springs and the skin store, and the
     amplified answer is a NumericalError, not a prediction (on the shipped CT a 5 mm plan at 10x the
-    default k_c gave 155 mm before the check). The real factor passes on the same plan."""
+    default k_c, ray_share 0.5, gave 155 mm before the check). The real factor passes on the same plan."""
     from facepetsc.solvers.surface.springs import TissueSprings
     real = TissueSprings.tissue_columns
 

@@ -84,11 +84,13 @@ COUPLED_RESTART = 200
 # the block CG's true relative residual passes at this level whatever its rtol (check_residual's at_least)
 RESIDUAL_TOL = 1e-6
 # the share of the energy the springs and the skin store, x.(P (x) I + S - s_bar I) x, that the tissue
-# columns' load supplies, x.L x, beyond which the columns' Poisson shortening feeds back on itself: the
-# coupled system is still solvable but near singular, its answer an amplified mode, not a prediction.
-# Measured on the shipped CT (7k triangles): |share| <= 0.022 over k_c 1e-4..5e-3 on both shipped plans;
-# 0.17 where a 5 mm plan gave a 17 mm skin move, 0.96 where it gave 155 mm (k_c 5e-3, ray_share 0.75 / 0.5)
-COLUMN_ENERGY_LIMIT = 0.1
+# columns' load supplies, x.L x: x.f = (1 - share) x.B x, so beyond half the answer's energy comes more
+# from the columns feeding back on themselves than from the bone's move, and as the share nears 1 the
+# coupled system is near singular, its answer an amplified mode, not a prediction. Measured: -0.022 to
+# 0.010 on the shipped CT's two plans (7k triangles, k_c 1e-4..5e-3, ray_share 0.75); 0.15 in a unit
+# move of the phantom's response basis (a sound answer); 0.96 where a 5 mm plan gave a 155 mm skin move
+# (k_c 5e-3, ray_share 0.5). Not caught: 0.17 where the same plan at ray_share 0.75 gave 17 mm.
+COLUMN_ENERGY_LIMIT = 0.5
 
 
 def spring_blocks(direction, stiffness, transverse_ratio, sliding=None, normal=None):
