@@ -445,8 +445,9 @@ def jaw_split(bone_vertices, bone_triangles, frame, lateral_origin, sn, sto, bp)
 
     The cut falls into connected pieces (two cut segments are in one piece when
     they cross the same mesh edge). The lower jaw is the piece holding the most
-    anterior cut point between the stomion's height and 20 mm below B'; the
-    upper jaw is everything else. When that piece reaches above the subnasale
+    anterior cut point between B' and 20 mm below it (the chin's bone; not from
+    the stomion down, which on lips apart can lie above the upper incisors' edge);
+    the upper jaw is everything else. When that piece reaches above the subnasale
     (the teeth touch in the scan, so the jaws are one piece) it is split at the
     occlusal level: below the steepest step back of its anterior envelope
     within 5 mm of the stomion's height (the upper incisors' edge), where the
@@ -458,7 +459,7 @@ def jaw_split(bone_vertices, bone_triangles, frame, lateral_origin, sn, sto, bp)
         return None, None
     p = bone_vertices[ends[..., 0]] * (1 - w[..., None]) + bone_vertices[ends[..., 1]] * w[..., None]
     hs, as_ = p @ sup, p @ ant                                          # (nc, 2)
-    low = (hs < sto) & (hs > bp - 20.0)
+    low = (hs < bp) & (hs > bp - 20.0)
     if not low.any():
         return crossed, None
     piece = cut_pieces(ends)

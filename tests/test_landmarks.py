@@ -109,6 +109,25 @@ def test_hard_landmarks_within_1mm_and_ratios(face_results, key):
     assert _row(rows, "subnasale")["ratio"] is None          # the upper jaw stays
 
 
+def test_a_stomion_above_the_upper_incisors_edge_still_finds_the_lower_jaw(face_results):
+    """Lips apart (the shipped CT): the profile's stomion can lie above the upper incisors' edge.
+    The lower jaw is still the piece under the chin's skin (B'), so its landmarks are found
+    where they are, not left 'no lower-jaw bone' (the old rule took the upper incisors' tip)."""
+    from facepetsc.outputs.step import load_result
+    r = load_result(face_results["advance"])
+    prof = lm.mid_sagittal_profile(r.skin_before, r.triangles, r.frame)
+    heights = {k: (float(prof.h[i]) if i is not None else None) for k, (i, _) in lm.soft_landmarks(prof).items()}
+    known = sf.known_landmarks(sf.frame())
+    edge = float(known["upper_incisor"] @ r.frame[1])    # the upper incisor's height
+    for sto in (heights["stomion"], edge + 1.0, 0.5 * (edge + heights["labrale_superius"])):
+        hard = lm.hard_landmarks(r.bone.vertices, r.bone.triangles, r.frame, prof.origin, dict(heights, stomion=sto))
+        for name in ("lower_incisor", "pogonion", "upper_incisor"):
+            p, i = hard[name]
+            assert p is not None, (sto, name, i)
+            got = p.points(r.bone.vertices, i)
+            assert np.linalg.norm(got - known[name]) < 1.0, (sto, name, got, known[name])
+
+
 def test_ratio_follows_the_tissue(face_results):
     """Sensitivity: a softer response gives a smaller ratio, from the same bone move."""
     r9 = _row(lm.result_landmarks(face_results["advance"])[0], "soft_pogonion")
