@@ -340,26 +340,27 @@ class BlockSpringSolver:
             self.reason = ksp_reason_name(self.ksp.getConvergedReason())
             check_converged(self.ksp, self.what)
             r = self._product(x)
-            stored = x.dot(r)                  # x.A x
+            x_ax = x.dot(r)                    # x.A x
             r.aypx(-1.0, b)  # r = b - A x
             rr, bb = r.norm(), b.norm()
             r.destroy()
-            if self.coupling is not None:      # x.L x = x.(A without L) x - x.A x
+            feedback = None
+            if self.coupling is not None:      # (x.L x, x.B x), B = A without L: x.L x = x.B x - x.A x
                 coupling, self.coupling = self.coupling, None
                 try:
                     springs = self._product(x)
                 finally:
                     self.coupling = coupling
-                elastic = x.dot(springs)
+                x_bx = x.dot(springs)
                 springs.destroy()
-                stored = (elastic - stored, elastic)
+                feedback = (x_bx - x_ax, x_bx)
             out = np.array(self.as_columns(x.array), copy=True)
         finally:
             b.destroy()
             x.destroy()
         self._check_residual(rr, bb)
-        if self.coupling is not None:
-            self._check_column_feedback(*stored)
+        if feedback is not None:
+            self._check_column_feedback(*feedback)
         return out
 
     def _check_column_feedback(self, column_work, elastic):
