@@ -326,11 +326,7 @@ class BlockSpringSolver:
             # the springs' equilibrium with flat derivative DOFs); with the tissue columns
             # the springs' energy too (A without L: the residual test refuses the springs'
             # equilibrium, which saves GMRES 3 of 19 iterations on the seed's scene, measured)
-            coupling, self.coupling = self.coupling, None
-            try:
-                ax = self._product(x)
-            finally:
-                self.coupling = coupling
+            ax = self._springs_product(x)
             if not 0.5 * x.dot(ax) - b.dot(x) < 0.0:
                 x.set(0.0)
             ax.destroy()
@@ -346,11 +342,7 @@ class BlockSpringSolver:
             r.destroy()
             feedback = None
             if self.coupling is not None:      # (x.L x, x.B x), B = A without L: x.L x = x.B x - x.A x
-                coupling, self.coupling = self.coupling, None
-                try:
-                    springs = self._product(x)
-                finally:
-                    self.coupling = coupling
+                springs = self._springs_product(x)
                 x_bx = x.dot(springs)
                 springs.destroy()
                 feedback = (x_bx - x_ax, x_bx)
@@ -378,6 +370,14 @@ class BlockSpringSolver:
         y = x.duplicate()
         self.mat.mult(x, y)
         return y
+
+    def _springs_product(self, x):
+        """B x, a new Vec: A without the tissue columns' load (A itself without columns)."""
+        coupling, self.coupling = self.coupling, None
+        try:
+            return self._product(x)
+        finally:
+            self.coupling = coupling
 
     def _check_residual(self, rr, bb):
         """The true residual ||b - A x|| = rr, ||b|| = bb, held to the tolerance asked for
