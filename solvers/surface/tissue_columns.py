@@ -80,8 +80,9 @@ def footprint_mean_operator(points, weights, radius, rows):
 
 
 class TissueColumns:
-    """The columns of the free skin vertices: built once, then `shift(d)` gives each vertex's
-    delta_i (nv, 3) for the skin displacement d (nv, 3).
+    """The columns of the free skin vertices, built once: at each of `rows` the factor p h_i,
+    the outward normal n_i, and the operators of delta_i = -p h_i <eps>_i n_i (the areal strain
+    `strain`, its footprint mean `mean`), which ColumnLoad applies in the block operator.
 
     Args:
         points: (nv, 3) the skin; triangles: (nt, 3); normals: (nv, 3) outward, unit.
@@ -97,16 +98,6 @@ class TissueColumns:
         self.strain = areal_strain_operator(points, triangles)
         area = meshlib.vertex_area_weights(points, triangles)
         self.mean = footprint_mean_operator(points, area, depth, self.rows)
-
-    def areal_strain(self, d):
-        """(nv,) the skin's linearised areal strain for the displacement d (nv, 3)."""
-        return self.strain @ np.asarray(d, float).ravel()
-
-    def shift(self, d):
-        """(nv, 3) delta_i = -p h_i <eps>_i n_i (zero off the columns)."""
-        out = np.zeros((self.nv, 3))
-        out[self.rows] = -(self.factor * (self.mean @ self.areal_strain(d)))[:, None] * self.normals
-        return out
 
 
 class ColumnLoad:
