@@ -65,13 +65,19 @@ SLIT_NORMAL = np.array([0.0, 0.0, 1.0])   # the slit's normal: from the node's s
 SNES_RTOL = 1e-8      # Newton: the residual norm down by this from the increment's predictor
 SNES_MAX_IT = 25
 MAX_CUTS = 6          # an increment is halved at most this often (1/64 of a step)
-# the first increments move no prescribed node more than this many voxels (-facepetsc_increment_voxels)
-MAX_INCREMENT_VOXELS = KNOB_DEFAULTS["facepetsc_increment_voxels"]
 NEWTON_KSP_MAX_IT = 1000     # the inner KSP's default limit (an indefinite tangent fails fast, the increment is cut)
 
 
 NEWTON_RETRIES = ("minres", "projected", "none")   # -facepetsc_newton_retry
 NEWTON_PREDICTORS = ("linear", "secant")            # -facepetsc_newton_predictor
+
+
+def _choice_knob(name, choices):
+    """A string knob's value, an InputError naming it unless it is one of `choices`."""
+    value = knob(name)
+    if value not in choices:
+        raise InputError(f"-{name} must be one of {', '.join(choices)}, got {value!r}")
+    return value
 
 
 def project_psd(ke):
@@ -201,17 +207,11 @@ class VoxelHyperelastic(VoxelElasticity):
         self.slit = None if slit is None else np.asarray(slit, dtype=bool)
         if self.slit is not None and self.slit.shape != self.node_shape:
             raise InputError(f"slit nodes: shape {self.slit.shape}, expected {self.node_shape}")
-        self.newton_retry = knob("facepetsc_newton_retry")
-        if self.newton_retry not in NEWTON_RETRIES:
-            raise InputError(f"-facepetsc_newton_retry must be one of {', '.join(NEWTON_RETRIES)}, "
-                             f"got {self.newton_retry!r}")
+        self.newton_retry = _choice_knob("facepetsc_newton_retry", NEWTON_RETRIES)
         self.retry_after = knob("facepetsc_newton_retry_after")
         if self.retry_after < 0:
             raise InputError(f"-facepetsc_newton_retry_after must be >= 0, got {self.retry_after}")
-        self.predictor = knob("facepetsc_newton_predictor")
-        if self.predictor not in NEWTON_PREDICTORS:
-            raise InputError(f"-facepetsc_newton_predictor must be one of {', '.join(NEWTON_PREDICTORS)}, "
-                             f"got {self.predictor!r}")
+        self.predictor = _choice_knob("facepetsc_newton_predictor", NEWTON_PREDICTORS)
         self._tangent = "exact"     # the Jacobian SNES gets: exact, or a retry's (minres, projected)
         self.pmat = None            # minres: the projected tangent, GAMG's matrix
         self.contact_penalty = knob("facepetsc_contact_penalty")
