@@ -93,8 +93,11 @@ def coarsen(labels, names, frame, lo, h, shape, moduli):
     mz, my, mx = mz[:, zi[0]:zi[-1] + 1], my[:, yi[0]:yi[-1] + 1], mx[:, xi[0]:xi[-1] + 1]
     counts = np.zeros((len(LABEL_NAMES), nez, ney, nex), dtype=np.float32)
     for c, name in enumerate(LABEL_NAMES):
+        # the three 0/1 sums as matrix products (BLAS); float32 counts stay exact integers (< 2^24)
         onehot = (crop == index[name]).astype(np.float32)
-        counts[c] = np.einsum("Zz,zyx->Zyx", mz, np.einsum("Yy,zyx->zYx", my, np.einsum("Xx,zyx->zyX", mx, onehot)))
+        along_x = onehot @ mx.T                                               # (z, y, X)
+        along_y = np.matmul(my, along_x)                                      # (z, Y, X)
+        counts[c] = (mz @ along_y.reshape(len(along_y), -1)).reshape(nez, ney, nex)
     total = counts.sum(axis=0)
     air = sum(counts[LABEL_NAMES.index(n)] for n in AIR_CLASSES)
     soft_idx = [LABEL_NAMES.index(n) for n in SOFT_CLASSES]
