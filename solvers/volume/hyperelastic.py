@@ -168,9 +168,24 @@ def element_response(ue, mu, kappa, grad, weights, tangent=True):
 def green_strain(ue, grad):
     """Mean Green-Lagrange strain E = (C - I)/2 over the Gauss points, (ne, 6) Voigt (xx yy zz xy yz zx,
     tensor components)."""
-    f = deformation_gradients(ue, grad)
-    e = 0.5 * (np.einsum("eqki,eqkj->eqij", f, f) - np.eye(3)).mean(axis=1)
-    return np.stack([e[:, 0, 0], e[:, 1, 1], e[:, 2, 2], e[:, 0, 1], e[:, 1, 2], e[:, 2, 0]], axis=1)
+    return _voigt_green(deformation_gradients(ue, grad))
+
+
+VOIGT_PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (2, 0))   # green_strain's component order
+
+
+def _voigt_green(f):
+    """The mean Green strain of green_strain from the deformation gradients f (ne, q, 3, 3),
+    component by component (numpy's batched 3x3 products are slower)."""
+    c = np.stack([np.einsum("eqk,eqk->e", f[..., i], f[..., j]) for i, j in VOIGT_PAIRS], axis=1) / f.shape[1]
+    return 0.5 * (c - np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0]))
+
+
+def _det3(f):
+    """det of 3x3 matrices (..., 3, 3)."""
+    return (f[..., 0, 0] * (f[..., 1, 1] * f[..., 2, 2] - f[..., 1, 2] * f[..., 2, 1])
+            - f[..., 0, 1] * (f[..., 1, 0] * f[..., 2, 2] - f[..., 1, 2] * f[..., 2, 0])
+            + f[..., 0, 2] * (f[..., 1, 0] * f[..., 2, 1] - f[..., 1, 1] * f[..., 2, 0]))
 
 
 def element_strains(u, element, h):
@@ -185,8 +200,9 @@ def element_strains(u, element, h):
         corner = np.stack([kx[part], ky[part], kz[part]], axis=1)[:, None, :] + hex8.CORNERS    # (n, 8, 3) x y z
         ue = u[corner[..., 2], corner[..., 1], corner[..., 0]]
         at = (kz[part], ky[part], kx[part])
-        strain[at] = green_strain(ue, grad)
-        jbar[at] = np.einsum("q,eq->e", weights, np.linalg.det(deformation_gradients(ue, grad))) / weights.sum()
+        f = deformation_gradients(ue, grad)
+        strain[at] = _voigt_green(f)
+        jbar[at] = _det3(f) @ weights / weights.sum()
     return strain, jbar
 
 
