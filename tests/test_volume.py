@@ -273,6 +273,33 @@ def test_slip_prescribes_only_the_normal_component(penalty, tolerance):
     assert np.abs(bottom[..., 1]).max() < 0.2
 
 
+def test_a_later_solve_starts_from_the_last_answer_scaled():
+    """Load steps of a linear model: twice the move is the last answer doubled, found
+    before the first iteration; a move of another shape still converges to a fresh solve's."""
+    young = layered_block()
+    model = VoxelElasticity(young, (2.0, 2.0, 1.5), poisson=0.45)
+    prescribed = hole_nodes(young)
+    prescribed[0] = prescribed[-1] = True
+    values = np.zeros(shape_nodes(young.shape) + (3,))
+    values[-1] = [1.0, -0.5, 0.3]
+    with petsc_options(ksp_rtol=1e-8):
+        half = model.solve(prescribed, 0.5 * values)
+        first_iterations = model.iterations
+        full = model.solve(prescribed, values)
+        assert first_iterations > 3 and model.iterations == 0
+        other = values.copy()
+        other[-1] = [-0.3, 0.2, 1.0]
+        turned = model.solve(prescribed, other)
+        assert model.iterations > 0
+    model.destroy()
+    fresh = VoxelElasticity(young, (2.0, 2.0, 1.5), poisson=0.45)
+    with petsc_options(ksp_rtol=1e-8):
+        expected = fresh.solve(prescribed, other)
+    fresh.destroy()
+    assert np.abs(full - 2.0 * half).max() <= 1e-6 * np.abs(full).max()
+    assert np.abs(turned - expected).max() <= 1e-5 * np.abs(expected).max()
+
+
 def test_zero_load_and_zero_prescription_give_zero():
     young = layered_block()
     model = VoxelElasticity(young, (1.0, 1.0, 1.0))

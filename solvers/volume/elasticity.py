@@ -26,7 +26,7 @@ reason and the true residual are checked: NumericalError otherwise.
 The KSP gives the answer, so it takes the un-prefixed options (-ksp_monitor,
 -ksp_view, ...; GAMG's levels take PETSc's own -mg_levels_ and -mg_coarse_,
 the grid -da_). The long steps (assembly, the preconditioner's set-up: GAMG's
-hierarchy takes 10-20 s at 2 mm, the solve) run in named log stages and are
+hierarchy takes 1-2 s at 2 mm, the solve) run in named log stages and are
 announced through `announce` (a callable taking one line, or None).
 """
 import time
@@ -44,6 +44,10 @@ from ..mpi import mpi_comm
 __all__ = ["VoxelElasticity", "DEFAULT_RTOL", "SLIP_PENALTY"]
 
 DEFAULT_RTOL = 1e-4   # chosen from what it buys: the skin within 0.05 mm of rtol 1e-8 (docs/benchmarks.md)
+# the linear model's default: its unsmoothed aggregates leave a larger error at the same residual
+# (rtol 1e-4: 0.18 mm max from rtol 1e-8 on the 8 mm plan at 2 mm); at 3e-5 it is 0.037 mm, within
+# smoothed aggregation's 0.060 at 1e-4 (docs/benchmarks.md)
+LINEAR_RTOL = 3e-5
 # slip penalty, times a typical diagonal entry: the normal constraint is met to ~1/penalty
 # relative. 1e2 moves the shipped CT's skin by < 0.01 mm against 1e4 while CG needs 3x
 # fewer iterations (191 against 539 at 4 mm; bonded: 25) -- docs/surgery.md
@@ -108,6 +112,7 @@ class VoxelElasticity:
         self._local_elements(young)
         self.mat = None
         self.ksp = None
+        self._last_answer = None
         self._body_force = self.slip_normals = self._prescribed = None
         self.announce = None
         self.timings = {"setup_s": time.perf_counter() - t0}
@@ -382,7 +387,8 @@ class VoxelElasticity:
             xarr = x.array.reshape(-1, 3)
             box[self._free_own] = xarr[self._free_own] if self.layout == "grid" else xarr
             b.destroy()
-            x.destroy()
+            self._forget_answer()
+            self._last_answer = x           # the next solve's guess (_guess)
             out = self.gather_boxes(box)
         self.timings["solve_total_s"] = time.perf_counter() - t0
         return out
@@ -434,6 +440,12 @@ class VoxelElasticity:
         if self.ksp is not None:
             self.ksp.destroy()
         self.mat = self.load = self.ksp = None
+        self._forget_answer()
+
+    def _forget_answer(self):
+        if self._last_answer is not None:
+            self._last_answer.destroy()
+        self._last_answer = None
 
     def _check_empty_rows(self, pres_own):
         touched = np.zeros(self.gxm * self.gym * self.gzm, dtype=bool)
@@ -459,7 +471,7 @@ class VoxelElasticity:
                 self._say(f"preconditioner set-up (-pc_type {self.ksp.getPC().getType()}), {self.nfree} DOFs")
             ksp = self.ksp
             ksp.setOperators(a)
-            ksp.setInitialGuessNonzero(False)
+            ksp.setInitialGuessNonzero(ksp.getType() != "preonly" and self._guess(a, b, x))
             try:
                 ksp.setUp()
             except PETSc.Error as exc:
@@ -471,13 +483,34 @@ class VoxelElasticity:
         with log_stage("facepetsc: solve"):
             self._ksp_solve(ksp, b, x)
 
+    def _guess(self, a, b, x):
+        """A later solve on the same matrix starts from the last answer scaled to the least energy,
+        x = (b.x0 / x0.A x0) x0: exact when only the load's size changed (a linear model's next
+        load step), never farther from the answer in the energy norm than 0. Returns whether x holds it."""
+        last = self._last_answer
+        if last is None or last.getSize() != x.getSize():
+            return False
+        product = last.duplicate()
+        a.mult(last, product)
+        curvature = last.dot(product)
+        product.destroy()
+        if not curvature > 0.0:
+            return False
+        last.copy(x)
+        x.scale(b.dot(last) / curvature)
+        return True
+
     def _create_ksp(self):
-        """CG + GAMG on the true residual, then the options database (un-prefixed: this solve gives the answer)."""
+        """CG + GAMG on the true residual, then the options database (un-prefixed: this solve gives the answer).
+        GAMG's aggregates are not smoothed (-pc_gamg_agg_nsmooths 0): on the shipped CT at 2 mm
+        its set-up is 3x cheaper and 0.3 GB smaller, for more iterations (32 at LINEAR_RTOL
+        against smoothed aggregation's 17 at 1e-4, the same error; docs/benchmarks.md)."""
         ksp = PETSc.KSP().create(self.comm)
         ksp.setType("cg")
         ksp.getPC().setType("gamg")
+        ksp.getPC().setGAMGSmooths(0)
         ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
-        ksp.setTolerances(rtol=DEFAULT_RTOL, max_it=5000)
+        ksp.setTolerances(rtol=LINEAR_RTOL, max_it=5000)
         if self.layout == "grid":
             ksp.setDM(self.da)
             ksp.setDMActive(False)  # the DM gives -pc_type mg its hierarchy, not the operators
@@ -503,3 +536,4 @@ class VoxelElasticity:
             if obj is not None:
                 obj.destroy()
         self.ksp = self.mat = self.load = self.da = None
+        self._forget_answer()
