@@ -185,21 +185,33 @@ def part_sensitivity(out, models, plan, base):
 
 
 def part_speed(out, models, plan, repeat, voxel_mm=2.0):
-    """GAMG (compact layout) against geometric MG (DMDA grid layout), 1 and 2 ranks."""
+    """GAMG as shipped (unsmoothed aggregates, rtol 3e-5) against smoothed aggregation at rtol 1e-4
+    (the default before) and geometric MG (DMDA grid layout), 1 and 2 ranks: speed against the
+    skin's error from a tight solve (rtol 1e-8), over the free skin."""
     mg = ("-pc_type", "mg", "-pc_mg_levels", "4", "-pc_mg_galerkin", "both", "-mg_levels_ksp_type", "chebyshev",
-          "-mg_levels_pc_type", "jacobi", "-mg_coarse_pc_type", "gamg")
-    configs = [("gamg", 2, ()), ("mg", 2, mg), ("gamg", 1, ())]
+          "-mg_levels_pc_type", "jacobi", "-mg_coarse_pc_type", "gamg", "-ksp_rtol", "1e-4")
+    smoothed = ("-pc_gamg_agg_nsmooths", "1", "-ksp_rtol", "1e-4")
+    configs = [("gamg", 2, ()), ("gamg smoothed", 2, smoothed), ("mg", 2, mg), ("gamg", 1, ())]
+    model = models[("cthead", 7000)]
+    tight = os.path.join(out, f"speed_tight_{voxel_mm:g}mm.h5")
+    volume_run(model, plan, tight, 2, ("-ksp_rtol", "1e-8"), voxel_mm=voxel_mm)
+    skin, _, free = skin_of(tight)
+    reference = at_points(volume_field(tight), skin)
     rows = []
     for _ in range(repeat):       # interleaved, so that the load of the shared machine hits all alike
         for name, ranks, petsc in configs:
-            path = os.path.join(out, f"speed_{name}_{ranks}_{voxel_mm:g}mm_{_}.h5")
-            rows.append({"solver": name, "voxel_mm": voxel_mm,
-                         **volume_run(models[("cthead", 7000)], plan, path, ranks, petsc, voxel_mm=voxel_mm)})
+            path = os.path.join(out, f"speed_{name.replace(' ', '_')}_{ranks}_{voxel_mm:g}mm_{_}.h5")
+            row = volume_run(model, plan, path, ranks, petsc, voxel_mm=voxel_mm)
+            error = difference(at_points(volume_field(path), skin), reference, free)
+            rows.append({"solver": name, "voxel_mm": voxel_mm, **row,
+                         **{f"vs_rtol1e-8_{k}": v for k, v in error.items()}})
     medians = []
     for name, ranks, _ in configs:
         sel = [r for r in rows if r["solver"] == name and r["ranks"] == ranks]
         med = {k: float(np.median([r[k] for r in sel])) for k in sel[0] if isinstance(sel[0][k], (int, float))}
-        medians.append({"solver": name, **med, "runs": len(sel)})
+        spread = {f"{k}_{f.__name__}": float(f([r[k] for r in sel])) for k in ("wall_s", "total_s")
+                  for f in (np.min, np.max)}
+        medians.append({"solver": name, **med, **spread, "runs": len(sel)})
     emit(medians, os.path.join(out, f"speed_{voxel_mm:g}mm.csv"), f"{voxel_mm:g} mm reference, medians of {repeat}")
     return medians
 

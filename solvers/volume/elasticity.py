@@ -377,6 +377,8 @@ class VoxelElasticity:
         if changed:
             with log_stage("facepetsc: assembly"):
                 self._build(prescribed)
+        else:
+            self.timings["assemble_s"] = 0.0      # the matrix kept: this solve assembled only its load
         with log_stage("facepetsc: assembly"):
             b, vals_own = self._right_hand_side(prescribed, values, slip_values)
         self.timings["bc_s"] = time.perf_counter() - t0
