@@ -272,6 +272,10 @@ def pictures(out, conv, surf, base):
         axes[0].set_title("voxel-size convergence (free skin)")
         axes[0].legend()
         axes[0].grid(True, which="both", alpha=0.3)
+    for ax, rows, part in ((axes[0], conv, "convergence"), (axes[1], surf, "surface")):
+        if not rows:          # the part did not run: say so rather than draw an empty frame
+            ax.axis("off")
+            ax.text(0.5, 0.5, f"--parts {part} not run", ha="center", va="center", transform=ax.transAxes)
     if surf:
         for tag, marker in zip(PLANS, "os^"):
             for spring, colour in (("tissue", "C2"), ("coupled", "C0"), ("paper", "C3")):
