@@ -108,10 +108,10 @@ def reference_matrices(h, full_integration=False):
 
 
 def element_matrices(k_dev, k_vol, mu, kappa):
-    """mu_e K_dev + kappa_e K_vol for every element: (ne, 24, 24)."""
-    mu = np.asarray(mu, dtype=float)
-    kappa = np.asarray(kappa, dtype=float)
-    return mu[:, None, None] * k_dev + kappa[:, None, None] * k_vol
+    """mu_e K_dev + kappa_e K_vol for every element: (ne, 24, 24), as one (ne, 2) x (2, 576)
+    matrix product (BLAS: half the time of the broadcast sum)."""
+    coef = np.stack([np.asarray(mu, dtype=float), np.asarray(kappa, dtype=float)], axis=1)
+    return (coef @ np.stack([k_dev.ravel(), k_vol.ravel()])).reshape(len(coef), *k_dev.shape)
 
 
 def load_rule(h, n=3):
