@@ -392,26 +392,67 @@ def fan_range_map(hu, mask, spacing, chart, theta, v, air_threshold=-400.0, step
     ts = np.arange(rmax, 0.0, -step_mm)                        # outside in
     T, V = np.meshgrid(np.asarray(theta, float), np.asarray(v, float))
     o, d = chart.rays(T, V)
-    grow = ndi.binary_dilation(mask, iterations=1)
+    grow = ndi.binary_dilation(mask, iterations=1).view(np.uint8)
     out = np.full(T.shape, np.nan)
     flat_o, flat_d = o.reshape(-1, 3), d.reshape(-1, 3)
+    # each ray is sampled only where it is in the scan (a box, so one run of samples), and
+    # block by block from outside in until it meets skin: the same samples and answer as
+    # sampling all of ts, about 5x fewer (the scan's corners and the head's inside are skipped)
+    first, last = _samples_in_box(flat_o, flat_d, ts, step_mm, (nx - 1) * sx, (ny - 1) * sy, (nz - 1) * sz)
+    bounds = np.array([nz - 1, ny - 1, nx - 1], float)
     res = out.reshape(-1)
-    for lo in range(0, len(flat_o), 1024):
-        oo, dd = flat_o[lo:lo + 1024], flat_d[lo:lo + 1024]
-        P = oo[:, None, :] + ts[None, :, None] * dd[:, None, :]
+    pos = first.copy()                   # the next sample to look at, per ray
+    prev_val = np.full(len(flat_o), -1000.0)
+    prev_inside = np.zeros(len(flat_o), dtype=bool)
+    todo = np.flatnonzero(first <= last)
+    block = 64
+    while len(todo):
+        k = pos[todo, None] + np.arange(block)                                    # (rays, block)
+        valid = k <= last[todo, None]
+        kk = np.minimum(k, len(ts) - 1)
+        P = flat_o[todo, None, :] + ts[kk][..., None] * flat_d[todo, None, :]
         idx = [P[..., 2] / sz, P[..., 1] / sy, P[..., 0] / sx]
-        inside = ((idx[0] >= 0) & (idx[0] <= nz - 1) & (idx[1] >= 0) & (idx[1] <= ny - 1)
-                  & (idx[2] >= 0) & (idx[2] <= nx - 1))
+        inside = valid & np.all([(c >= 0) & (c <= b) for c, b in zip(idx, bounds)], axis=0)
         val = ndi.map_coordinates(hu, idx, order=1, mode="constant", cval=-1000.0)
-        m = ndi.map_coordinates(grow.view(np.uint8), idx, order=0, mode="constant", cval=0).astype(bool)
+        m = ndi.map_coordinates(grow, idx, order=0, mode="constant", cval=0).astype(bool)
         hit = (val > air_threshold) & m & inside
+        found = hit.any(axis=1)
         j = np.argmax(hit, axis=1)
-        rows = np.arange(len(j))
-        ok = hit[rows, j] & (j > 0)
-        jp = np.maximum(j - 1, 0)
-        ok &= inside[rows, jp]
-        v0, v1 = val[rows, jp], val[rows, j]
+        rows = np.arange(len(todo))
+        # the sample before the hit: in this block, or the last one of the previous block
+        before_val = np.where(j > 0, val[rows, np.maximum(j - 1, 0)], prev_val[todo])
+        before_in = np.where(j > 0, inside[rows, np.maximum(j - 1, 0)], prev_inside[todo])
+        jg = k[rows, j]                                                            # global sample index
+        ok = found & (jg > 0) & before_in
+        v0, v1 = before_val, val[rows, j]
         frac = np.clip((air_threshold - v0) / np.where(v1 != v0, v1 - v0, 1.0), 0.0, 1.0)
-        r = ts[jp] + frac * (ts[j] - ts[jp])
-        res[lo:lo + 1024] = np.where(ok, r, np.nan)
+        jp = np.maximum(jg - 1, 0)
+        r = ts[jp] + frac * (ts[jg] - ts[jp])
+        done = found | (k[:, -1] >= last[todo])
+        res[todo[found]] = np.where(ok, r, np.nan)[found]
+        prev_val[todo], prev_inside[todo] = val[:, -1], inside[:, -1]
+        pos[todo] += block
+        todo = todo[~done]
     return out
+
+
+def _samples_in_box(origin, direction, ts, step_mm, xmax, ymax, zmax):
+    """Per ray o + t d (t = ts, decreasing by step_mm), the first and last sample index that can lie in
+    [0, xmax] x [0, ymax] x [0, zmax] (one sample of margin each way: the caller tests each sample
+    exactly); first > last for a ray that misses the box."""
+    lo = np.full(len(origin), -np.inf)
+    hi = np.full(len(origin), np.inf)
+    for axis, top in enumerate((xmax, ymax, zmax)):
+        o, dd = origin[:, axis], direction[:, axis]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0, t1 = (0.0 - o) / dd, (top - o) / dd
+        along = dd != 0
+        lo = np.where(along, np.maximum(lo, np.minimum(t0, t1)), np.where((o >= 0) & (o <= top), lo, np.inf))
+        hi = np.where(along, np.minimum(hi, np.maximum(t0, t1)), np.where((o >= 0) & (o <= top), hi, -np.inf))
+    # ts[i] = ts[0] - i step: t <= hi from i >= (ts[0] - hi) / step, t >= lo up to i <= (ts[0] - lo) / step
+    with np.errstate(invalid="ignore"):
+        first = np.floor((ts[0] - np.minimum(hi, ts[0])) / step_mm) - 1
+        last = np.ceil((ts[0] - np.maximum(lo, ts[-1])) / step_mm) + 1
+    first = np.where(np.isfinite(first), np.maximum(first, 0), len(ts)).astype(np.int64)
+    last = np.where(np.isfinite(last) & (hi >= lo), np.minimum(last, len(ts) - 1), -1).astype(np.int64)
+    return first, last
