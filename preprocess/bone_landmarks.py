@@ -271,7 +271,7 @@ def _mirror_icp(p, tree, n0, c0, iterations, keep):
     r, t = np.eye(3), np.zeros(3)
     rms = np.inf
     for _ in range(iterations):
-        dist, idx = tree.query(q @ r.T + t)
+        dist, idx = tree.query(q @ r.T + t, workers=-1)      # threads: the same answers, half the time on 2 cores
         sel = dist <= np.quantile(dist, keep)
         r, t = _kabsch(q[sel], p[idx[sel]])
         new_rms = float(np.sqrt(np.mean(dist[sel] ** 2)))
@@ -305,7 +305,7 @@ def mid_sagittal_plane(points, normal0, n_points=6000, iterations=40, keep=0.8, 
             n = n_guess + np.tan(ta) * u + np.tan(tb) * w
             n /= np.linalg.norm(n)
             q = probe - 2 * ((probe - c0) @ n)[:, None] * n
-            scored.append((float(np.median(tree.query(q)[0])), tuple(n)))
+            scored.append((float(np.median(tree.query(q, workers=-1)[0])), tuple(n)))
     starts = [n_guess] + [np.array(n) for _, n in sorted(scored)[:3]]
     point, n, rms = min((_mirror_icp(p, tree, s, c0, iterations, keep) for s in starts), key=lambda f: f[2])
     return point, (n if n @ n_guess >= 0 else -n), rms
