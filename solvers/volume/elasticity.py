@@ -43,7 +43,9 @@ from ..mpi import mpi_comm
 
 __all__ = ["VoxelElasticity", "DEFAULT_RTOL", "SLIP_PENALTY"]
 
-DEFAULT_RTOL = 1e-4   # chosen from what it buys: the skin within 0.05 mm of rtol 1e-8 (docs/benchmarks.md)
+# the Newton model's inner solves (hyperelastic.py, smoothed aggregation), and this model's before:
+# the skin within 0.05 mm of rtol 1e-8 with smoothed aggregation (docs/benchmarks.md)
+DEFAULT_RTOL = 1e-4
 # the linear model's default: its unsmoothed aggregates leave a larger error at the same residual
 # (rtol 1e-4: 0.18 mm max from rtol 1e-8 on the 8 mm plan at 2 mm); at 3e-5 it is 0.037 mm, within
 # smoothed aggregation's 0.060 at 1e-4 (docs/benchmarks.md)
