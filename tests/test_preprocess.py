@@ -301,3 +301,25 @@ def test_streak_repair_and_holes():
     filt = np.array([[20.0, 20.0]])
     out, kept = surface.restore_holes(hu, np.ones(3), np.array([32.0, 32.0]), theta, [1], raw, filt, -400.0)
     assert kept[0, 0] and out[0, 0] == 9.0 and out[0, 1] == 20.0
+
+
+def test_fan_rays_are_sampled_over_their_whole_run_in_the_scan():
+    """fan_range_map samples a ray only from _samples_in_box's first to last index: every sample
+    inside the scan's box lies in that range (random rays, some missing the box)."""
+    from facepetsc.preprocess.surface import _samples_in_box
+    rng = np.random.default_rng(3)
+    origin = rng.uniform(-50.0, 250.0, size=(400, 3))
+    direction = rng.normal(size=(400, 3))
+    direction[:20, 1:] = 0.0                                  # along x only
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    ts = np.arange(300.0, 0.0, -0.25)
+    top = np.array([230.0, 200.0, 150.0])
+    first, last = _samples_in_box(origin, direction, ts, 0.25, *top)
+    points = origin[:, None, :] + ts[None, :, None] * direction[:, None, :]
+    inside = np.all((points >= 0.0) & (points <= top), axis=2)
+    index = np.arange(len(ts))[None, :]
+    assert inside.any(axis=1).sum() > 100 and (~inside.any(axis=1)).sum() > 20
+    assert not np.any(inside & ((index < first[:, None]) | (index > last[:, None])))
+    # and the range is tight: at most the one sample of margin each way outside the box
+    span = np.where(first <= last, last - first + 1, 0)
+    assert np.all(span <= inside.sum(axis=1) + 4)
