@@ -17,7 +17,7 @@ def no_solver_defaults_left():
     opts = PETSc.Options()
     for key in ("ksp_type", "pc_type", "pc_factor_mat_solver_type", "snes_type", "facepetsc_newton_retry",
                 "facepetsc_bridge_shear", "facepetsc_increment_voxels", "facepetsc_newton_predictor",
-                "facepetsc_newton_retry_after"):
+                "facepetsc_newton_retry_after", "facepetsc_newton_retry_max_it", "facepetsc_newton_retry_ksp_max_it"):
         if opts.hasName(key):
             opts.delValue(key)
     yield
@@ -87,6 +87,42 @@ def test_an_indefinite_tangent_is_retried_with_minres_instead_of_halving_the_inc
     scale = np.abs(u_lu).max()
     for u in (u_retry, u_none, u_default):
         assert np.abs(u - u_lu).max() < 1e-6 * scale
+
+
+def test_a_retry_that_runs_out_of_its_budget_halves_the_increment():
+    """The retry's own limits: the 8 % column's MINRES retry needs more than 2 Newton iterations
+    and more than 3 Krylov iterations per linear solve. Capped at 2 Newton iterations
+    (-facepetsc_newton_retry_max_it 2) it ends DIVERGED_MAX_IT after 2 and the increment is
+    halved; capped at 3 KSP iterations (-facepetsc_newton_retry_ksp_max_it 3) it ends
+    DIVERGED_LINEAR_SOLVE and the increment is halved. The exact Newton after it has its own
+    limits back (the full increment's second half takes more than 2 Newton iterations and
+    converges), and the answer is the direct solver's; a limit of 0 is refused."""
+    from facepetsc.errors import InputError
+    direct = {"ksp_type": "preonly", "pc_type": "lu"}
+    if PETSc.COMM_WORLD.size > 1:
+        direct["pc_factor_mat_solver_type"] = "mumps"
+    u_lu, _ = compressed_column(0.08, **direct)
+    _, h_free = compressed_column(0.08, facepetsc_newton_retry_after=0)
+    free = [r for r in h_free if r["tangent"] == "minres"]
+    assert len(free) == 1 and free[0]["accepted"] and free[0]["iterations"] > 2
+    for cap, reason in (({"facepetsc_newton_retry_max_it": 2}, "DIVERGED_MAX_IT"),
+                        ({"facepetsc_newton_retry_ksp_max_it": 3}, "DIVERGED_LINEAR_SOLVE")):
+        u, h = compressed_column(0.08, facepetsc_newton_retry_after=0, **cap)
+        retried = [i for i, r in enumerate(h) if r["tangent"] == "minres"]
+        assert retried == [1], h
+        r = h[1]
+        assert r["reason"] == reason and not r["accepted"] and r["fraction"] == 1.0
+        if "facepetsc_newton_retry_max_it" in cap:
+            assert r["iterations"] == 2
+        assert h[2]["fraction"] == 0.5 and h[2]["tangent"] == "exact"          # halved, not retried again
+        accepted = [q for q in h if q["accepted"]]
+        assert [q["fraction"] for q in accepted] == [0.5, 1.0] and all(q["tangent"] == "exact" for q in accepted)
+        assert max(q["iterations"] for q in accepted) > 2                      # the exact Newton's limit is back
+        assert np.abs(u - u_lu).max() < 1e-6 * np.abs(u_lu).max()
+    for name in ("facepetsc_newton_retry_max_it", "facepetsc_newton_retry_ksp_max_it"):
+        with petsc_options(**{name: 0}):
+            with pytest.raises(InputError, match=name):
+                VoxelHyperelastic(np.ones((2, 2, 2)), (1.0, 1.0, 1.0))
 
 
 def test_increment_size_option_sets_the_number_of_load_increments():

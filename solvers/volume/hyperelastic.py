@@ -22,7 +22,9 @@ consistent tangent. Each load increment starts from a linear predictor: the tang
 last converged state solved for the increment of the prescribed values (K_ff du = -K_fp dg),
 so no element next to a bone that jumps is inverted before Newton starts. A line-search
 pre-check shortens any Newton step that would make J <= 0 at a Gauss point; an increment
-whose SNES diverges is halved (up to MAX_CUTS times) from the last converged state. Element
+whose SNES diverges is halved (up to MAX_CUTS times) from the last converged state; one whose
+linear solve fails (an indefinite tangent) is first retried with MINRES, in a budget of its own
+(-facepetsc_newton_retry*, docs/volume.md). Element
 inversion is never returned: a converged state is checked (J > 0 at every Gauss point of
 every element in the equations), and an increment that cannot be cut further fails naming the
 worst element's position. Elements whose nodes are all prescribed (tissue between two bones)
@@ -211,6 +213,12 @@ class VoxelHyperelastic(VoxelElasticity):
         self.retry_after = knob("facepetsc_newton_retry_after")
         if self.retry_after < 0:
             raise InputError(f"-facepetsc_newton_retry_after must be >= 0, got {self.retry_after}")
+        self.retry_max_it = knob("facepetsc_newton_retry_max_it")
+        self.retry_ksp_max_it = knob("facepetsc_newton_retry_ksp_max_it")
+        for name, value in (("facepetsc_newton_retry_max_it", self.retry_max_it),
+                            ("facepetsc_newton_retry_ksp_max_it", self.retry_ksp_max_it)):
+            if value < 1:
+                raise InputError(f"-{name} must be >= 1, got {value}")
         self.predictor = _choice_knob("facepetsc_newton_predictor", NEWTON_PREDICTORS)
         self._tangent = "exact"     # the Jacobian SNES gets: exact, or a retry's (minres, projected)
         self.pmat = None            # minres: the projected tangent, GAMG's matrix
@@ -583,7 +591,9 @@ class VoxelHyperelastic(VoxelElasticity):
             if cuts > MAX_CUTS:
                 self._fail(record, target)
             step *= 0.5
-            self._say(f"Newton diverged ({record['reason']}) towards fraction {target:.4g}: increment halved to "
+            what = "Newton" if record["tangent"] == "exact" else f"the {record['tangent']} retry"
+            self._say(f"{what} diverged ({record['reason']}, {record['iterations']} Newton / "
+                      f"{record['ksp_iterations']} KSP iterations) towards fraction {target:.4g}: increment halved to "
                       f"{step:.4g}")
         self.reason = self.history[-1]["reason"] if self.history else "none"
         self.residual = self.history[-1]["residuals"][-1] if self.history else 0.0
@@ -595,6 +605,10 @@ class VoxelHyperelastic(VoxelElasticity):
         (Newton, CG), or a retry's: minres (MINRES on the tangent, GAMG on its projection) or
         projected (CG on the projection); a retry's predictor uses the projection."""
         self._tangent = tangent
+        if tangent != "exact":      # the retry's own budget (-facepetsc_newton_retry_max_it, _ksp_max_it)
+            snes_tols, ksp_tols = snes.getTolerances(), self.ksp.getTolerances()
+            snes.setTolerances(max_it=self.retry_max_it)
+            self.ksp.setTolerances(max_it=self.retry_ksp_max_it)
         try:
             return self._increment_with(snes, prescribed, values_at, slip_values_at, f_from, f_to, tangent)
         finally:
@@ -603,6 +617,8 @@ class VoxelHyperelastic(VoxelElasticity):
                 snes.setJacobian(self._jacobian, self.mat, self.mat)
                 self.ksp.setType(self._ksp_type)
                 self.ksp.setNormType(self._ksp_norm)
+                snes.setTolerances(max_it=snes_tols[3])
+                self.ksp.setTolerances(max_it=ksp_tols[3])
 
     def _increment_with(self, snes, prescribed, values_at, slip_values_at, f_from, f_to, tangent):
         own = self.owned_nodes()
