@@ -159,11 +159,12 @@ def test_an_unknown_retry_is_refused():
 
 # ---------------------------------------------------------------- thin layers between bones
 
-def sandwich_scene(slide, layer_mm=4.0, lip=False, shear=None, comm=None):
+def sandwich_scene(slide, layer_mm=4.0, lip=False, shear=None, comm=None, post=False):
     """A 1 mm label volume: a fixed bone plate (z 8-12 mm) and a moving one (z 16 + layer - 4 ...),
     a soft layer of layer_mm between them, soft tissue above and below; the lower plate slides
     `slide` mm along x. lip: the plates stop at y = 8 mm and soft tissue fills the front (y < 8)
-    from top to bottom, as lips in front of the teeth. 2 mm voxels, the region's faces free."""
+    from top to bottom, as lips in front of the teeth. post: a column of tissue one voxel wide
+    through holes in both plates and the layer. 2 mm voxels, the region's faces free."""
     from facepetsc.ct_frame import CTFrame
     from facepetsc.solvers.plan import parse_plan
     from facepetsc.solvers.volume.scene import LABEL_NAMES, VolumeScene
@@ -174,6 +175,8 @@ def sandwich_scene(slide, layer_mm=4.0, lip=False, shear=None, comm=None):
     y0 = 8 if lip else 0
     labels[8:top, y0:, :] = bone                 # the fixed plate
     labels[bottom:bottom + 4, y0:, :] = bone     # the moving plate
+    if post:     # a hole through both plates, one 2 mm voxel wide: a column of tissue through them and the layer
+        labels[8:top, 14:16, 14:16] = labels[bottom:bottom + 4, 14:16, 14:16] = soft
     plan = parse_plan('[[segment]]\nname = "lower"\nbox_min_mm = [-1.0, -1.0, %g]\n'
                       'box_max_mm = [40.0, 40.0, 40.0]\ntranslation_mm = [%g, 0.0, 0.0]\n'
                       '[boundary]\nmargin_mm = 0.0\n' % (bottom - 0.5, slide))
@@ -246,4 +249,72 @@ def test_without_the_layer_each_tissue_goes_rigidly_with_its_bone():
     centre = u_kept[k_middle, ny // 2, nx // 2]
     assert (~kept.prescribed[k_middle]).sum() > 50 and (~scene_prescribed[k_middle]).sum() == 0
     assert abs(centre[0] - 4.0) < 0.05 * 8.0, centre
+    kept.destroy()
+
+
+def test_hanging_tissue_peels_chains_and_columns_but_keeps_a_slab():
+    """hanging_tissue: a chain sticking out of a slab (its tip held by one face, each voxel
+    under it by two) and a column between the slab and a bone bar (two faces each) go, from
+    the tip down and at once; a slab two voxels thick stays (three faces or more each), and
+    so does a chain outside the zone."""
+    from facepetsc.solvers.volume.scene import hanging_tissue
+    bone = np.zeros((10, 12, 12), bool)
+    bone[0] = True                                   # a bone plate under everything
+    bone[8, 2, :] = True                             # a bone bar above
+    tissue = np.zeros_like(bone)
+    tissue[1:3, 0:6, :] = True                       # the slab, two voxels thick, on the plate
+    chain = np.zeros_like(bone)
+    chain[3:7, 4, 9] = True                          # a chain standing on the slab: tip at k = 6
+    column = np.zeros_like(bone)
+    column[3:8, 2, 3] = True                         # a column from the slab to the bar
+    far = np.zeros_like(bone)
+    far[3:6, 4, 1] = True                            # another chain, outside the zone
+    tissue |= chain | column | far
+    zone = np.ones_like(bone)
+    zone[:, :, :2] = False
+    out = hanging_tissue(tissue, bone, zone)
+    assert np.array_equal(out, chain | column)
+    assert not np.any(out & far) and not np.any(out[1:3, 0:6])
+    assert not hanging_tissue(tissue, bone, zone, max_faces=0).any()          # nothing is held by no face
+    only_tip = hanging_tissue(tissue, bone, zone, max_faces=1)                 # one face: the chain, tip first
+    assert np.array_equal(only_tip, chain)
+
+
+def test_tissue_left_hanging_in_the_removed_layer_goes_too(monkeypatch):
+    """The 8 mm slide with a column of tissue through holes in both plates: the thin-layer rule
+    keeps the column's two voxels in the layer (the bones nearest them lie to the side, not on
+    opposite sides), held by two faces each; they go as hanging tissue, and nothing else does.
+    Then each side's tissue moves rigidly with its plate (exact) and no node is left free in
+    the layer; with them kept (no hanging rule) they are sheared between the plates: their
+    nodes in the layer's middle move by neither plate's motion."""
+    import facepetsc.solvers.volume.scene as scene_module
+    comm = PETSc.COMM_WORLD
+    plain = sandwich_scene(8.0)
+    scene = sandwich_scene(8.0, post=True, comm=comm)
+    layer = layer_voxels(scene)
+    column = np.zeros(scene.young.shape, bool)
+    column[layer, 7, 7] = True                     # the 2 mm voxel holding the labels' y, x 14-15
+    assert scene.hanging == int(column.sum()) == 2
+    assert scene.bridging == scene.thin_layer + scene.hanging
+    assert scene.thin_layer == plain.thin_layer - 2          # the column's layer voxels: not thin-layer ones
+    assert not np.any(scene.young[layer] > 0)
+    plain.destroy()
+    with petsc_options(snes_rtol=1e-10, ksp_rtol=1e-10):
+        u, _ = scene.solve(1.0)
+    z = scene.lo[2] + np.arange(scene.young.shape[0] + 1) * scene.h
+    free = ~scene.prescribed
+    below, above = free & (z > 16.0)[:, None, None], free & (z < 12.0)[:, None, None]
+    assert np.abs(u[below] - [8.0, 0.0, 0.0]).max() < 1e-6 and np.abs(u[above]).max() < 1e-6
+    scene_prescribed = scene.prescribed
+    scene.destroy()
+    monkeypatch.setattr(scene_module, "HANGING_FACES", -1)
+    kept = sandwich_scene(8.0, post=True, comm=comm)
+    assert kept.hanging == 0 and np.all(kept.young[column] > 0)
+    with petsc_options(snes_rtol=1e-10, ksp_rtol=1e-10):
+        u_kept, _ = kept.solve(1.0)
+    assert min(r["min_j"] for r in kept.solver.history if r["accepted"]) < 0.95      # sheared
+    k_middle = int(np.argmin(np.abs(z - 14.0)))            # the node plane halfway across the layer
+    middle = ~kept.prescribed[k_middle]                     # the column's nodes there
+    assert 0 < middle.sum() <= 4 and not np.any(~scene_prescribed[k_middle])
+    assert np.all((u_kept[k_middle][middle][:, 0] > 1.0) & (u_kept[k_middle][middle][:, 0] < 7.0))   # no plate's
     kept.destroy()

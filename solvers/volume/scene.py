@@ -47,7 +47,7 @@ from .elasticity import VoxelElasticity
 from .hyperelastic import MATERIALS, VoxelHyperelastic
 
 __all__ = ["VolumeScene", "interpolate_nodes", "coarsen", "anchored_tissue", "voxels_to_nodes", "membership",
-           "lip_slit", "LABEL_NAMES", "SOFT_CLASSES", "AIR_CLASSES", "TEETH_CHOICES", "LIPS_CHOICES",
+           "lip_slit", "hanging_tissue", "LABEL_NAMES", "SOFT_CLASSES", "AIR_CLASSES", "TEETH_CHOICES", "LIPS_CHOICES",
            "FRONT_TEETH_MM"]
 
 LABEL_NAMES = ("outside_air", "inner_air", "dark_fat", "bright_fat", "muscle", "skin", "bone")
@@ -56,6 +56,8 @@ AIR_CLASSES = ("outside_air", "inner_air")
 MG_MULTIPLE = 8
 TEETH_CHOICES = ("bonded", "slip", "contact")
 LIPS_CHOICES = ("fused", "slit")
+HANGING_ZONE = 2          # voxels: how far from the tissue the bridging rules leave out hanging_tissue looks
+HANGING_FACES = 2         # hanging_tissue: a voxel held by at most this many faces (a chain, a column one voxel thick)
 FRONT_TEETH_MM = 10.0     # the front teeth: teeth points within this of the most anterior one
 
 
@@ -123,6 +125,30 @@ def voxels_to_nodes(values, reduce=np.logical_or):
     return out
 
 
+def hanging_tissue(tissue, bone, zone, max_faces=None):
+    """Tissue voxels in `zone` held by at most max_faces (default HANGING_FACES) faces: with
+    that few face neighbours in tissue or bone, peeled repeatedly (a chain or a column one
+    voxel thick goes from its tip to its root; a slab two voxels thick stays).
+
+    The bridging and thin-layer rules leave such remnants in and at the edge of the layer
+    they take out, held by a face or two, or only by edges and nodes: at 3 mm voxels the 8 mm
+    plan's first load increment met a negative tangent eigenvalue whose mode sat on the
+    free nodes of one of them (docs/volume.md)."""
+    max_faces = HANGING_FACES if max_faces is None else max_faces
+    tissue = tissue.copy()
+    out = np.zeros_like(tissue)
+    inner = (slice(1, -1),) * 3
+    while True:
+        solid = np.pad(tissue | bone, 1)
+        neighbours = sum(np.roll(solid, shift, axis=axis)[inner].astype(np.int8)
+                         for axis in range(3) for shift in (-1, 1))
+        loose = tissue & zone & (neighbours <= max_faces)
+        if not loose.any():
+            return out
+        out |= loose
+        tissue &= ~loose
+
+
 def anchored_tissue(tissue, bone, fixed_faces=True):
     """Tissue voxels face-connected to an element with a face on bone (or on the box's faces when fixed)."""
     padded_bone = np.pad(bone, 1, constant_values=fixed_faces)   # outside the box: anchored if fixed
@@ -175,7 +201,7 @@ class VolumeScene:
         if not kept.any():
             raise InputError("the region of interest holds no soft tissue attached to bone")
         self._boundary_conditions(plan)
-        self.bridging = self.thin_layer = 0
+        self.bridging = self.thin_layer = self.hanging = 0
         if material == "neo-hookean":
             self._drop_bridging_elements(plan)
         self.teeth, self.lips = teeth, lips
@@ -338,11 +364,18 @@ class VolumeScene:
         inverts them), and the bones are separate bodies there; and the tissue of a thin
         layer between two such bones that the plan would shear beyond -facepetsc_bridge_shear
         (thin_layer_elements: the tissue between the upper and the lower teeth at 2 and 3 mm
-        voxels). Counted in `bridging` (both) and `thin_layer` (the second alone)."""
+        voxels); and the tissue those two leave hanging (hanging_tissue: held by at most
+        HANGING_FACES faces, within HANGING_ZONE voxels of what they leave out). Counted in
+        `bridging` (all three), `thin_layer` and `hanging` (the second and the third alone)."""
         thin = self.thin_layer_elements()
         bridging = self.bridging_elements()
         self.thin_layer = int((thin & ~bridging).sum())
         bridging |= thin
+        if bridging.any():
+            near = ndimage.binary_dilation(bridging, np.ones((3, 3, 3), bool), iterations=HANGING_ZONE)
+            hanging = hanging_tissue((self.young > 0) & ~bridging, self.bone, near)
+            self.hanging = int(hanging.sum())
+            bridging |= hanging
         self.bridging = int(bridging.sum())
         if self.bridging:
             tissue = (self.young > 0) & ~bridging
