@@ -283,7 +283,8 @@ def test_hanging_tissue_peels_chains_and_columns_but_keeps_a_slab():
 def test_tissue_left_hanging_in_the_removed_layer_goes_too(monkeypatch):
     """The 8 mm slide with a column of tissue through holes in both plates: the thin-layer rule
     keeps the column's two voxels in the layer (the bones nearest them lie to the side, not on
-    opposite sides), held by two faces each; they go as hanging tissue, and nothing else does.
+    opposite sides), held by two faces each; they go as hanging tissue, and nothing else does
+    (and with -facepetsc_bridge_shear 0, no thin layer left out, they stay).
     Then each side's tissue moves rigidly with its plate (exact) and no node is left free in
     the layer; with them kept (no hanging rule) they are sheared between the plates: their
     nodes in the layer's middle move by neither plate's motion."""
@@ -299,6 +300,9 @@ def test_tissue_left_hanging_in_the_removed_layer_goes_too(monkeypatch):
     assert scene.thin_layer == plain.thin_layer - 2          # the column's layer voxels: not thin-layer ones
     assert not np.any(scene.young[layer] > 0)
     plain.destroy()
+    no_layer = sandwich_scene(8.0, post=True, shear=0.0)     # no thin layer left out: nothing hangs
+    assert no_layer.hanging == no_layer.thin_layer == 0 and np.all(no_layer.young[column] > 0)
+    no_layer.destroy()
     with petsc_options(snes_rtol=1e-10, ksp_rtol=1e-10):
         u, _ = scene.solve(1.0)
     z = scene.lo[2] + np.arange(scene.young.shape[0] + 1) * scene.h

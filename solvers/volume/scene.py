@@ -56,7 +56,7 @@ AIR_CLASSES = ("outside_air", "inner_air")
 MG_MULTIPLE = 8
 TEETH_CHOICES = ("bonded", "slip", "contact")
 LIPS_CHOICES = ("fused", "slit")
-HANGING_ZONE = 2          # voxels: how far from the tissue the bridging rules leave out hanging_tissue looks
+HANGING_ZONE = 2          # voxels: how far from the thin layer's voxels hanging_tissue looks
 HANGING_FACES = 2         # hanging_tissue: a voxel held by at most this many faces (a chain, a column one voxel thick)
 FRONT_TEETH_MM = 10.0     # the front teeth: teeth points within this of the most anterior one
 
@@ -130,10 +130,10 @@ def hanging_tissue(tissue, bone, zone, max_faces=None):
     that few face neighbours in tissue or bone, peeled repeatedly (a chain or a column one
     voxel thick goes from its tip to its root; a slab two voxels thick stays).
 
-    The bridging and thin-layer rules leave such remnants in and at the edge of the layer
-    they take out, held by a face or two, or only by edges and nodes: at 3 mm voxels the 8 mm
-    plan's first load increment met a negative tangent eigenvalue whose mode sat on the
-    free nodes of one of them (docs/volume.md)."""
+    The thin-layer rule leaves such remnants in and at the edge of the layer it takes out,
+    held by a face or two, or only by edges and nodes: at 3 mm voxels the 8 mm plan's first
+    load increment met a negative tangent eigenvalue whose mode sat on the free nodes of one
+    of them (docs/volume.md)."""
     max_faces = HANGING_FACES if max_faces is None else max_faces
     tissue = tissue.copy()
     out = np.zeros_like(tissue)
@@ -364,15 +364,17 @@ class VolumeScene:
         inverts them), and the bones are separate bodies there; and the tissue of a thin
         layer between two such bones that the plan would shear beyond -facepetsc_bridge_shear
         (thin_layer_elements: the tissue between the upper and the lower teeth at 2 and 3 mm
-        voxels); and the tissue those two leave hanging (hanging_tissue: held by at most
-        HANGING_FACES faces, within HANGING_ZONE voxels of what they leave out). Counted in
-        `bridging` (all three), `thin_layer` and `hanging` (the second and the third alone)."""
-        thin = self.thin_layer_elements()
+        voxels); and the tissue the thin-layer rule leaves hanging (hanging_tissue: held by at
+        most HANGING_FACES faces, within HANGING_ZONE voxels of the thin layer's voxels; not
+        around the bridging elements alone, where it would take lip tissue at the skin at 4 mm).
+        Counted in `bridging` (all three), `thin_layer` and `hanging` (the second and the third
+        alone)."""
         bridging = self.bridging_elements()
-        self.thin_layer = int((thin & ~bridging).sum())
+        thin = self.thin_layer_elements() & ~bridging
+        self.thin_layer = int(thin.sum())
         bridging |= thin
-        if bridging.any():
-            near = ndimage.binary_dilation(bridging, np.ones((3, 3, 3), bool), iterations=HANGING_ZONE)
+        if thin.any():
+            near = ndimage.binary_dilation(thin, np.ones((3, 3, 3), bool), iterations=HANGING_ZONE)
             hanging = hanging_tissue((self.young > 0) & ~bridging, self.bone, near)
             self.hanging = int(hanging.sum())
             bridging |= hanging
