@@ -61,8 +61,9 @@ KNOBS = (
          "volume model, --material neo-hookean: the retry's own Newton iteration limit (its SNES max_it; "
          "the increment is halved when the retry has not converged by then)"),
     Knob("facepetsc_newton_retry_ksp_max_it", 300,
-         "volume model, --material neo-hookean: the retry's KSP iteration limit per Newton iteration (a linear "
-         "solve that reaches it ends the retry, DIVERGED_LINEAR_SOLVE, and the increment is halved)"),
+         "volume model, --material neo-hookean: the retry's Krylov iterations in all (its predictor's and every "
+         "Newton iteration's; a linear solve that runs out of them ends the retry, DIVERGED_LINEAR_SOLVE, and the "
+         "increment is halved)"),
     Knob("facepetsc_newton_predictor", "linear",
          "volume model, --material neo-hookean: each load increment's first guess: linear (the tangent at the last "
          "converged state solved for the bones' increment) or secant (extrapolated from the last two converged "

@@ -91,10 +91,11 @@ def test_an_indefinite_tangent_is_retried_with_minres_instead_of_halving_the_inc
 
 def test_a_retry_that_runs_out_of_its_budget_halves_the_increment():
     """The retry's own limits: the 8 % column's MINRES retry needs more than 2 Newton iterations
-    and more than 3 Krylov iterations per linear solve. Capped at 2 Newton iterations
+    and more than 150 Krylov iterations in all. Capped at 2 Newton iterations
     (-facepetsc_newton_retry_max_it 2) it ends DIVERGED_MAX_IT after 2 and the increment is
-    halved; capped at 3 KSP iterations (-facepetsc_newton_retry_ksp_max_it 3) it ends
-    DIVERGED_LINEAR_SOLVE and the increment is halved. The exact Newton after it has its own
+    halved; with 3 or 150 Krylov iterations in all (-facepetsc_newton_retry_ksp_max_it; 150:
+    after a Newton iteration or more, a linear solve runs out of what is left) it ends
+    DIVERGED_LINEAR_SOLVE within them and the increment is halved. The exact Newton after it has its own
     limits back (the full increment's second half takes more than 2 Newton iterations and
     converges), and the answer is the direct solver's; a limit of 0 is refused."""
     from facepetsc.errors import InputError
@@ -104,9 +105,10 @@ def test_a_retry_that_runs_out_of_its_budget_halves_the_increment():
     u_lu, _ = compressed_column(0.08, **direct)
     _, h_free = compressed_column(0.08, facepetsc_newton_retry_after=0)
     free = [r for r in h_free if r["tangent"] == "minres"]
-    assert len(free) == 1 and free[0]["accepted"] and free[0]["iterations"] > 2
+    assert len(free) == 1 and free[0]["accepted"] and free[0]["iterations"] > 2 and free[0]["ksp_iterations"] > 150
     for cap, reason in (({"facepetsc_newton_retry_max_it": 2}, "DIVERGED_MAX_IT"),
-                        ({"facepetsc_newton_retry_ksp_max_it": 3}, "DIVERGED_LINEAR_SOLVE")):
+                        ({"facepetsc_newton_retry_ksp_max_it": 3}, "DIVERGED_LINEAR_SOLVE"),
+                        ({"facepetsc_newton_retry_ksp_max_it": 150}, "DIVERGED_LINEAR_SOLVE")):
         u, h = compressed_column(0.08, facepetsc_newton_retry_after=0, **cap)
         retried = [i for i, r in enumerate(h) if r["tangent"] == "minres"]
         assert retried == [1], h
@@ -114,6 +116,9 @@ def test_a_retry_that_runs_out_of_its_budget_halves_the_increment():
         assert r["reason"] == reason and not r["accepted"] and r["fraction"] == 1.0
         if "facepetsc_newton_retry_max_it" in cap:
             assert r["iterations"] == 2
+        else:       # the budget is the retry's total: Newton iterations done, then a solve runs out of it
+            assert r["ksp_iterations"] <= cap["facepetsc_newton_retry_ksp_max_it"]
+            assert r["iterations"] >= (1 if cap["facepetsc_newton_retry_ksp_max_it"] > 100 else 0)
         assert h[2]["fraction"] == 0.5 and h[2]["tangent"] == "exact"          # halved, not retried again
         accepted = [q for q in h if q["accepted"]]
         assert [q["fraction"] for q in accepted] == [0.5, 1.0] and all(q["tangent"] == "exact" for q in accepted)

@@ -608,7 +608,8 @@ class VoxelHyperelastic(VoxelElasticity):
         if tangent != "exact":      # the retry's own budget (-facepetsc_newton_retry_max_it, _ksp_max_it)
             snes_tols, ksp_tols = snes.getTolerances(), self.ksp.getTolerances()
             snes.setTolerances(max_it=self.retry_max_it)
-            self.ksp.setTolerances(max_it=self.retry_ksp_max_it)
+            self.ksp.setTolerances(max_it=self.retry_ksp_max_it)      # the predictor's share; then _retry_budget
+            self._budget_used = 0
         try:
             return self._increment_with(snes, prescribed, values_at, slip_values_at, f_from, f_to, tangent)
         finally:
@@ -619,6 +620,7 @@ class VoxelHyperelastic(VoxelElasticity):
                 self.ksp.setNormType(self._ksp_norm)
                 snes.setTolerances(max_it=snes_tols[3])
                 self.ksp.setTolerances(max_it=ksp_tols[3])
+                snes.setUpdate(None)
 
     def _increment_with(self, snes, prescribed, values_at, slip_values_at, f_from, f_to, tangent):
         own = self.owned_nodes()
@@ -644,6 +646,9 @@ class VoxelHyperelastic(VoxelElasticity):
                 x, predictor = None, "linear"
         if x is None:
             x, predictor_its = self._linear_predictor(prescribed, start, new, tangent)
+            if tangent != "exact":
+                self._budget_used = predictor_its
+                snes.setUpdate(self._retry_budget)
             self._values_own = new[own].reshape(-1, 3)
             predicted_jmin = self._jmin(self._local_field(x, self._values_own))
         t1 = time.perf_counter()
@@ -690,6 +695,13 @@ class VoxelHyperelastic(VoxelElasticity):
         if ok:
             x.destroy()
         return ok, record
+
+    def _retry_budget(self, snes, its):
+        """SNES's update hook in a retry: the next linear solve may take what is left of the
+        retry's Krylov iterations (-facepetsc_newton_retry_ksp_max_it, its predictor's counted);
+        a solve that reaches that limit ends the retry (DIVERGED_LINEAR_SOLVE)."""
+        left = self.retry_ksp_max_it - self._budget_used - snes.getLinearSolveIterations()
+        self.ksp.setTolerances(max_it=max(left, 1))
 
     def _linear_predictor(self, prescribed, start, new, tangent):
         """The tangent at the converged state `start` solved for the increment of the prescribed
