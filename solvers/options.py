@@ -60,7 +60,7 @@ KNOBS = (
     Knob("facepetsc_newton_retry_max_it", 8,
          "volume model, --material neo-hookean: the retry's own Newton iteration limit (its SNES max_it; "
          "the increment is halved when the retry has not converged by then)"),
-    Knob("facepetsc_newton_retry_ksp_max_it", 300,
+    Knob("facepetsc_newton_retry_ksp_max_it", 500,
          "volume model, --material neo-hookean: the retry's Krylov iterations in all (its predictor's and every "
          "Newton iteration's; a linear solve that runs out of them ends the retry, DIVERGED_LINEAR_SOLVE, and the "
          "increment is halved)"),
