@@ -211,7 +211,8 @@ def _steps(scene, model, plan, free, bone, options, table, job, say, t_start):
         f"moduli {options['moduli']}, lips {options['lips']}")
     if scene.bridging:
         say(f"simulate (volume): {scene.bridging} tissue elements between bones that move against each other left "
-            f"out ({scene.thin_layer} of them in thin layers the plan shears > -facepetsc_bridge_shear)")
+            f"out ({scene.thin_layer} of them in thin layers the plan shears > -facepetsc_bridge_shear, "
+            f"{scene.hanging} the tissue those leave hanging)")
     if scene.slit_node is not None:
         say(f"simulate (volume): lip slit at z = {scene.slit_z_mm:.1f} mm (grid), node level {scene.slit_level}: "
             f"{int(scene.slit_face.sum())} voxel faces, {int(scene.slit_node.sum())} nodes duplicated")
