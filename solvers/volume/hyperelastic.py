@@ -602,6 +602,9 @@ class VoxelHyperelastic(VoxelElasticity):
                 self.history.append(record)
             if ok:
                 done = target
+                # a long run's progress (--verbose), not only its failures
+                self._say(f"load increment to fraction {target:.4g} converged: {record['iterations']} Newton / "
+                          f"{record['ksp_iterations']} KSP iterations, smallest J {record['min_j']:.3f}")
                 continue
             cuts += 1
             if cuts > MAX_CUTS:
