@@ -492,7 +492,7 @@ class VoxelElasticity:
         x = (b.x0 / x0.A x0) x0: exact when only the load's size changed (a linear model's next
         load step), never farther from the answer in the energy norm than 0. Returns whether x holds it."""
         last = self._last_answer
-        if last is None or last.getSize() != x.getSize():
+        if last is None:            # none yet, or forgotten with the system it solved (destroy_system)
             return False
         product = last.duplicate()
         a.mult(last, product)
